@@ -1,0 +1,35 @@
+"""Table of shipped LLFE models: name → weights file and its sha256.
+
+Weights live in ``models/weights/`` inside the package; nothing is ever downloaded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A shipped model: ONNX file name (in ``WEIGHTS_DIR``), sha256 and network config."""
+
+    name: str
+    filename: str
+    sha256: str
+    config: str
+
+    @property
+    def path(self) -> Path:
+        return WEIGHTS_DIR / self.filename
+
+
+MODELS: dict[str, ModelSpec] = {
+    spec.name: spec
+    for spec in (
+        ModelSpec("llfe-fast", "llfe-fast.onnx", "SHA_FAST", "llfe-fast"),
+        ModelSpec("llfe-ref", "llfe-ref.onnx", "SHA_REF", "llfe-ref"),
+    )
+}
+DEFAULT_MODEL = "llfe-fast"

@@ -1,0 +1,1 @@
+"""irfix service: CLI, localization engine and HTTP API."""

@@ -1,0 +1,57 @@
+"""``irfix match REFERENCE FRAME --json``: homography FRAME px → REFERENCE px."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from models.errors import ModelError
+from models.homography import HomographyConfig, estimate_homography
+from models.match import match_features
+from models.registry import DEFAULT_MODEL
+from service.imageio import ImageReadError, read_image
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("match", help="match a frame against a reference image")
+    p.add_argument("reference", type=Path, help="reference image (e.g. satellite RGB)")
+    p.add_argument("frame", type=Path, help="frame image (e.g. IR, 8/16-bit)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (default)")
+    p.add_argument("--max-keypoints", type=int, default=4096)
+    p.add_argument("--threshold-px", type=float, default=3.0, help="RANSAC threshold")
+    p.add_argument("--min-inliers", type=int, default=15)
+    p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from models.runtime import load_model
+
+    try:
+        reference = read_image(args.reference)
+        frame = read_image(args.frame)
+        model = load_model(args.model)
+    except (ImageReadError, ModelError) as exc:
+        print(f"irfix match: error: {exc}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    f_ref = model.extract(reference, max_keypoints=args.max_keypoints)
+    f_frame = model.extract(frame, max_keypoints=args.max_keypoints)
+    matches = match_features(f_frame, f_ref)
+    result = estimate_homography(
+        f_frame.xy[matches.index0], f_ref.xy[matches.index1],
+        HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers))
+    elapsed = (time.perf_counter() - t0) * 1000
+    out = {
+        "homography": None if result.matrix is None else result.matrix.tolist(),
+        "inliers": result.n_inliers,
+        "matches": len(matches),
+        "time_ms": round(elapsed, 1),
+    }
+    if result.reason:
+        out["reason"] = result.reason
+    print(json.dumps(out))
+    return 0

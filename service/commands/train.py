@@ -1,0 +1,61 @@
+"""``irfix train stage1``: self-supervised LLFE training (needs the ``train`` extra)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("train", help="train an LLFE model (stage 1)")
+    stages = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
+    s1 = stages.add_parser("stage1", help="Algorithm 1: self-supervised pairs from real imagery")
+    s1.add_argument("--data", type=Path, required=True,
+                    help="training root holding naip_ca/, hit_uav_thermal/, "
+                         "srif_nighttime_vis_thermal/ (e.g. ../shared/data/train)")
+    s1.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, log)")
+    s1.add_argument("--net", default="llfe-fast", help="network configuration")
+    s1.add_argument("--steps", type=int, default=2000)
+    s1.add_argument("--batch-pairs", type=int, default=6)
+    s1.add_argument("--crop", type=int, default=160, help="training crop side in px")
+    s1.add_argument("--lr", type=float, default=5e-4)
+    s1.add_argument("--seed", type=int, default=0)
+    s1.add_argument("--max-minutes", type=float, default=0.0,
+                    help="stop (with a checkpoint) after this wall time; 0 = no limit")
+    s1.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    s1.add_argument("--device", default=None, help="torch device (default: cuda if present)")
+    s1.set_defaults(handler=run_stage1)
+
+
+def run_stage1(args: argparse.Namespace) -> int:
+    try:
+        from training.stage1 import TrainConfig, pick_device, train
+    except ImportError as exc:
+        print(f"irfix train: error: training needs the 'train' extra "
+              f"(pip install '.[train]'): {exc}", file=sys.stderr)
+        return 2
+    from models.network import CONFIGS
+
+    if args.net not in CONFIGS:
+        print(f"irfix train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
+              file=sys.stderr)
+        return 2
+    for sub in ("naip_ca", "hit_uav_thermal", "srif_nighttime_vis_thermal"):
+        if not (args.data / sub).is_dir():
+            print(f"irfix train: error: {args.data / sub} is not a directory", file=sys.stderr)
+            return 2
+    cfg = TrainConfig(net=args.net, steps=args.steps, batch_pairs=args.batch_pairs,
+                      crop_px=args.crop, lr=args.lr, seed=args.seed,
+                      max_minutes=args.max_minutes)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"irfix train: error: cannot create {args.out}: {exc}", file=sys.stderr)
+        return 2
+    path = train(args.data, args.out, cfg, resume=args.resume, device=pick_device(args.device))
+    print(path)
+    return 0

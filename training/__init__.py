@@ -1,0 +1,1 @@
+"""Training and export of LLFE models (needs the ``train`` extra: torch)."""

@@ -1,0 +1,201 @@
+"""Feature evidence for the model card (issue 2): MMA and homography accuracy on held-out real
+aerial crops under known random homographies, for the trained model, the same network at
+random initialisation and OpenCV SIFT — in one run, through the same matcher and RANSAC —
+plus extraction time of a 640×512 frame, torch vs onnxruntime.
+
+Held-out data (never sampled in training, see ``training.data``): NAIP cities
+``HOLDOUT_CITIES`` (RGB↔RGB and RGB↔NIR), SRIF night-time pairs ``SRIF_HOLDOUT``
+(visible↔thermal), and the real GeoTIFF rasters of ``../shared/data/geotiff`` (RGB↔RGB).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models.homography import HomographyConfig, estimate_homography
+from models.match import match_features
+from models.preprocess import normalize, to_grey
+from models.types import Features
+from training.data import PairConfig, TrainingImages, load_images, make_pair, read_naip
+
+log = logging.getLogger(__name__)
+Extractor = Callable[[NDArray[np.float32]], Features]
+THRESHOLDS_PX = (1, 3, 5)
+GEOTIFFS = ("rasterio/cogeo.tif", "neon_osbs/OSBS_029.tif", "geowombat/rgbn.tif",
+            "rasterio/RGB.byte.tif")
+
+
+@dataclass(frozen=True)
+class PairResult:
+    """Outcome of one evaluation pair for one method."""
+
+    matches: int
+    mma: tuple[float, ...]
+    corner_error_px: float  # inf when no homography was accepted
+
+
+@dataclass(frozen=True)
+class EvalPair:
+    suite: str
+    img1: NDArray[np.float32]
+    img2: NDArray[np.float32]
+    H: NDArray[np.float64]  # img1 px → img2 px, pixel-corner convention
+
+
+def _corner_h(H_centre: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Homography in pixel-centre convention → pixel-corner convention."""
+    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    return t @ H_centre @ np.linalg.inv(t)
+
+
+def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
+               seed: int = 1234) -> Iterator[EvalPair]:
+    """Deterministic held-out pairs of every suite (``data_root`` = ``../shared/data``)."""
+    cfg = PairConfig(size=size)
+    held: TrainingImages = load_images(data_root / "train", holdout=True)
+    for i, group in enumerate(held.naip[:n_per_suite]):
+        tile = group[0]
+        a = normalize(tile[:, :, :3])
+        for k, (suite, b) in enumerate((("naip-rgb", a),
+                                        ("naip-rgb-nir", normalize(tile[:, :, 3])))):
+            p = make_pair(a, b, np.eye(3), np.random.default_rng([seed, i, k]), cfg)
+            yield EvalPair(suite, p.img1, p.img2, _corner_h(p.H))
+    small = PairConfig(size=min(size, 256))
+    for j, (vis, ir, affine) in enumerate(held.srif[:n_per_suite]):
+        p = make_pair(normalize(to_grey(vis)), normalize(ir), affine,
+                      np.random.default_rng([seed, 10_000 + j]), small)
+        yield EvalPair("srif-vis-thermal", p.img1, p.img2, _corner_h(p.H))
+    k = 0
+    for name in GEOTIFFS:
+        path = data_root / "geotiff" / name
+        if not path.is_file():
+            continue
+        img = normalize(read_naip(path)[:, :, :3])
+        for _ in range(max(1, n_per_suite // len(GEOTIFFS))):
+            p = make_pair(img, img, np.eye(3), np.random.default_rng([seed, 20_000 + k]), cfg)
+            k += 1
+            yield EvalPair("geotiff-rgb", p.img1, p.img2, _corner_h(p.H))
+
+
+def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
+               hconfig: HomographyConfig) -> PairResult:
+    m = match_features(f1, f2)
+    if len(m) == 0:
+        return PairResult(0, tuple(0.0 for _ in THRESHOLDS_PX), float("inf"))
+    p1, p2 = f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64)
+    proj = cv2.perspectiveTransform(p1[None], H)[0]
+    err = np.linalg.norm(proj - p2, axis=1)
+    mma = tuple(float((err <= t).mean()) for t in THRESHOLDS_PX)
+    res = estimate_homography(p1, p2, hconfig)
+    corner = float("inf")
+    if res.matrix is not None:
+        c = np.array([[0, 0], [size, 0], [size, size], [0, size]], np.float64)[None]
+        corner = float(np.linalg.norm(cv2.perspectiveTransform(c, res.matrix)[0]
+                                      - cv2.perspectiveTransform(c, H)[0], axis=1).mean())
+    return PairResult(len(m), mma, corner)
+
+
+def sift_extractor(max_keypoints: int) -> Extractor:
+    sift = cv2.SIFT_create(nfeatures=max_keypoints)
+
+    def run(img01: NDArray[np.float32]) -> Features:
+        u8 = (img01 * 255).astype(np.uint8)
+        kps, desc = sift.detectAndCompute(u8, None)
+        h, w = u8.shape
+        if desc is None or not kps:
+            return Features.empty(128, (w, h))
+        desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-8)
+        xy = np.array([k.pt for k in kps], np.float32) + 0.5
+        return Features(xy, np.array([k.response for k in kps], np.float32),
+                        desc.astype(np.float32), (w, h))
+
+    return run
+
+
+def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
+    from models.runtime import load_model
+
+    model = load_model(str(path))
+    return lambda img01: model.extract(img01, max_keypoints=max_keypoints)
+
+
+def summarise(results: list[PairResult]) -> dict[str, float]:
+    arr = np.array([r.mma for r in results])
+    corner = np.array([r.corner_error_px for r in results])
+    out = {f"mma@{t}": float(arr[:, i].mean()) for i, t in enumerate(THRESHOLDS_PX)}
+    for t in (3, 5, 10):
+        out[f"hacc@{t}"] = float((corner <= t).mean())
+    out["matches"] = float(np.mean([r.matches for r in results]))
+    out["pairs"] = float(len(results))
+    return out
+
+
+def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
+             hconfig: HomographyConfig | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """{suite: {method: metrics}} over the held-out pairs."""
+    hconfig = hconfig or HomographyConfig()
+    per: dict[str, dict[str, list[PairResult]]] = {}
+    for pair in eval_pairs(data_root, n_per_suite):
+        for name, extract in methods.items():
+            f1, f2 = extract(pair.img1), extract(pair.img2)
+            per.setdefault(pair.suite, {}).setdefault(name, []).append(
+                score_pair(f1, f2, pair.H, pair.img1.shape[0], hconfig))
+    return {s: {m: summarise(r) for m, r in d.items()} for s, d in per.items()}
+
+
+def time_extraction(methods: dict[str, Extractor], repeats: int = 5,
+                    shape: tuple[int, int] = (512, 640)) -> dict[str, float]:
+    """Median ms per extraction of one real-looking 640×512 image."""
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.random(shape, dtype=np.float32), (0, 0), 2.0)
+    img = normalize(img)
+    out = {}
+    for name, fn in methods.items():
+        fn(img)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(img)
+            times.append((time.perf_counter() - t0) * 1000)
+        out[name] = float(np.median(times))
+    return out
+
+
+def torch_extractor(checkpoint: Path | None, net_name: str, max_keypoints: int) -> Extractor:
+    """The same pipeline with the network on torch (for the timing comparison)."""
+    import torch
+
+    from models.keypoints import DetectorConfig, detect
+    from models.network import CONFIGS, ExportWrapper, LLFENet
+    from training.export import load_checkpoint
+
+    net = load_checkpoint(checkpoint) if checkpoint else LLFENet(CONFIGS[net_name]).eval()
+    wrapper = ExportWrapper(net).eval()
+    cfg = DetectorConfig(max_keypoints=max_keypoints)
+
+    def run(img01: NDArray[np.float32]) -> Features:
+        with torch.no_grad():
+            d, h = wrapper(torch.from_numpy(img01)[None, None])
+        return detect(d[0].numpy(), h[0, 0].numpy(), cfg)
+
+    return run
+
+
+def markdown(results: dict[str, dict[str, dict[str, float]]]) -> str:
+    lines = ["| suite | method | pairs | matches | MMA@1 | MMA@3 | MMA@5 | H acc@3 | H acc@5 |"
+             " H acc@10 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for suite, d in results.items():
+        for m, r in d.items():
+            lines.append(
+                f"| {suite} | {m} | {r['pairs']:.0f} | {r['matches']:.0f} | {r['mma@1']:.3f} | "
+                f"{r['mma@3']:.3f} | {r['mma@5']:.3f} | {r['hacc@3']:.2f} | {r['hacc@5']:.2f} | "
+                f"{r['hacc@10']:.2f} |")
+    return "\n".join(lines)
