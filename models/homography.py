@@ -55,7 +55,7 @@ def estimate_homography(points0: NDArray[np.floating], points1: NDArray[np.float
                         config: HomographyConfig | None = None) -> HomographyResult:
     """Homography points0 → points1 from (M, 2) correspondences, or a reasoned rejection."""
     config = config or HomographyConfig()
-    n = int(len(points0))
+    n = len(points0)
     none = np.zeros(n, bool)
     if n < max(4, config.min_inliers):
         return HomographyResult(None, none, f"only {n} matches (< {max(4, config.min_inliers)})")
@@ -65,7 +65,7 @@ def estimate_homography(points0: NDArray[np.floating], points1: NDArray[np.float
     if matrix is None or mask is None:
         return HomographyResult(None, none, "RANSAC found no model")
     inliers = mask.ravel().astype(bool)
-    if _degenerate(matrix):
+    if _degenerate(np.asarray(matrix, np.float64)):
         return HomographyResult(None, none, "degenerate homography")
     k = int(inliers.sum())
     if k < config.min_inliers:

@@ -5,7 +5,8 @@
 2. Top-k candidates by score.
 3. Softargmax refinement (eq. 2) over the same window: offset = Σ e^{S/τ}·(m, n) / Σ e^{S/τ}.
    The paper writes e^{f} with no temperature; with S ∈ [0, 1] that weights the window almost
-   uniformly, so we divide by τ (default 0.1) to make the refinement follow the peak.
+   uniformly, so we divide by τ (default 0.15, best on Gaussian peaks of σ 0.8–2 px) to
+   make the refinement follow the peak.
 4. Descriptors are sampled bilinearly at the subpixel position and renormalised.
 
 Coordinates: x = column, y = row; a pixel's centre is at (i + 0.5); outputs use that convention.
@@ -30,7 +31,7 @@ class DetectorConfig:
     score_threshold: float = 0.0
     nms_radius: int = 2
     border_px: int = 4
-    temperature: float = 0.1
+    temperature: float = 0.15
 
 
 def nms_candidates(

@@ -20,8 +20,9 @@ What we implemented, and why (the paper's equations are loose in places):
   query descriptor of I (a grid of pixels), the candidates are descriptors of I' at the true
   correspondence and its ≤ ``pos_radius`` neighbours (positives), a ring of nearby positions
   ``neg_radii`` away (hard negatives) and the true correspondences of all other queries
-  (distractors, at most ``max_distractors``). Similarities are ranked with a differentiable histogram (triangular bins on
-  [−1, 1], as in Revaud et al., ICCV 2019) and the loss is 1 − AP (eq. 9), averaged over queries.
+  (distractors, at most ``max_distractors``). Similarities are ranked with a differentiable
+  histogram (triangular bins on [−1, 1], as in Revaud et al., ICCV 2019) and the loss is
+  1 − AP (eq. 9), averaged over queries.
 """
 
 from __future__ import annotations

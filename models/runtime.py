@@ -137,7 +137,8 @@ def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None =
     """
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
-        path, name, expected = spec.path, spec.name, expected_sha256 or spec.sha256
+        path, name = spec.path, spec.name
+        expected: str | None = expected_sha256 or spec.sha256
     else:
         path = Path(name_or_path)
         name, expected = path.stem, expected_sha256

@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "service.commands.train",
     "service.commands.export",
     "service.commands.index",
+    "service.commands.evaluate",
 )
 
 

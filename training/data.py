@@ -85,7 +85,7 @@ def load_images(root: Path, holdout: bool = False) -> TrainingImages:
         for path in sorted((root / "hit_uav_thermal").glob("*.jpg")):
             img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if img is not None:
-                thermal.append(img)
+                thermal.append(np.asarray(img, np.uint8))
     srif = []
     for gt_path in sorted((root / "srif_nighttime_vis_thermal").glob("gt_*.txt")):
         n = int(gt_path.stem.split("_")[1])
@@ -96,7 +96,8 @@ def load_images(root: Path, holdout: bool = False) -> TrainingImages:
         if vis is None or ir is None:
             continue
         affine = np.loadtxt(gt_path).reshape(2, 3)
-        srif.append((vis, ir, np.vstack([affine, [0.0, 0.0, 1.0]])))
+        srif.append((np.asarray(vis, np.uint8), np.asarray(ir, np.uint8),
+                     np.vstack([affine, [0.0, 0.0, 1.0]]).astype(np.float64)))
     log.info("loaded %d NAIP grounds, %d thermal frames, %d SRIF pairs",
              len(naip), len(thermal), len(srif))
     return TrainingImages(naip, thermal, srif)
@@ -144,24 +145,26 @@ def random_homography(rng: np.random.Generator, cfg: PairConfig) -> NDArray[np.f
 
 def photometric(img: Array, rng: np.random.Generator, strength: float = 1.0) -> Array:
     """Random gamma, contrast, blur and noise on a [0, 1] image."""
-    out = np.clip(img, 0, 1) ** math.exp(rng.normal(0, 0.35 * strength))
-    out = (out - 0.5) * math.exp(rng.normal(0, 0.2 * strength)) + 0.5 + rng.normal(0, 0.05)
+    out: NDArray[np.float32] = np.asarray(
+        np.clip(img, 0, 1) ** math.exp(rng.normal(0, 0.35 * strength)), np.float32)
+    out = np.asarray((out - 0.5) * math.exp(rng.normal(0, 0.2 * strength)) + 0.5
+                     + rng.normal(0, 0.05), np.float32)
     if rng.uniform() < 0.4 * strength:
         sigma = rng.uniform(0.3, 1.5)
-        out = cv2.GaussianBlur(out.astype(np.float32), (0, 0), sigma)
+        out = np.asarray(cv2.GaussianBlur(out, (0, 0), sigma), np.float32)
     if rng.uniform() < 0.5 * strength:
-        out = out + rng.normal(0, rng.uniform(0.005, 0.04), out.shape)
+        out = np.asarray(out + rng.normal(0, rng.uniform(0.005, 0.04), out.shape), np.float32)
     return np.clip(out, 0, 1).astype(np.float32)
 
 
 def thermal_like(bands: NDArray[np.uint8], rng: np.random.Generator) -> Array:
     """A thermal-like rendering of R, G, B, NIR: random band mix, often inverted, smoothed."""
     weights = rng.normal(0, 1, bands.shape[2])
-    mixed = bands.astype(np.float32) @ weights.astype(np.float32)
+    mixed = bands.astype(np.float32) @ np.asarray(weights, np.float32)
     img = normalize(mixed)
     if rng.uniform() < 0.5:
         img = 1.0 - img
-    img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 2.0))
+    img = np.asarray(cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 2.0)), np.float32)
     return photometric(img, rng)
 
 
@@ -193,7 +196,8 @@ def make_pair(a_img: Array, b_img: Array, a_to_b: NDArray[np.float64],
     H = random_homography(rng, cfg)  # img1 px → img2 px
     T1 = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1.0]])
     dst_to_b = a_to_b @ T1 @ np.linalg.inv(H)
-    img2 = cv2.warpPerspective(b_img, dst_to_b, (s, s), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    img2 = cv2.warpPerspective(b_img, dst_to_b, (s, s),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     inside_b = cv2.warpPerspective(np.ones(b_img.shape[:2], np.uint8), dst_to_b, (s, s),
                                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
@@ -215,6 +219,8 @@ class PairSampler:
         self.cfg = cfg
         self.seed = seed
         kinds = [k for k in cfg.weights if self._available(k)]
+        if not kinds:
+            raise ValueError("no training images found (NAIP, thermal or SRIF)")
         w = np.array([cfg.weights[k] for k in kinds])
         self.kinds, self.probs = kinds, w / w.sum()
 

@@ -104,7 +104,7 @@ def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
 
 
 def sift_extractor(max_keypoints: int) -> Extractor:
-    sift = cv2.SIFT_create(nfeatures=max_keypoints)
+    sift = cv2.SIFT_create(nfeatures=max_keypoints)  # type: ignore[attr-defined]
 
     def run(img01: NDArray[np.float32]) -> Features:
         u8 = (img01 * 255).astype(np.uint8)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("export", help="export a checkpoint to ONNX (needs the 'train' extra)")
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt written by 'irfix train'")
     p.add_argument("--out", type=Path, required=True, help="output .onnx file")

@@ -15,7 +15,7 @@ from models.registry import DEFAULT_MODEL
 from service.imageio import ImageReadError, read_image
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("extract", help="extract LLFE features of an image to .npz")
     p.add_argument("image", type=Path)
     p.add_argument("--out", type=Path, required=True, help="output .npz (x, y, scores, "

@@ -15,7 +15,7 @@ from models.registry import DEFAULT_MODEL
 from service.imageio import ImageReadError, read_image
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("match", help="match a frame against a reference image")
     p.add_argument("reference", type=Path, help="reference image (e.g. satellite RGB)")
     p.add_argument("frame", type=Path, help="frame image (e.g. IR, 8/16-bit)")

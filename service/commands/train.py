@@ -10,7 +10,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("train", help="train an LLFE model (stage 1)")
     stages = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     s1 = stages.add_parser("stage1", help="Algorithm 1: self-supervised pairs from real imagery")

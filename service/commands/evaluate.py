@@ -1,0 +1,92 @@
+"""``irfix evaluate``: feature evidence for the model card (needs the 'train' extra).
+
+Trained model vs the same network at random initialisation vs OpenCV SIFT on held-out real
+aerial crops with known random homographies, plus 640×512 extraction time (torch vs
+onnxruntime). Prints markdown tables; ``--json`` writes the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+from models.registry import MODELS
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("evaluate", help="MMA / homography accuracy: trained vs random vs SIFT")
+    p.add_argument("--data", type=Path, default=Path("../shared/data"),
+                   help="shared data root (holds train/ and geotiff/)")
+    p.add_argument("--models", nargs="+", default=sorted(MODELS),
+                   help="registered model names or .onnx paths (missing weights are skipped)")
+    p.add_argument("--pairs", type=int, default=20, help="pairs per suite")
+    p.add_argument("--max-keypoints", type=int, default=1024)
+    p.add_argument("--json", type=Path, default=None, help="write results here")
+    p.set_defaults(handler=run)
+
+
+def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, object]:
+    import torch
+
+    from models.network import CONFIGS, build
+    from training.evaluate import onnx_extractor, sift_extractor
+    from training.export import export_onnx
+
+    methods: dict[str, object] = {}
+    nets = []
+    for name in args.models:
+        spec = MODELS.get(name)
+        path = spec.path if spec else Path(name)
+        if not path.is_file():
+            print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
+            continue
+        methods[name] = onnx_extractor(path, args.max_keypoints)
+        nets.append(spec.config if spec else "llfe-fast")
+    for net_name in sorted(set(nets) & set(CONFIGS)):
+        torch.manual_seed(0)
+        rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
+                           check_shapes=((64, 64),))
+        methods[f"{net_name} (random init)"] = onnx_extractor(rand.path, args.max_keypoints)
+    methods["sift"] = sift_extractor(args.max_keypoints)
+    return methods
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        from training.evaluate import (
+            evaluate,
+            markdown,
+            time_extraction,
+            torch_extractor,
+        )
+    except ImportError as exc:
+        print(f"irfix evaluate: error: needs the 'train' extra: {exc}", file=sys.stderr)
+        return 2
+    if not (args.data / "train").is_dir():
+        print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as tmp:
+        methods = _methods(args, Path(tmp))
+        results = evaluate(args.data, methods, args.pairs)  # type: ignore[arg-type]
+        timing_methods = {f"{m} onnxruntime": methods[m] for m in args.models if m in methods}
+        for name in args.models:
+            if name in MODELS and name in methods:
+                timing_methods[f"{name} torch"] = torch_extractor(
+                    None, MODELS[name].config, args.max_keypoints)
+        timing_methods["sift"] = methods["sift"]
+        timing = time_extraction(timing_methods)  # type: ignore[arg-type]
+    print(markdown(results))
+    print()
+    print("| 640×512 extraction | ms (median of 5) | × SIFT |")
+    print("|---|---|---|")
+    for name, ms in timing.items():
+        print(f"| {name} | {ms:.0f} | {ms / timing['sift']:.1f} |")
+    print(f"\nmachine: {platform.machine()}, {platform.processor() or 'cpu'}, "
+          f"python {platform.python_version()}")
+    if args.json:
+        args.json.write_text(json.dumps({"matching": results, "timing_ms": timing}, indent=2))
+    return 0

@@ -1,0 +1,82 @@
+"""`irfix extract` / `irfix match` end to end through the console entry point."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from models.registry import DEFAULT_MODEL, MODELS
+
+
+def irfix(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def weights() -> str:
+    if not MODELS[DEFAULT_MODEL].path.exists():
+        pytest.skip("default model weights not shipped yet")
+    return DEFAULT_MODEL
+
+
+@pytest.fixture(scope="module")
+def aerial_pair(tmp_path_factory: pytest.TempPathFactory, shared_data: Path,
+                ) -> tuple[Path, Path, np.ndarray]:
+    """A real aerial image (16-bit PNG) and a rotated, tilted copy with the truth."""
+    import rasterio
+
+    with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
+        rgb = np.transpose(src.read([1, 2, 3], window=((200, 712), (200, 712))), (1, 2, 0))
+    H = np.array([[0.92, -0.18, 40.0], [0.2, 0.95, 10.0], [1e-4, 5e-5, 1.0]])
+    frame = cv2.warpPerspective(rgb, np.linalg.inv(H), (512, 512))  # frame px → ref px = H
+    grey16 = (cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY).astype(np.uint16) * 257)
+    out = tmp_path_factory.mktemp("pair")
+    ref_path, frame_path = out / "ref.png", out / "frame16.png"
+    cv2.imwrite(str(ref_path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(frame_path), grey16)
+    return ref_path, frame_path, H
+
+
+def test_extract_writes_npz(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
+                            tmp_path: Path) -> None:
+    out = tmp_path / "f.npz"
+    r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "300", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    data = np.load(out)
+    assert data["x"].shape == (300,) and data["descriptors"].shape == (300, 128)
+    assert data["descriptors"].dtype == np.float32
+
+
+def test_match_recovers_known_homography(weights: str,
+                                         aerial_pair: tuple[Path, Path, np.ndarray]) -> None:
+    ref, frame, H = aerial_pair
+    r = irfix("match", str(ref), str(frame), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) >= {"homography", "inliers", "matches", "time_ms"}
+    assert out["homography"] is not None, out
+    est = np.array(out["homography"])
+    # OpenCV warps use pixel centres; both conventions agree to < 1 px here
+    c = np.array([[[0, 0], [512, 0], [512, 512], [0, 512]]], np.float64)
+    err = np.linalg.norm(cv2.perspectiveTransform(c, est) - cv2.perspectiveTransform(c, H),
+                         axis=2)
+    assert err.mean() < 4.0, (err, out)
+
+
+def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    r = irfix("match", str(bad), str(bad), "--json")
+    assert r.returncode == 2 and "error" in r.stderr and str(bad) in r.stderr
+    empty = tmp_path / "empty.tif"
+    empty.write_bytes(b"")
+    r = irfix("extract", str(empty), "--out", str(tmp_path / "x.npz"))
+    assert r.returncode == 2 and "empty" in r.stderr
+    assert not (tmp_path / "x.npz").exists()
+    r = irfix("extract", str(tmp_path / "missing.png"), "--out", str(tmp_path / "x.npz"))
+    assert r.returncode == 2 and "no such file" in r.stderr

@@ -1,0 +1,74 @@
+"""ONNX export parity, the sha256-checking loader and shipped weights."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.errors import ModelIntegrityError, ModelNotFoundError
+from models.registry import MODELS
+from models.runtime import file_sha256, load_model
+
+
+@pytest.fixture(scope="module")
+def random_onnx(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch = pytest.importorskip("torch")
+    from models.network import build
+    from training.export import export_onnx
+
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("onnx") / "rand.onnx"
+    report = export_onnx(build("llfe-fast").eval(), out, check_shapes=((64, 96), (53, 71)))
+    assert report.max_abs_diff_descriptors < 1e-4
+    assert report.max_abs_diff_heatmap < 1e-4
+    return out
+
+
+def test_export_has_dynamic_size(random_onnx: Path) -> None:
+    model = load_model(str(random_onnx))
+    for shape in [(40, 40), (97, 131)]:
+        d, h = model.dense(np.random.default_rng(0).random(shape, dtype=np.float32))
+        assert h.shape == shape and d.shape[0] == 128
+
+
+def test_sha256_is_checked(random_onnx: Path, tmp_path: Path) -> None:
+    good = file_sha256(random_onnx)
+    assert load_model(str(random_onnx), expected_sha256=good).sha256 == good
+    with pytest.raises(ModelIntegrityError):
+        load_model(str(random_onnx), expected_sha256="0" * 64)
+    bad = tmp_path / "corrupt.onnx"
+    bad.write_bytes(random_onnx.read_bytes()[:-10] + b"0123456789")
+    with pytest.raises(ModelIntegrityError):
+        load_model(str(bad), expected_sha256=good)
+
+
+def test_unknown_model() -> None:
+    with pytest.raises(ModelNotFoundError):
+        load_model("no-such-model")
+    with pytest.raises(ModelNotFoundError):
+        load_model("/nonexistent/model.onnx")
+
+
+def test_windowed_extraction_bounds_and_consistency(random_onnx: Path) -> None:
+    import cv2
+
+    model = load_model(str(random_onnx))
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.random((900, 1000), dtype=np.float32), (0, 0), 2)
+    f = model.extract(img, max_keypoints=500)
+    assert len(f) == 500 and f.image_size == (1000, 900)
+    assert f.xy[:, 0].max() < 1000 and f.xy[:, 1].max() < 900
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_shipped_weights_match_registry(name: str) -> None:
+    spec = MODELS[name]
+    if not spec.path.exists():
+        pytest.skip(f"{name}: no weights shipped ({spec.path.name})")
+    model = load_model(name)
+    assert model.sha256 == spec.sha256
+    img = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    valid = np.zeros((64, 64), bool)
+    valid[:, :32] = True
+    f = model.extract(img, valid=valid)
+    assert len(f) > 0 and f.xy[:, 0].max() < 32

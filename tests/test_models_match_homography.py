@@ -1,0 +1,56 @@
+import cv2
+import numpy as np
+
+from models.homography import HomographyConfig, estimate_homography
+from models.match import MatchConfig, match_features
+from models.types import Features
+
+
+def random_features(n: int, seed: int, size: int = 500) -> Features:
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 32)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    xy = rng.uniform(0, size, (n, 2)).astype(np.float32)
+    return Features(xy, np.ones(n, np.float32), d, (size, size))
+
+
+def test_mutual_nn_finds_permuted_copies() -> None:
+    a = random_features(200, 0)
+    perm = np.random.default_rng(1).permutation(200)
+    b = a.subset(perm)
+    m = match_features(a, b)
+    assert len(m) == 200
+    assert np.array_equal(perm[m.index1], m.index0)
+
+
+def test_ratio_test_drops_ambiguous() -> None:
+    a = random_features(50, 0)
+    dup = Features(np.r_[a.xy, a.xy], np.r_[a.scores, a.scores],
+                   np.r_[a.descriptors, a.descriptors], a.image_size)
+    assert len(match_features(a, dup, MatchConfig(ratio=0.9, mutual=False))) == 0
+    assert len(match_features(a, dup, MatchConfig(ratio=1.0, mutual=False))) == 50
+
+
+def test_homography_recovered_with_outliers() -> None:
+    H = np.array([[0.9, -0.2, 30], [0.25, 1.1, -12], [1e-4, -2e-4, 1]])
+    rng = np.random.default_rng(2)
+    p0 = rng.uniform(0, 500, (300, 2))
+    p1 = cv2.perspectiveTransform(p0[None], H)[0] + rng.normal(0, 0.3, (300, 2))
+    p1[:120] = rng.uniform(0, 500, (120, 2))  # 40 % outliers
+    res = estimate_homography(p0, p1)
+    assert res.ok and res.n_inliers >= 170
+    corners = np.array([[[0, 0], [500, 0], [500, 500], [0, 500]]], np.float64)
+    err = cv2.perspectiveTransform(corners, res.matrix) - cv2.perspectiveTransform(corners, H)
+    assert np.abs(err).max() < 0.5
+
+
+def test_random_matches_are_rejected() -> None:
+    rng = np.random.default_rng(3)
+    res = estimate_homography(rng.uniform(0, 500, (200, 2)), rng.uniform(0, 500, (200, 2)),
+                              HomographyConfig(min_inliers=15))
+    assert not res.ok and res.reason and res.n_inliers == 0
+
+
+def test_too_few_matches() -> None:
+    res = estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)))
+    assert not res.ok and "matches" in res.reason

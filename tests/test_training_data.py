@@ -1,0 +1,43 @@
+"""Stage-1 pair generation: ground truth is consistent with the rendered images."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from training.data import PairConfig, make_pair, tilt_homography
+
+
+def test_tilt_homography_keeps_centre_and_tilts() -> None:
+    H = tilt_homography(200, 40.0, 30.0)
+    c = np.array([[[99.5, 99.5]]])
+    assert np.allclose(cv2.perspectiveTransform(c, H), c, atol=1e-6)
+    assert abs(H[2, 0]) + abs(H[2, 1]) > 1e-4  # real perspective, not affine
+    assert np.allclose(tilt_homography(200, 0.0, 0.0), np.eye(3))
+
+
+def test_pair_ground_truth_aligns_images() -> None:
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.random((300, 300), dtype=np.float32), (0, 0), 3)
+    base = (base - base.min()) / (base.max() - base.min())
+    p = make_pair(base, base, np.eye(3), np.random.default_rng(1), PairConfig(size=128))
+    back = cv2.remap(p.img2, p.corr[..., 0], p.corr[..., 1], cv2.INTER_LINEAR)
+    v = p.valid
+    assert v.mean() > 0.2
+    assert np.abs(back[v] - p.img1[v]).mean() < 0.02
+
+
+def test_real_sources_load_and_sample(shared_data: Path) -> None:
+    from training.data import HOLDOUT_CITIES, PairSampler, load_images
+
+    images = load_images(shared_data / "train", holdout=True)
+    assert images.naip and images.srif and not images.thermal
+    sampler = PairSampler(images, PairConfig(size=96), seed=3)
+    _kind, p = sampler.sample(0)
+    assert p.img1.shape == (96, 96) and p.corr.shape == (96, 96, 2)
+    again = sampler.sample(0)[1]
+    assert np.array_equal(p.img2, again.img2)  # deterministic by (seed, index)
+    assert "bishop" in HOLDOUT_CITIES
+    with pytest.raises(ValueError):
+        PairSampler(load_images(shared_data / "nonexistent"), PairConfig())
