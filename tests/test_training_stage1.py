@@ -1,0 +1,60 @@
+"""`irfix train stage1` on a tiny synthetic data tree: runs, checkpoints, resumes."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+
+def write_tree(root: Path) -> None:
+    import rasterio
+    from rasterio.transform import from_origin
+
+    rng = np.random.default_rng(0)
+    (root / "naip_ca").mkdir(parents=True)
+    base = cv2.GaussianBlur(rng.random((96, 96, 4), dtype=np.float32), (0, 0), 2)
+    for year in (2016, 2020):
+        data = (np.clip(base + rng.normal(0, 0.02, base.shape), 0, 1) * 255).astype(np.uint8)
+        with rasterio.open(root / "naip_ca" / f"town_{year}_0.tif", "w", driver="GTiff",
+                           width=96, height=96, count=4, dtype="uint8", crs="EPSG:26910",
+                           transform=from_origin(500000, 4000000, 0.6, 0.6)) as dst:
+            dst.write(np.transpose(data, (2, 0, 1)))
+    (root / "hit_uav_thermal").mkdir()
+    cv2.imwrite(str(root / "hit_uav_thermal" / "0_100_90_0_00001.jpg"),
+                (base[:, :, 0] * 255).astype(np.uint8))
+    srif = root / "srif_nighttime_vis_thermal"
+    srif.mkdir()
+    cv2.imwrite(str(srif / "pair1_1.jpg"), (base[:, :, :3] * 255).astype(np.uint8))
+    cv2.imwrite(str(srif / "pair1_2.jpg"), (255 - base[:, :, 3] * 255).astype(np.uint8))
+    np.savetxt(srif / "gt_1.txt", np.array([[1, 0, 0], [0, 1, 0]], float))
+
+
+def test_train_checkpoint_resume_export(tmp_path: Path) -> None:
+    from service.cli import main
+
+    data, out = tmp_path / "train", tmp_path / "run"
+    write_tree(data)
+    common = ["train", "stage1", "--data", str(data), "--out", str(out), "--crop", "48",
+              "--batch-pairs", "2"]
+    assert main([*common, "--steps", "2"]) == 0
+    assert main([*common, "--steps", "3", "--resume"]) == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3]
+    assert all(np.isfinite(r["loss"]) for r in log)
+    onnx = tmp_path / "m.onnx"
+    assert main(["export", str(out / "checkpoint.pt"), "--out", str(onnx)]) == 0
+    from models.runtime import load_model
+
+    feats = load_model(str(onnx)).extract(np.zeros((64, 64), np.uint8) + 7)
+    assert feats.descriptors.shape[1] == 128
+
+
+def test_train_rejects_missing_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    assert main(["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "naip_ca" in capsys.readouterr().err
