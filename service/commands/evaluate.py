@@ -37,7 +37,6 @@ def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, object]:
     from training.export import export_onnx
 
     methods: dict[str, object] = {}
-    nets = []
     for name in args.models:
         spec = MODELS.get(name)
         path = spec.path if spec else Path(name)
@@ -45,8 +44,7 @@ def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, object]:
             print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
         methods[name] = onnx_extractor(path, args.max_keypoints)
-        nets.append(spec.config if spec else "llfe-fast")
-    for net_name in sorted(set(nets) & set(CONFIGS)):
+    for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
                            check_shapes=((64, 64),))
@@ -57,6 +55,7 @@ def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, object]:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        from models.network import CONFIGS
         from training.evaluate import (
             evaluate,
             markdown,
@@ -72,11 +71,10 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         methods = _methods(args, Path(tmp))
         results = evaluate(args.data, methods, args.pairs)  # type: ignore[arg-type]
-        timing_methods = {f"{m} onnxruntime": methods[m] for m in args.models if m in methods}
-        for name in args.models:
-            if name in MODELS and name in methods:
-                timing_methods[f"{name} torch"] = torch_extractor(
-                    None, MODELS[name].config, args.max_keypoints)
+        timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items() if m != "sift"}
+        for net_name in CONFIGS:
+            timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
+                                                                  args.max_keypoints)
         timing_methods["sift"] = methods["sift"]
         timing = time_extraction(timing_methods)  # type: ignore[arg-type]
     print(markdown(results))
