@@ -19,6 +19,8 @@ COMMAND_MODULES = (
     "service.commands.export",
     "service.commands.index",
     "service.commands.evaluate",
+    "service.commands.bench",
+    "service.commands.serve",
 )
 
 

@@ -1,0 +1,385 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Blocking handlers are plain ``def`` (FastAPI runs them in its thread pool); errors become
+RFC 9457 ``application/problem+json`` through ``service.errors.HTTP_STATUS``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import uuid
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import FastAPI, File, Form, Path, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from models.errors import ModelError
+from service.api.context import ServiceContext
+from service.api.schemas import (
+    FixOut,
+    Health,
+    JobAccepted,
+    JobOut,
+    Problem,
+    ReferenceOut,
+    TrajectoryOut,
+)
+from service.api.uploads import (
+    TelemetryRow,
+    UploadedFile,
+    check_prior_fields,
+    expand_archives,
+    name_timestamp,
+    parse_telemetry,
+    parse_timestamp,
+    split_telemetry,
+)
+from service.engine import Prior
+from service.errors import (
+    InvalidImageError,
+    InvalidParameterError,
+    OutOfCoverageError,
+    PayloadTooLargeError,
+    ServiceError,
+    UnknownFlightError,
+    UnknownJobError,
+    http_status,
+    problem_type,
+)
+from service.imageio import decode_image
+from service.jobs import observations, resolve_prior
+from service.settings import Settings
+from service.store import NewFrame, check_flight_id
+from service.trajectory import FORMATS, assemble, point_dict, to_csv, to_geojson, to_gpx
+from tiles.errors import TilesError
+
+log = logging.getLogger(__name__)
+
+PROBLEM_JSON = "application/problem+json"
+FORM_SLACK_BYTES = 1 << 20
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": Problem, "description": text,
+           "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
+    for code, text in ((404, "unknown flight or job"), (413, "upload over the size limit"),
+                       (415, "not an image, or a corrupt one"),
+                       (422, "invalid field, or a prior outside every reference"),
+                       (503, "model or references not loaded"))
+}
+
+
+def problem(status: int, title: str, detail: str, type_: str, instance: str) -> JSONResponse:
+    return JSONResponse({"type": type_, "title": title, "status": status, "detail": detail,
+                         "instance": instance}, status_code=status, media_type=PROBLEM_JSON)
+
+
+class BodyLimit:
+    """Refuse a request whose declared body is over the route's limit before reading it."""
+
+    def __init__(self, app: ASGIApp, limit_for: Callable[[str], int]) -> None:
+        self.app = app
+        self.limit_for = limit_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            headers = dict(scope.get("headers") or [])
+            length = headers.get(b"content-length")
+            limit = self.limit_for(scope["path"])
+            if length is not None and length.isdigit() and int(length) > limit:
+                resp = problem(413, "Payload too large",
+                               f"request body of {int(length)} bytes is over the limit of "
+                               f"{limit} bytes", "urn:irfix:problem:payload-too-large",
+                               scope["path"])
+                await resp(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def _read_upload(upload: UploadFile, limit: int, what: str) -> bytes:
+    name = upload.filename or what
+    if upload.size is not None and upload.size > limit:
+        raise PayloadTooLargeError(f"{name}: {upload.size} bytes is over the limit of "
+                                   f"{limit} bytes")
+    data = upload.file.read(limit + 1)
+    if len(data) > limit:
+        raise PayloadTooLargeError(f"{name}: over the limit of {limit} bytes")
+    return data
+
+
+def _finite(name: str, value: float | None) -> float | None:
+    if value is not None and not math.isfinite(value):
+        raise InvalidParameterError(f"{name} must be a finite number, got {value}")
+    return value
+
+
+def create_app(settings: Settings | None = None, *, extractor: Any = None) -> FastAPI:
+    """The service app. ``extractor`` overrides ``settings.model`` (tests, benchmarks)."""
+    settings = settings or Settings()
+    ctx = ServiceContext(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx.open(extractor)
+        try:
+            yield
+        finally:
+            ctx.close()
+
+    app = FastAPI(
+        title="irfix localization service",
+        version="0.1.0",
+        summary="Where is this UAV infrared frame? LLFE features against a satellite reference.",
+        lifespan=lifespan,
+        responses={500: {"model": Problem, "description": "server error", "content": {
+            PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}}},
+    )
+    app.state.ctx = ctx
+
+    def limit_for(path: str) -> int:
+        if path.startswith("/flights/"):
+            return settings.max_batch_bytes + FORM_SLACK_BYTES
+        return settings.max_upload_bytes + FORM_SLACK_BYTES
+
+    app.add_middleware(BodyLimit, limit_for=limit_for)
+
+    async def on_error(request: Request, exc: Exception) -> JSONResponse:
+        status, title = http_status(exc)
+        if status >= 500:
+            log.error("%s %s: %s", request.method, request.url.path, exc,
+                      exc_info=not isinstance(exc, ServiceError | TilesError))
+        return problem(status, title, str(exc) or title, problem_type(exc), request.url.path)
+
+    for base in (ServiceError, TilesError, ModelError, Exception):
+        app.add_exception_handler(base, on_error)
+
+    @app.exception_handler(RequestValidationError)
+    async def on_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("body", "query",
+                                                                             "path", "form"))
+            parts.append(f"{loc or 'request'}: {err.get('msg', 'invalid')}")
+        return problem(422, "Invalid parameter", "; ".join(parts),
+                       "urn:irfix:problem:invalid-parameter", request.url.path)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return problem(exc.status_code, str(exc.detail), f"{request.method} "
+                       f"{request.url.path}: {exc.detail}", "about:blank", request.url.path)
+
+    # --- health --------------------------------------------------------------------------
+
+    @app.get("/health", response_model=Health, tags=["service"])
+    def health() -> dict[str, Any]:
+        """Liveness: the process answers."""
+        return {"status": "ok", "uptime_s": round(time.time() - ctx.started, 1)}
+
+    @app.get("/ready", tags=["service"], responses={503: ERRORS[503]})
+    def ready() -> JSONResponse:
+        """Readiness: model loaded, reference caches open, job runner alive."""
+        ok, why = ctx.ready
+        body = {"ready": ok, "model": None if ctx.extractor is None else ctx.extractor.name,
+                "references": len(ctx.references),
+                "jobs_running": None if ctx.runner is None else ctx.runner.current}
+        if ok:
+            return JSONResponse(body)
+        return problem(503, "Service not ready", why, "urn:irfix:problem:not-ready", "/ready")
+
+    @app.get("/references", response_model=list[ReferenceOut], tags=["service"])
+    def references() -> list[dict[str, Any]]:
+        """The loaded reference caches."""
+        out = []
+        for ref in ctx.references:
+            m = ref.store.manifest
+            f = m.grid.frame
+            out.append({"name": ref.name, "cache_dir": str(ref.store.cache_dir), "crs": f.crs,
+                        "gsd_m": f.gsd_m, "lonlat_bounds": list(m.lonlat_bounds),
+                        "tiles": len(m.grid),
+                        "keypoints": None if m.stats is None else m.stats.keypoints,
+                        "model": m.model.name, "model_sha256": m.model.sha256})
+        return out
+
+    # --- localize ------------------------------------------------------------------------
+
+    @app.post("/localize", response_model=FixOut, response_model_exclude_none=False,
+              tags=["localize"], responses={k: ERRORS[k] for k in (413, 415, 422, 503)})
+    def localize_frame(
+        frame: Annotated[UploadFile, File(description="IR frame: PNG/TIFF (8/16-bit), JPEG, "
+                                                      "DJI R-JPEG")],
+        lat: Annotated[float, Form(description="prior latitude (deg, WGS 84)")],
+        lon: Annotated[float, Form(description="prior longitude (deg, WGS 84)")],
+        prior_sigma_m: Annotated[float | None, Form(description="1-σ of the prior (m)")] = None,
+        altitude_m: Annotated[float | None, Form(description="height above ground (m)")] = None,
+        heading_deg: Annotated[float | None, Form(description="frame top edge heading, deg "
+                                                              "clockwise from north")] = None,
+        hfov_deg: Annotated[float | None, Form(description="horizontal field of view")] = None,
+        flight_id: Annotated[str | None, Form(description="record the fix in this flight")]
+        = None,
+        timestamp: Annotated[str | None, Form(description="ISO 8601 or epoch seconds")] = None,
+        frame_id: Annotated[str | None, Form(description="id of the frame in its flight")]
+        = None,
+    ) -> dict[str, Any]:
+        """Localize one frame near a prior position."""
+        _, store = ctx.require_ready()
+        fields = {"lat": _finite("lat", lat), "lon": _finite("lon", lon),
+                  "prior_sigma_m": _finite("prior_sigma_m", prior_sigma_m),
+                  "altitude_m": _finite("altitude_m", altitude_m),
+                  "heading_deg": _finite("heading_deg", heading_deg),
+                  "hfov_deg": _finite("hfov_deg", hfov_deg)}
+        check_prior_fields(fields, "request")
+        if flight_id is not None:
+            check_flight_id(flight_id)
+        t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
+        data = _read_upload(frame, settings.max_upload_bytes, "frame")
+        name = frame.filename or "frame"
+        prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading_deg, hfov_deg)
+        if not ctx.covered(prior):
+            raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
+                                     "reference (see GET /references)")
+        fid = frame_id or f"{name}-{uuid.uuid4().hex[:8]}"
+        out = ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
+                                                     "flight_id": flight_id})
+        if flight_id is not None:
+            store.put_fix(flight_id, fid, t, out)
+        return out
+
+    # --- flights -------------------------------------------------------------------------
+
+    @app.get("/trajectory/{flight}", tags=["flights"], response_model=TrajectoryOut,
+             responses={404: ERRORS[404], 200: {"content": {
+                 "application/geo+json": {}, "application/gpx+xml": {}, "text/csv": {}}}})
+    def trajectory(flight: Annotated[str, Path(description="flight id")],
+                   format: Annotated[str, Query(description="json, geojson, gpx or csv")]
+                   = "json") -> Response:
+        """A flight's fixes in timestamp order and the smoothed track (position, velocity,
+        covariance)."""
+        store = ctx.store
+        if store is None or not store.flight_exists(flight):
+            raise UnknownFlightError(f"no flight {flight[:80]!r}")
+        if format not in FORMATS:
+            raise InvalidParameterError(f"format {format[:20]!r} is not one of "
+                                        f"{', '.join(FORMATS)}")
+        fixes = store.fixes(flight)
+        track = assemble(observations(fixes), settings.accel_sigma_mps2)
+        if format == "geojson":
+            return JSONResponse(to_geojson(track, fixes), media_type="application/geo+json")
+        if format == "gpx":
+            return Response(to_gpx(track, flight), media_type="application/gpx+xml")
+        if format == "csv":
+            return PlainTextResponse(to_csv(track, fixes), media_type="text/csv")
+        return JSONResponse({"flight_id": flight, "crs": track.crs, "fixes": fixes,
+                             "track": [point_dict(p) for p in track.points]})
+
+    @app.post("/flights/{flight}/frames", status_code=202, response_model=JobAccepted,
+              tags=["flights"], responses={k: ERRORS[k] for k in (413, 415, 422, 503)})
+    def upload_flight(
+        flight: Annotated[str, Path(description="flight id (created if new)")],
+        files: Annotated[list[UploadFile], File(description="frames, zip archives of frames, "
+                                                            "telemetry .csv/.json")] = [],  # noqa: B006
+        telemetry: Annotated[UploadFile | None, File(description="telemetry CSV or JSON: file, "
+                                                                 "timestamp, lat, lon, …")]
+        = None,
+        lat: Annotated[float | None, Form(description="default prior latitude")] = None,
+        lon: Annotated[float | None, Form(description="default prior longitude")] = None,
+        prior_sigma_m: Annotated[float | None, Form()] = None,
+        altitude_m: Annotated[float | None, Form()] = None,
+        heading_deg: Annotated[float | None, Form()] = None,
+        hfov_deg: Annotated[float | None, Form()] = None,
+    ) -> dict[str, Any]:
+        """Upload a whole flight; frames are localized in the background in timestamp order
+        (202 + a job id; poll ``GET /jobs/{id}``)."""
+        _, store = ctx.require_ready()
+        check_flight_id(flight)
+        defaults = {k: _finite(k, v) for k, v in (
+            ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
+            ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg))
+            if v is not None}
+        if ("lat" in defaults) != ("lon" in defaults):
+            raise InvalidParameterError("give both lat and lon, or neither")
+        check_prior_fields(defaults, "request")
+        budget = settings.max_batch_bytes
+        uploads: list[UploadedFile] = []
+        for up in [*files, *([telemetry] if telemetry is not None else [])]:
+            data = _read_upload(up, budget, "file")
+            budget -= len(data)
+            uploads.append(UploadedFile(up.filename or f"file{len(uploads)}", data))
+        everything = expand_archives(uploads, settings.max_batch_bytes,
+                                     settings.max_batch_frames + 16)
+        frames, tele_files = split_telemetry(everything)
+        if not frames:
+            raise InvalidParameterError("no frame in the upload (send files=@frame.png … or a "
+                                        "zip)")
+        if len(frames) > settings.max_batch_frames:
+            raise PayloadTooLargeError(f"{len(frames)} frames, more than "
+                                       f"{settings.max_batch_frames}")
+        rows: dict[str, TelemetryRow] = {}
+        for tf in tele_files:
+            rows.update(parse_telemetry(tf.name, tf.data))
+        batch = _batch(frames, rows, defaults, settings.max_frame_pixels)
+        first = batch[0]
+        history = observations(store.recent_fixes(flight, first.t))
+        prior, why = resolve_prior(first.prior, defaults, history, first.t,
+                                   settings.accel_sigma_mps2)
+        if prior is None:
+            raise InvalidParameterError(f"{first.frame_id}: {why} (give lat/lon fields or a "
+                                        "telemetry file)")
+        explicit = [f.prior for f in batch if f.prior and "lat" in f.prior]
+        candidates = [Prior(p["lat"], p["lon"], p.get("prior_sigma_m")) for p in explicit]
+        if not candidates:
+            candidates = [prior]
+        if not any(ctx.covered(p) for p in candidates):
+            raise OutOfCoverageError(f"flight {flight!r}: the priors are outside every loaded "
+                                     "reference (see GET /references)")
+        job_id = uuid.uuid4().hex
+        store.create_job(job_id, flight, batch, defaults)
+        assert ctx.runner is not None
+        ctx.runner.submit(job_id)
+        return {"job_id": job_id, "flight_id": flight, "frames": len(batch),
+                "status_url": f"/jobs/{job_id}", "trajectory_url": f"/trajectory/{flight}"}
+
+    @app.get("/jobs/{job_id}", response_model=JobOut, tags=["flights"],
+             responses={404: ERRORS[404]})
+    def job(job_id: Annotated[str, Path(description="job id from the upload")]
+            ) -> dict[str, Any]:
+        """Progress of a flight upload."""
+        found = None if ctx.store is None else ctx.store.job(job_id)
+        if found is None:
+            raise UnknownJobError(f"no job {job_id[:80]!r}")
+        return found
+
+    return app
+
+
+def _batch(frames: list[UploadedFile], rows: dict[str, TelemetryRow],
+           defaults: dict[str, Any], max_pixels: int) -> list[NewFrame]:
+    """Validate every frame (decodable, unique name) and give it a time and a prior."""
+    seen: set[str] = set()
+    out = []
+    now = time.time()
+    for i, f in enumerate(frames):
+        if f.name in seen:
+            raise InvalidParameterError(f"{f.name}: two frames have this name")
+        seen.add(f.name)
+        decode_image(f.data, f.name, max_pixels=max_pixels)  # 415 naming the file if corrupt
+        row = rows.get(f.name) or rows.get(f.name.rsplit(".", 1)[0])
+        t = row.timestamp if row is not None and row.timestamp is not None else None
+        if t is None:
+            t = name_timestamp(f.name)
+        if t is None:
+            t = now + i  # no time anywhere: upload order, 1 s apart
+        prior = dict(row.prior) if row is not None and row.prior else None
+        out.append(NewFrame(f.name, float(t), prior, f.data))
+    unknown = set(rows) - seen - {n.rsplit(".", 1)[0] for n in seen}
+    if unknown and len(unknown) == len(rows):
+        raise InvalidParameterError(f"telemetry names no uploaded frame (e.g. "
+                                    f"{sorted(unknown)[0]!r})")
+    return sorted(out, key=lambda f: (f.t, f.frame_id))
+
+
+__all__ = ["InvalidImageError", "create_app"]

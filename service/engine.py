@@ -1,0 +1,651 @@
+"""Localization engine: one IR frame + a rough prior → a ``Fix`` (usable without HTTP).
+
+Stages, each a pure function with frozen dataclasses between them:
+
+1. ``prepare_frame`` — rescale the frame to the reference GSD when altitude and field of view
+   are known, then rotate it north-up for a heading hypothesis (``heading_deg`` when given,
+   else 0/90/180/270°);
+2. extraction — any ``tiles.extract.FeatureExtractor`` (LLFE on onnxruntime, or SIFT);
+3. ``candidate_tiles`` / ``gather_reference`` — the tiles of a reference cache around the prior
+   (radius from ``prior_sigma_m``), merged into one feature set in working-frame pixels, each
+   point kept once (by the tile whose centre is nearest), so frames spanning tile borders match;
+4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
+5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
+   centre, propagated from the inlier residuals through the homography's Jacobian;
+6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
+
+A frame that cannot be localized is a normal ``Fix`` with ``status`` ``no_match`` /
+``out_of_coverage`` and a ``reason``; only programming or configuration errors raise.
+
+Pixel coordinates everywhere have their origin at the top-left pixel *corner*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models.homography import HomographyConfig, estimate_homography
+from models.match import MatchConfig, Matches, match_features
+from models.types import Features
+from tiles.extract import FeatureExtractor, erode_mask, keep_valid
+from tiles.geodesy import (
+    haversine_m,
+    lonlat_to_map,
+    map_to_lonlat,
+    metres_to_map_units,
+    parse_crs,
+)
+from tiles.grid import TileGrid, TileKey
+from tiles.store import TileStore
+
+log = logging.getLogger(__name__)
+
+Status = Literal["ok", "low_confidence", "no_match", "out_of_coverage"]
+STATUSES: tuple[Status, ...] = ("ok", "low_confidence", "no_match", "out_of_coverage")
+Matrix = NDArray[np.float64]
+CHI2_2DOF_95 = 5.991
+
+
+@dataclass(frozen=True)
+class Prior:
+    """What the caller knows: a rough position and optionally its 1-σ, the height above ground,
+    the heading of the frame's top edge (degrees clockwise from north) and the horizontal FOV."""
+
+    lat: float
+    lon: float
+    sigma_m: float | None = None
+    altitude_m: float | None = None
+    heading_deg: float | None = None
+    hfov_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Knobs of the pipeline (the service fills them from ``Settings``)."""
+
+    default_prior_sigma_m: float = 60.0
+    sigma_radius_factor: float = 3.0
+    max_search_radius_m: float = 2000.0
+    max_candidate_tiles: int = 16
+    frame_max_keypoints: int = 2048
+    mask_erosion_px: int = 4
+    ransac_threshold_px: float = 3.0
+    min_inliers: int = 12
+    confident_inliers: int = 25
+    confident_inlier_ratio: float = 0.08
+    early_accept_inliers: int = 60
+    rotations_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    max_prepared_side_px: int = 2048
+    max_scale_error: float = 2.0
+    covariance_inflation: float = 2.0
+    keypoint_sigma_floor_px: float = 0.3
+    position_sigma_floor_px: float = 1.0
+    match: MatchConfig = field(default_factory=MatchConfig)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A loaded reference: its name and its open tile cache."""
+
+    name: str
+    store: TileStore
+
+    @property
+    def grid(self) -> TileGrid:
+        return self.store.grid
+
+    @property
+    def gsd_m(self) -> float:
+        return self.store.grid.frame.gsd_m
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """The frame as the extractor sees it, and ``from_original``: original px → prepared px."""
+
+    image: NDArray[Any]
+    valid: NDArray[np.bool_] | None
+    from_original: Matrix
+    original_size: tuple[int, int]
+    rotation_deg: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class ReferenceFeatures:
+    """Features of the candidate tiles of one reference, in working-frame pixels."""
+
+    reference: str
+    tiles: tuple[TileKey, ...]
+    features: Features
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Outcome of matching one prepared frame against one reference."""
+
+    reference: str
+    rotation_deg: float
+    matrix: Matrix | None  # prepared px → working-frame px
+    src: NDArray[np.float64]  # inlier points, prepared px
+    dst: NDArray[np.float64]  # inlier points, working-frame px
+    matches: int
+    frame_keypoints: int
+    reason: str = ""
+
+    @property
+    def inliers(self) -> int:
+        return int(self.src.shape[0])
+
+
+@dataclass(frozen=True)
+class Fix:
+    """A localization result (JSON-ready through ``fix_to_dict``)."""
+
+    status: Status
+    reason: str
+    lat: float | None = None
+    lon: float | None = None
+    x: float | None = None
+    y: float | None = None
+    crs: str | None = None
+    reference: str | None = None
+    homography: tuple[tuple[float, ...], ...] | None = None
+    homography_px: tuple[tuple[float, ...], ...] | None = None
+    footprint: tuple[tuple[float, float], ...] | None = None
+    heading_deg: float | None = None
+    frame_gsd_m: float | None = None
+    inliers: int = 0
+    matches: int = 0
+    inlier_ratio: float = 0.0
+    rmse_px: float | None = None
+    rmse_m: float | None = None
+    covariance_m: tuple[tuple[float, float], tuple[float, float]] | None = None
+    sigma_m: float | None = None
+    prior_distance_m: float | None = None
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    timings_ms: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def good(self) -> bool:
+        return self.status == "ok"
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 1: frame preparation
+
+
+def frame_gsd_m(width_px: int, altitude_m: float, hfov_deg: float) -> float:
+    """Ground sample distance of a nadir frame: footprint width / pixels."""
+    return 2.0 * altitude_m * math.tan(math.radians(hfov_deg) / 2.0) / width_px
+
+
+def _corner_affine_to_index(m: Matrix) -> Matrix:
+    """An affine in corner-origin coordinates → the same map in OpenCV's pixel-centre indices."""
+    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)
+    return np.linalg.inv(t) @ m @ t
+
+
+def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
+                  rotation_deg: float, max_side_px: int = 2048) -> PreparedFrame:
+    """Rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) and rotate the image
+    clockwise by ``rotation_deg`` (so a frame whose top faces that heading becomes north-up)."""
+    h, w = image.shape[:2]
+    scale = 1.0
+    if prior.altitude_m is not None and prior.hfov_deg is not None:
+        scale = frame_gsd_m(w, prior.altitude_m, prior.hfov_deg) / target_gsd_m
+    scale = min(scale, max_side_px / max(w, h))
+    out = np.asarray(image)
+    m = np.eye(3)
+    if abs(scale - 1.0) > 0.02:
+        nw, nh = max(round(w * scale), 16), max(round(h * scale), 16)
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        out = cv2.resize(out, (nw, nh), interpolation=interp)
+        m = np.diag([nw / w, nh / h, 1.0])
+    valid: NDArray[np.bool_] | None = None
+    angle = rotation_deg % 360.0
+    if angle > 1e-6:
+        ph, pw = out.shape[:2]
+        theta = math.radians(angle)
+        c, s = math.cos(theta), math.sin(theta)
+        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float64)  # clockwise, y down
+        corners = np.array([[0, 0, 1], [pw, 0, 1], [pw, ph, 1], [0, ph, 1]], np.float64)
+        centred = np.array([[1, 0, -pw / 2], [0, 1, -ph / 2], [0, 0, 1]], np.float64)
+        moved = (rot @ centred @ corners.T)[:2]
+        nw = math.ceil(float(np.ptp(moved[0])) - 1e-6)
+        nh = math.ceil(float(np.ptp(moved[1])) - 1e-6)
+        r = np.array([[1, 0, nw / 2], [0, 1, nh / 2], [0, 0, 1]], np.float64) @ rot @ centred
+        mi = _corner_affine_to_index(r)[:2]
+        out = cv2.warpAffine(out, mi, (nw, nh), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        ones = np.ones((ph, pw), np.uint8)
+        valid = cv2.warpAffine(ones, mi, (nw, nh), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        m = r @ m
+    return PreparedFrame(out, valid, m, (w, h), angle, float(scale))
+
+
+def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,
+                  config: EngineConfig) -> Features:
+    """Features of a prepared frame, none on (or next to) the rotated canvas' empty corners."""
+    valid = frame.valid
+    if valid is not None:
+        valid = erode_mask(valid, config.mask_erosion_px)
+    feats = extractor.extract(frame.image, valid=valid, max_keypoints=config.frame_max_keypoints)
+    return feats if valid is None else keep_valid(feats, valid)
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 3: candidate tiles
+
+
+def search_radius_m(prior: Prior, frame_size: tuple[int, int], reference_gsd_m: float,
+                    config: EngineConfig) -> float:
+    """Radius around the prior whose tiles can hold the frame: k·σ + the frame's half diagonal."""
+    sigma = prior.sigma_m if prior.sigma_m is not None else config.default_prior_sigma_m
+    w, h = frame_size
+    gsd = reference_gsd_m
+    if prior.altitude_m is not None and prior.hfov_deg is not None:
+        gsd = frame_gsd_m(w, prior.altitude_m, prior.hfov_deg)
+    half_diag = 0.5 * math.hypot(w, h) * gsd
+    return min(config.sigma_radius_factor * sigma + half_diag, config.max_search_radius_m)
+
+
+def candidate_tiles(reference: Reference, prior: Prior, radius_m: float,
+                    config: EngineConfig) -> list[TileKey]:
+    """Tiles with features within ``radius_m`` of the prior, nearest first, at most N."""
+    keys = reference.store.tiles_in_circle(prior.lat, prior.lon, radius_m)
+    return keys[: config.max_candidate_tiles]
+
+
+def gather_reference(reference: Reference, keys: Sequence[TileKey],
+                     within: tuple[float, float, float] | None = None) -> ReferenceFeatures:
+    """Union of the tiles' features in working-frame pixels, each point kept by one tile only
+    (the candidate tile whose centre is nearest), so overlaps do not duplicate descriptors;
+    ``within`` = (u, v, r): only points within r px of working-frame pixel (u, v)."""
+    grid = reference.grid
+    step, size = grid.step_px, grid.tile_px
+    tiles = [t for t in (reference.store.get(k) for k in keys) if t is not None and len(t)]
+    dim = reference.store.manifest.model.descriptor_dim
+    frame_size = (grid.frame.width, grid.frame.height)
+    if not tiles:
+        return ReferenceFeatures(reference.name, (), Features.empty(dim, frame_size))
+    origins = np.array([[t.key.col * step, t.key.row * step] for t in tiles], np.float64)
+    xy = np.concatenate([t.xy.astype(np.float64) + origins[i] for i, t in enumerate(tiles)])
+    owner = np.concatenate([np.full(len(t), i) for i, t in enumerate(tiles)])
+    centres = origins + size / 2.0
+    rel = xy[:, None, :] - origins[None, :, :]
+    inside = ((rel >= 0) & (rel < size)).all(axis=2)
+    dist = np.abs(xy[:, None, :] - centres[None, :, :]).max(axis=2)
+    dist[~inside] = np.inf
+    keep = np.argmin(dist, axis=1) == owner
+    if within is not None:
+        u, v, r = within
+        keep &= np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
+    scores = np.concatenate([t.scores for t in tiles])[keep]
+    desc = np.concatenate([t.descriptors for t in tiles])[keep].astype(np.float32)
+    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)  # float16 rounding
+    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size)
+    return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 4: matching and geometry
+
+
+def match_union(query: Features, reference: Features, config: MatchConfig) -> Matches:
+    """Same result as ``models.match.match_features(query, reference, config)`` (mutual
+    nearest neighbours, ratio test on cosine distance, minimum similarity), with one similarity
+    product instead of two and row chunks: the reference union is ~10⁴ points."""
+    if not config.mutual or len(query) == 0 or len(reference) < 2:
+        return match_features(query, reference, config)
+    a = query.descriptors.astype(np.float32, copy=False)
+    b = reference.descriptors.astype(np.float32, copy=False)
+    n, m = len(a), len(b)
+    best = np.zeros(n, np.intp)
+    s1 = np.empty(n, np.float32)
+    s2 = np.empty(n, np.float32)
+    col_best = np.full(m, -np.inf, np.float32)
+    col_arg = np.zeros(m, np.intp)
+    rows = np.arange(config.chunk)
+    for start in range(0, n, config.chunk):
+        sims = a[start:start + config.chunk] @ b.T
+        k = sims.shape[0]
+        j = np.argmax(sims, axis=1)
+        top = sims[rows[:k], j]  # a copy (fancy indexing)
+        sims[rows[:k], j] = -np.inf
+        best[start:start + k], s1[start:start + k] = j, top
+        s2[start:start + k] = sims.max(axis=1)
+        sims[rows[:k], j] = top
+        i = np.argmax(sims, axis=0)
+        v = sims[i, np.arange(m)]
+        better = v > col_best
+        col_best[better], col_arg[better] = v[better], i[better] + start
+    keep = s1 >= config.min_similarity
+    if config.ratio < 1.0:
+        d1 = np.sqrt(np.maximum(2 - 2 * s1, 0))
+        d2 = np.sqrt(np.maximum(2 - 2 * s2, 0))
+        keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
+    keep &= col_arg[best] == np.arange(n)
+    idx = np.nonzero(keep)[0]
+    return Matches(idx, best[idx], s1[idx].astype(np.float32))
+
+
+def footprint_ok(matrix: Matrix, size: tuple[int, int]) -> bool:
+    """The frame's outline maps to a convex, same-orientation quadrilateral (no fold-over)."""
+    w, h = size
+    pts = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ matrix.T
+    if np.any(pts[:, 2] <= 0):
+        return False
+    q = pts[:, :2] / pts[:, 2:3]
+    cross = [float(np.cross(q[(i + 1) % 4] - q[i], q[(i + 2) % 4] - q[(i + 1) % 4]))
+             for i in range(4)]
+    return all(c > 0 for c in cross) or all(c < 0 for c in cross)
+
+
+def local_scale(matrix: Matrix, x: float, y: float) -> float:
+    """sqrt|det| of the homography's Jacobian at (x, y): map px per frame px."""
+    p = matrix @ np.array([x, y, 1.0])
+    w = p[2]
+    jac = (matrix[:2, :2] * w - np.outer(p[:2], matrix[2, :2])) / w ** 2
+    return math.sqrt(abs(float(np.linalg.det(jac))))
+
+
+def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
+             config: EngineConfig, expect_unit_scale: bool,
+             timings: dict[str, float] | None = None) -> Estimate:
+    """Match the frame to the reference union, fit a homography and check it is plausible."""
+    empty = np.zeros((0, 2))
+    if len(feats) == 0 or len(ref.features) == 0:
+        return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, 0, len(feats),
+                        "no keypoints in the frame" if len(feats) == 0 else
+                        "no reference keypoints around the prior")
+    t0 = time.perf_counter()
+    m = match_union(feats, ref.features, config.match)
+    t1 = time.perf_counter()
+    src = feats.xy[m.index0].astype(np.float64)
+    dst = ref.features.xy[m.index1].astype(np.float64)
+    res = estimate_homography(src, dst, HomographyConfig(
+        threshold_px=config.ransac_threshold_px, min_inliers=config.min_inliers))
+    if timings is not None:
+        timings["match"] = timings.get("match", 0.0) + round((t1 - t0) * 1000, 2)
+        timings["ransac"] = timings.get("ransac", 0.0) + round((time.perf_counter() - t1)
+                                                               * 1000, 2)
+    if res.matrix is None:
+        return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
+                        len(feats), res.reason)
+    h, w = frame.image.shape[:2]
+    matrix = np.asarray(res.matrix, np.float64)
+    reason = ""
+    if not footprint_ok(matrix, (w, h)):
+        reason = "implausible homography (the frame outline folds over)"
+    else:
+        s = local_scale(matrix, w / 2, h / 2)
+        limit = config.max_scale_error if expect_unit_scale else 8.0
+        if not 1.0 / limit <= s <= limit:
+            reason = f"implausible scale {s:.2f} (reference px per frame px)"
+    if reason:
+        return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
+                        len(feats), reason)
+    return Estimate(ref.reference, frame.rotation_deg, matrix, src[res.inliers],
+                    dst[res.inliers], len(m), len(feats))
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 5: uncertainty
+
+
+def _similarity_normaliser(pts: NDArray[np.float64]) -> Matrix:
+    centre = pts.mean(axis=0)
+    spread = float(np.sqrt(((pts - centre) ** 2).sum(axis=1).mean())) or 1.0
+    s = math.sqrt(2.0) / spread
+    return np.array([[s, 0, -s * centre[0]], [0, s, -s * centre[1]], [0, 0, 1]], np.float64)
+
+
+def _project(h: Matrix, pts: NDArray[np.float64]) -> tuple[NDArray[np.float64],
+                                                         NDArray[np.float64]]:
+    """Projected points (N, 2) and the Jacobian (N, 2, 8) w.r.t. h's first 8 entries."""
+    x, y = pts[:, 0], pts[:, 1]
+    num_u = h[0, 0] * x + h[0, 1] * y + h[0, 2]
+    num_v = h[1, 0] * x + h[1, 1] * y + h[1, 2]
+    den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    u, v = num_u / den, num_v / den
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    ju = np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=1) / den[:, None]
+    jv = np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=1) / den[:, None]
+    return np.stack([u, v], axis=1), np.stack([ju, jv], axis=1)
+
+
+def homography_covariance(matrix: Matrix, src: NDArray[np.float64], dst: NDArray[np.float64],
+                          point: tuple[float, float], *, sigma_floor_px: float = 0.3,
+                          inflation: float = 1.0) -> tuple[Matrix, float]:
+    """(2×2 covariance in destination px of ``point`` mapped through ``matrix``, RMSE px).
+
+    Least-squares propagation: residual variance σ² = RSS / (2n − 8) (floored), parameter
+    covariance σ²(JᵀJ)⁻¹ on Hartley-normalised points, pushed through the Jacobian of the
+    mapped point; ``inflation`` scales the result (calibrated for correlated keypoint errors).
+    """
+    n = src.shape[0]
+    ts, td = _similarity_normaliser(src), _similarity_normaliser(dst)
+    hn = td @ matrix @ np.linalg.inv(ts)
+    hn = hn / hn[2, 2]
+    src_n = src @ ts[:2, :2].T + ts[:2, 2]
+    dst_n = dst @ td[:2, :2].T + td[:2, 2]
+    proj, jac = _project(hn, src_n)
+    resid = dst_n - proj
+    sd = td[0, 0]
+    rss = float((resid ** 2).sum())
+    rmse_px = math.sqrt(rss / max(n, 1)) / sd
+    dof = max(2 * n - 8, 1)
+    sigma2 = max(rss / dof, (sigma_floor_px * sd) ** 2)
+    j = jac.reshape(-1, 8)
+    cov_p = sigma2 * np.linalg.pinv(j.T @ j)
+    q = np.array([point], np.float64) @ ts[:2, :2].T + ts[:2, 2]
+    _, jq = _project(hn, q)
+    cov_n = jq[0] @ cov_p @ jq[0].T
+    return inflation * cov_n / sd ** 2, rmse_px
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 6: the fix
+
+
+def _tuple2(m: NDArray[np.float64]) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in m)
+
+
+def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: Prior,
+             config: EngineConfig, diagnostics: dict[str, Any]) -> Fix:
+    """Everything the user gets from an accepted homography."""
+    assert best.matrix is not None
+    f = reference.grid.frame
+    crs = parse_crs(f.crs)
+    to_map = np.array([[f.gsd_m, 0, f.west], [0, -f.gsd_m, f.north], [0, 0, 1]], np.float64)
+    h_px = best.matrix @ frame.from_original
+    h_px = h_px / h_px[2, 2]
+    h_map = to_map @ h_px
+    w, h = frame.original_size
+    centre = h_px @ np.array([w / 2, h / 2, 1.0])
+    cu, cv = centre[0] / centre[2], centre[1] / centre[2]
+    x, y = f.west + cu * f.gsd_m, f.north - cv * f.gsd_m
+    lon, lat = map_to_lonlat(crs, float(x), float(y))
+    corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1], [0, 0, 1]],
+                       np.float64) @ h_map.T
+    cx, cy = corners[:, 0] / corners[:, 2], corners[:, 1] / corners[:, 2]
+    flon, flat = map_to_lonlat(crs, cx, cy)
+    up = h_px @ np.array([w / 2, h / 2 - 1.0, 1.0])
+    du, dv = up[0] / up[2] - cu, up[1] / up[2] - cv
+    heading = math.degrees(math.atan2(du, -dv)) % 360.0
+    scale_px = local_scale(h_px, w / 2, h / 2)  # working px per original frame px
+    pc = frame.from_original @ np.array([w / 2, h / 2, 1.0])
+    cov_px, rmse_px = homography_covariance(
+        best.matrix, best.src, best.dst, (float(pc[0] / pc[2]), float(pc[1] / pc[2])),
+        sigma_floor_px=config.keypoint_sigma_floor_px, inflation=config.covariance_inflation)
+    cov_px = cov_px + np.eye(2) * config.position_sigma_floor_px ** 2  # registration floor
+    g2 = f.gsd_m ** 2
+    cov_en = np.array([[cov_px[0, 0], -cov_px[0, 1]], [-cov_px[1, 0], cov_px[1, 1]]]) * g2
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(cov_en).max()), 0.0))
+    ratio = best.inliers / max(best.matches, 1)
+    distance = haversine_m(prior.lat, prior.lon, lat, lon)
+    radius = diagnostics.get("search_radius_m", float("inf"))
+    reasons = []
+    if best.inliers < config.confident_inliers:
+        reasons.append(f"{best.inliers} inliers (< {config.confident_inliers})")
+    if ratio < config.confident_inlier_ratio:
+        reasons.append(f"inlier ratio {ratio:.2f} (< {config.confident_inlier_ratio})")
+    if distance > radius:
+        reasons.append(f"fix {distance:.0f} m from the prior, outside the search radius")
+    status: Status = "low_confidence" if reasons else "ok"
+    return Fix(
+        status=status, reason="; ".join(reasons), lat=float(lat), lon=float(lon), x=float(x),
+        y=float(y), crs=f.crs, reference=reference.name, homography=_tuple2(h_map / h_map[2, 2]),
+        homography_px=_tuple2(h_px), footprint=tuple(zip(map(float, flon), map(float, flat),
+                                                         strict=True)),
+        heading_deg=round(heading, 3), frame_gsd_m=scale_px * f.gsd_m, inliers=best.inliers,
+        matches=best.matches, inlier_ratio=round(ratio, 4), rmse_px=round(rmse_px, 3),
+        rmse_m=round(rmse_px * f.gsd_m, 3),
+        covariance_m=((float(cov_en[0, 0]), float(cov_en[0, 1])),
+                      (float(cov_en[1, 0]), float(cov_en[1, 1]))),
+        sigma_m=round(sigma, 3), prior_distance_m=round(distance, 2), diagnostics=diagnostics)
+
+
+# ---------------------------------------------------------------------------------------------
+# the pipeline
+
+
+def validate_prior(prior: Prior) -> list[str]:
+    """Problems with a prior (empty when it is usable)."""
+    problems = []
+    if not (math.isfinite(prior.lat) and -90.0 <= prior.lat <= 90.0):
+        problems.append(f"lat {prior.lat} is not a latitude in [-90, 90]")
+    if not (math.isfinite(prior.lon) and -180.0 <= prior.lon <= 180.0):
+        problems.append(f"lon {prior.lon} is not a longitude in [-180, 180]")
+    if prior.sigma_m is not None and not (math.isfinite(prior.sigma_m) and prior.sigma_m > 0):
+        problems.append(f"prior_sigma_m {prior.sigma_m} must be > 0")
+    if prior.altitude_m is not None and not (math.isfinite(prior.altitude_m)
+                                             and 0 < prior.altitude_m < 50_000):
+        problems.append(f"altitude_m {prior.altitude_m} must be in (0, 50000)")
+    if prior.hfov_deg is not None and not (math.isfinite(prior.hfov_deg)
+                                           and 0 < prior.hfov_deg < 180):
+        problems.append(f"hfov_deg {prior.hfov_deg} must be in (0, 180)")
+    if prior.heading_deg is not None and not math.isfinite(prior.heading_deg):
+        problems.append(f"heading_deg {prior.heading_deg} is not finite")
+    return problems
+
+
+def covering(references: Sequence[Reference], prior: Prior, frame_size: tuple[int, int],
+             config: EngineConfig) -> list[tuple[Reference, float, list[TileKey]]]:
+    """(reference, search radius, candidate tiles) for each reference near the prior."""
+    out = []
+    for ref in references:
+        radius = search_radius_m(prior, frame_size, ref.gsd_m, config)
+        keys = candidate_tiles(ref, prior, radius, config)
+        if keys:
+            out.append((ref, radius, keys))
+    return out
+
+
+def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
+             extractor: FeatureExtractor, config: EngineConfig = EngineConfig(), *,
+             timings_ms: Mapping[str, float] | None = None) -> Fix:
+    """Localize one frame (H, W[, C], any dtype) near ``prior``; see the module docstring."""
+    t_all = time.perf_counter()
+    timings: dict[str, float] = dict(timings_ms or {})
+    h, w = image.shape[:2]
+
+    def lap(name: str, t0: float) -> float:
+        now = time.perf_counter()
+        timings[name] = round(timings.get(name, 0.0) + (now - t0) * 1000, 2)
+        return now
+
+    t = time.perf_counter()
+    near = covering(references, prior, (w, h), config)
+    t = lap("candidates", t)
+    if not near:
+        timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
+        return Fix("out_of_coverage", "no reference tile within the search radius of the prior",
+                   diagnostics={"references": [r.name for r in references]}, timings_ms=timings)
+    rotations = ((prior.heading_deg % 360.0,) if prior.heading_deg is not None
+                 else config.rotations_deg)
+    expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
+    tried: list[dict[str, Any]] = []
+    best: tuple[Estimate, PreparedFrame, Reference] | None = None
+    diag: dict[str, Any] = {}
+    last_reason = ""
+    for ref, radius, keys in near:
+        t = time.perf_counter()
+        f = ref.grid.frame
+        px, py = prior_xy(ref, prior)
+        r_px = metres_to_map_units(f.pyproj_crs, prior.lon, prior.lat, radius) / f.gsd_m
+        ref_feats = gather_reference(ref, keys, ((px - f.west) / f.gsd_m,
+                                                 (f.north - py) / f.gsd_m, r_px))
+        t = lap("load_tiles", t)
+        diag.setdefault("search_radius_m", round(radius, 1))
+        diag.setdefault("candidate_tiles", [str(k) for k in ref_feats.tiles])
+        diag.setdefault("reference_keypoints", len(ref_feats.features))
+        for rotation in rotations:
+            t = time.perf_counter()
+            prepared = prepare_frame(image, prior, ref.gsd_m, rotation,
+                                     config.max_prepared_side_px)
+            t = lap("prepare", t)
+            feats = extract_frame(extractor, prepared, config)
+            t = lap("extract", t)
+            est = estimate(prepared, feats, ref_feats, config, expect_unit, timings)
+            t = time.perf_counter()
+            tried.append({"reference": ref.name, "rotation_deg": rotation,
+                          "frame_keypoints": est.frame_keypoints, "matches": est.matches,
+                          "inliers": est.inliers, "reason": est.reason})
+            if est.matrix is None:
+                last_reason = est.reason
+            elif best is None or est.inliers > best[0].inliers:
+                best = (est, prepared, ref)
+            if best is not None and best[0].inliers >= config.early_accept_inliers:
+                break
+        if best is not None and best[0].inliers >= config.early_accept_inliers:
+            break
+    diag["hypotheses"] = tried
+    diag["frame_size"] = [w, h]
+    if best is None:
+        timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
+        return Fix("no_match", last_reason or "no hypothesis verified", diagnostics=diag,
+                   matches=max((d["matches"] for d in tried), default=0), timings_ms=timings)
+    est, prepared, ref = best
+    t = time.perf_counter()
+    diag["rotation_deg"] = prepared.rotation_deg
+    diag["rescale"] = round(prepared.scale, 4)
+    fix = make_fix(est, prepared, ref, prior, config, diag)
+    lap("geometry", t)
+    timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
+    log.debug("fix %s %.6f %.6f inliers=%d", fix.status, fix.lat, fix.lon, fix.inliers)
+    return dataclasses.replace(fix, timings_ms=timings)
+
+
+def prior_xy(reference: Reference, prior: Prior) -> tuple[float, float]:
+    """The prior in the reference's working CRS (used by tests and tools)."""
+    x, y = lonlat_to_map(parse_crs(reference.grid.frame.crs), prior.lon, prior.lat)
+    return float(x), float(y)
+
+
+def fix_to_dict(fix: Fix) -> dict[str, Any]:
+    """JSON-ready dictionary of a fix (lists, not tuples)."""
+    def conv(v: Any) -> Any:
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        if isinstance(v, Mapping):
+            return {str(k): conv(x) for k, x in v.items()}
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, np.generic):
+            return v.item()
+        return v
+    return {k: conv(v) for k, v in fix.__dict__.items()}

@@ -1,0 +1,95 @@
+"""Exceptions raised by the ``service`` package (one flat hierarchy) and the ONE table that maps
+them — and the ``tiles`` / ``models`` errors that reach the service — to HTTP status codes.
+
+A frame that cannot be localized is *not* an error (it is a ``Fix`` with a status); these are
+for bad input, unknown resources and an unusable server configuration.
+"""
+
+from __future__ import annotations
+
+from models.errors import ImageInputError, ModelError, ModelIntegrityError, ModelNotFoundError
+from tiles.errors import (
+    CacheError,
+    IncompleteCacheError,
+    StaleCacheError,
+    TilesError,
+)
+
+
+class ServiceError(Exception):
+    """Base class of every error raised by ``service``."""
+
+
+class InvalidImageError(ServiceError):
+    """An uploaded frame is not an image, is corrupt, or has an unusable shape."""
+
+
+class PayloadTooLargeError(ServiceError):
+    """An upload is over the configured size limit."""
+
+
+class InvalidParameterError(ServiceError):
+    """A request field is out of range or malformed (lat/lon, sigma, timestamp, telemetry)."""
+
+
+class OutOfCoverageError(ServiceError):
+    """The prior position lies outside every loaded reference."""
+
+
+class UnknownFlightError(ServiceError):
+    """No flight of that id exists."""
+
+
+class UnknownJobError(ServiceError):
+    """No job of that id exists."""
+
+
+class NotReadyError(ServiceError):
+    """The model or the reference caches are not loaded (yet)."""
+
+
+class ConfigurationError(ServiceError):
+    """The server settings are unusable (no cache, bad database path, model/cache mismatch)."""
+
+
+class StoreError(ServiceError):
+    """The service database cannot be opened or written."""
+
+
+# The one table: exception class → (HTTP status, problem title). Looked up along the MRO, so
+# subclasses inherit their base's entry unless they have their own.
+HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
+    InvalidImageError: (415, "Unsupported or corrupt image"),
+    ImageInputError: (415, "Unsupported or corrupt image"),
+    PayloadTooLargeError: (413, "Payload too large"),
+    InvalidParameterError: (422, "Invalid parameter"),
+    OutOfCoverageError: (422, "Prior outside every reference"),
+    UnknownFlightError: (404, "Unknown flight"),
+    UnknownJobError: (404, "Unknown job"),
+    NotReadyError: (503, "Service not ready"),
+    ConfigurationError: (500, "Server configuration error"),
+    StoreError: (500, "Storage error"),
+    IncompleteCacheError: (503, "Reference cache incomplete"),
+    StaleCacheError: (500, "Reference cache is stale"),
+    CacheError: (500, "Reference cache error"),
+    TilesError: (500, "Reference error"),
+    ModelNotFoundError: (500, "Model not found"),
+    ModelIntegrityError: (500, "Model integrity error"),
+    ModelError: (500, "Model error"),
+    ServiceError: (500, "Service error"),
+}
+
+
+def http_status(exc: BaseException) -> tuple[int, str]:
+    """(status, title) of an exception from the table (500 for anything unknown)."""
+    for cls in type(exc).__mro__:
+        if cls in HTTP_STATUS:
+            return HTTP_STATUS[cls]
+    return 500, "Internal server error"
+
+
+def problem_type(exc: BaseException) -> str:
+    """Stable ``type`` URI of a problem document, from the exception class name."""
+    name = type(exc).__name__.removesuffix("Error")
+    slug = "".join("-" + c.lower() if c.isupper() else c for c in name).lstrip("-")
+    return f"urn:irfix:problem:{slug}"

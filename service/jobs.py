@@ -1,0 +1,157 @@
+"""Background localization of uploaded flights.
+
+A job is a flight's batch of frames stored in the service database. One worker thread runs
+jobs one after another; within a job, frames run in timestamp order. A frame without a prior
+position gets the flight's last good fix carried forward by the constant-velocity motion model
+(``trajectory.predict_prior``). Progress is the job's ``done / total`` in the database, so a
+restarted server resumes exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from service.engine import Prior
+from service.errors import InvalidImageError
+from service.store import PendingFrame, Store
+from service.trajectory import Observation, predict_prior
+
+log = logging.getLogger(__name__)
+
+LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
+"""(frame bytes, frame name, prior, extra fields for the fix) → fix dictionary."""
+
+PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg")
+MIN_CARRIED_SIGMA_M = 15.0
+MAX_CARRIED_SIGMA_M = 500.0
+
+
+def observations(fixes: list[dict[str, Any]]) -> list[Observation]:
+    """Stored fixes → filter observations."""
+    out = []
+    for f in fixes:
+        cov = f.get("covariance_m")
+        out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
+                               f.get("lon"), None if cov is None else
+                               ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1]))))
+    return out
+
+
+def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
+                  history: list[Observation], t: float, accel_sigma: float,
+                  ) -> tuple[Prior | None, str]:
+    """The prior of one frame of a job and where its position came from: the frame's own
+    telemetry, else the motion model over the flight's fixes so far, else the upload's
+    defaults. (None, reason) when there is no position at all."""
+    merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
+    own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
+    source = "telemetry"
+    if "lat" not in own or "lon" not in own:
+        predicted = predict_prior(history, t, accel_sigma)
+        if predicted is not None:
+            lat, lon, sigma = predicted
+            own = {**own, "lat": lat, "lon": lon,
+                   "prior_sigma_m": min(max(3.0 * sigma, MIN_CARRIED_SIGMA_M),
+                                        MAX_CARRIED_SIGMA_M)}
+            source = "motion_model"
+        elif "lat" in merged and "lon" in merged:
+            source = "upload_defaults"
+        else:
+            return None, "no prior position: no telemetry, no earlier fix, no flight default"
+    merged.update(own)
+    return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
+                 sigma_m=_opt(merged.get("prior_sigma_m")),
+                 altitude_m=_opt(merged.get("altitude_m")),
+                 heading_deg=_opt(merged.get("heading_deg")),
+                 hfov_deg=_opt(merged.get("hfov_deg"))), source
+
+
+def _opt(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+class JobRunner:
+    """One worker thread that drains a queue of job ids (resumes unfinished ones at start)."""
+
+    def __init__(self, store: Store, localize: LocalizeFn, *, accel_sigma: float = 1.5) -> None:
+        self.store = store
+        self.localize = localize
+        self.accel_sigma = accel_sigma
+        self._queue: queue.Queue[str | None] = queue.Queue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.current: str | None = None
+
+    def start(self) -> list[str]:
+        """Start the worker; returns the unfinished jobs it resumes."""
+        resumed = self.store.unfinished_jobs()
+        for job_id in resumed:
+            log.info("resuming job %s", job_id)
+            self._queue.put(job_id)
+        self._thread = threading.Thread(target=self._loop, name="irfix-jobs", daemon=True)
+        self._thread.start()
+        return resumed
+
+    def submit(self, job_id: str) -> None:
+        self._queue.put(job_id)
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish the current frame, then stop (unfinished jobs resume at the next start)."""
+        self._stop.set()
+        self._queue.put(None)
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            job_id = self._queue.get()
+            if job_id is None:
+                break
+            self.current = job_id
+            try:
+                self.run_job(job_id)
+            except Exception as exc:  # a bug or a storage failure: the job fails, not the thread
+                log.exception("job %s failed", job_id)
+                self.store.set_job_state(job_id, "failed", f"{type(exc).__name__}: {exc}")
+            finally:
+                self.current = None
+
+    def run_job(self, job_id: str) -> None:
+        """Localize the job's pending frames in timestamp order."""
+        job = self.store.job(job_id)
+        if job is None or job["state"] in ("done", "failed"):
+            return
+        flight = job["flight_id"]
+        defaults = job["defaults"]
+        self.store.set_job_state(job_id, "running")
+        for frame in self.store.pending_frames(job_id):
+            if self._stop.is_set():
+                log.info("job %s paused at frame %s (shutdown)", job_id, frame.frame_id)
+                return
+            history = observations(self.store.recent_fixes(flight, frame.t))
+            fix = self._one(frame, defaults, history)
+            self.store.complete_frame(job_id, flight, frame, fix)
+        self.store.set_job_state(job_id, "done")
+        log.info("job %s done (%d frames)", job_id, job["total"])
+
+    def _one(self, frame: PendingFrame, defaults: dict[str, Any],
+             history: list[Observation]) -> dict[str, Any]:
+        prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma)
+        extra = {"frame_id": frame.frame_id, "t": frame.t, "prior_source": source}
+        if prior is None:
+            return {**extra, "status": "no_match", "reason": source}
+        extra["prior"] = {k: v for k, v in prior.__dict__.items()
+                          if v is not None and not (isinstance(v, float) and math.isnan(v))}
+        try:
+            return self.localize(frame.data, frame.frame_id, prior, extra)
+        except InvalidImageError as exc:  # validated at upload; a decoder change could still
+            return {**extra, "status": "no_match", "reason": str(exc)}

@@ -1,0 +1,50 @@
+"""Service settings (``pydantic-settings``; every field can be set as ``IRFIX_<NAME>``).
+
+    IRFIX_CACHES='["/data/cache-a", "/data/cache-b"]'  IRFIX_MODEL=llfe-fast  irfix serve
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the service needs to start; immutable once built."""
+
+    model_config = SettingsConfigDict(env_prefix="IRFIX_", frozen=True, extra="ignore")
+
+    caches: tuple[Path, ...] = Field(
+        default=(), description="tile cache directories built by `irfix index` (one per reference)")
+    model: str = Field(
+        default="llfe-fast",
+        description="LLFE model name, .onnx path, or 'sift' (OpenCV baseline); must be the "
+                    "extractor the caches were built with")
+    db: Path = Field(default=Path("irfix-service.sqlite"),
+                     description="SQLite database of flights, fixes and jobs (WAL mode)")
+    threads: int = Field(default=0, ge=0, description="onnxruntime threads (0: all cores)")
+    max_upload_bytes: int = Field(default=32 << 20, gt=0,
+                                  description="largest accepted single frame upload")
+    max_batch_bytes: int = Field(default=1 << 30, gt=0,
+                                 description="largest accepted flight upload (all parts)")
+    max_batch_frames: int = Field(default=5000, gt=0,
+                                  description="most frames in one flight upload")
+    max_frame_pixels: int = Field(default=40_000_000, gt=0, description="largest frame in pixels")
+    default_prior_sigma_m: float = Field(
+        default=60.0, gt=0, description="1-σ uncertainty of a prior given without one (m)")
+    max_search_radius_m: float = Field(
+        default=2000.0, gt=0, description="cap on the candidate-tile search radius (m)")
+    max_candidate_tiles: int = Field(default=16, gt=0,
+                                     description="most reference tiles matched per frame")
+    frame_max_keypoints: int = Field(default=2048, gt=0, description="keypoints per frame")
+    ransac_threshold_px: float = Field(default=3.0, gt=0,
+                                       description="RANSAC inlier threshold in reference pixels")
+    min_inliers: int = Field(default=12, ge=4, description="fewer inliers: no_match")
+    confident_inliers: int = Field(default=25, ge=4,
+                                   description="fewer inliers: low_confidence")
+    concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
+    accel_sigma_mps2: float = Field(default=1.5, gt=0,
+                                    description="motion model: white-acceleration 1-σ (m/s²)")
+    job_poll_s: float = Field(default=0.5, gt=0, description="job worker idle poll period")

@@ -1,0 +1,250 @@
+"""The service database: flights, fixes and jobs in one SQLite file in WAL mode.
+
+Every write is one transaction, so a crash leaves either all or nothing of it: a batch upload
+(job + all its frames) is one transaction, and each processed frame (its fix, the frame marked
+done, its bytes released, the job's counter) is another. A restarted server finds unfinished
+jobs with ``unfinished_jobs`` and resumes them from their pending frames.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal
+
+from service.errors import InvalidParameterError, StoreError
+
+log = logging.getLogger(__name__)
+
+FLIGHT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+JobState = Literal["queued", "running", "done", "failed"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS flights (
+    id TEXT PRIMARY KEY, created_utc TEXT NOT NULL
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS fixes (
+    flight_id TEXT NOT NULL REFERENCES flights(id), frame_id TEXT NOT NULL,
+    t REAL NOT NULL, received_utc TEXT NOT NULL, job_id TEXT, status TEXT NOT NULL,
+    lat REAL, lon REAL, result TEXT NOT NULL,
+    PRIMARY KEY (flight_id, frame_id)
+) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS fixes_by_time ON fixes (flight_id, t);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, flight_id TEXT NOT NULL REFERENCES flights(id), state TEXT NOT NULL,
+    total INTEGER NOT NULL, done INTEGER NOT NULL DEFAULT 0, created_utc TEXT NOT NULL,
+    updated_utc TEXT NOT NULL, error TEXT, defaults TEXT NOT NULL
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS job_frames (
+    job_id TEXT NOT NULL REFERENCES jobs(id), idx INTEGER NOT NULL, frame_id TEXT NOT NULL,
+    t REAL NOT NULL, prior TEXT, data BLOB, done INTEGER NOT NULL DEFAULT 0,
+    PRIMARY KEY (job_id, idx)
+) WITHOUT ROWID;
+"""
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def check_flight_id(flight_id: str) -> str:
+    """A flight id is 1–64 characters of letters, digits, '.', '_' or '-'."""
+    if not FLIGHT_ID.match(flight_id):
+        raise InvalidParameterError(
+            f"flight id {flight_id[:80]!r} must be 1–64 letters, digits, '.', '_' or '-'")
+    return flight_id
+
+
+@dataclass(frozen=True)
+class PendingFrame:
+    """A frame of a job still to be localized."""
+
+    idx: int
+    frame_id: str
+    t: float
+    prior: dict[str, Any] | None
+    data: bytes
+
+
+@dataclass(frozen=True)
+class NewFrame:
+    """A frame of a batch upload, before it is stored."""
+
+    frame_id: str
+    t: float
+    prior: dict[str, Any] | None
+    data: bytes
+
+
+class Store:
+    """Thread-safe access to the service database (one connection behind a lock)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, isolation_level=None,
+                                       check_same_thread=False, timeout=30.0)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(_SCHEMA)
+        except (sqlite3.Error, OSError) as exc:
+            raise StoreError(f"{self.path}: cannot open the service database: {exc}") from exc
+        self._lock = threading.RLock()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    @property
+    def journal_mode(self) -> str:
+        with self._lock:
+            return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    yield self._db
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+                self._db.execute("COMMIT")
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: database write failed: {exc}") from exc
+
+    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        with self._lock:
+            try:
+                return self._db.execute(sql, args).fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: database read failed: {exc}") from exc
+
+    # flights and fixes ---------------------------------------------------------------------
+
+    def flight_exists(self, flight_id: str) -> bool:
+        return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
+
+    def flights(self) -> list[str]:
+        return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
+
+    @staticmethod
+    def _ensure_flight(db: sqlite3.Connection, flight_id: str) -> None:
+        db.execute("INSERT OR IGNORE INTO flights VALUES (?, ?)", (flight_id, utc_now()))
+
+    def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
+                job_id: str | None = None) -> None:
+        """Record (or replace) a frame's fix."""
+        with self._tx() as db:
+            self._ensure_flight(db, flight_id)
+            self._insert_fix(db, flight_id, frame_id, t, fix, job_id)
+
+    @staticmethod
+    def _insert_fix(db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,
+                    fix: dict[str, Any], job_id: str | None) -> None:
+        db.execute("INSERT OR REPLACE INTO fixes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                   (flight_id, frame_id, t, utc_now(), job_id, fix["status"], fix.get("lat"),
+                    fix.get("lon"), json.dumps(fix, allow_nan=False)))
+
+    def fixes(self, flight_id: str) -> list[dict[str, Any]]:
+        """A flight's fixes in timestamp order (whatever order they arrived in)."""
+        rows = self._query("SELECT frame_id, t, received_utc, job_id, result FROM fixes "
+                           "WHERE flight_id=? ORDER BY t, frame_id", (flight_id,))
+        out = []
+        for frame_id, t, received, job_id, result in rows:
+            out.append({**json.loads(result), "frame_id": frame_id, "t": t,
+                        "received_utc": received, "job_id": job_id})
+        return out
+
+    def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
+                     ) -> list[dict[str, Any]]:
+        """The last ``limit`` fixes of a flight at or before ``before_t``, in time order (what
+        the motion model needs to carry the track forward; bounded work per frame)."""
+        rows = self._query("SELECT frame_id, t, status, lat, lon, result FROM fixes "
+                           "WHERE flight_id=? AND t<=? ORDER BY t DESC, frame_id DESC LIMIT ?",
+                           (flight_id, before_t, limit))
+        out = []
+        for frame_id, t, status, lat, lon, result in reversed(rows):
+            cov = json.loads(result).get("covariance_m")
+            out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
+                        "covariance_m": cov})
+        return out
+
+    # jobs ----------------------------------------------------------------------------------
+
+    def create_job(self, job_id: str, flight_id: str, frames: Sequence[NewFrame],
+                   defaults: dict[str, Any]) -> None:
+        """Store a job and all its frames in one transaction."""
+        now = utc_now()
+        with self._tx() as db:
+            self._ensure_flight(db, flight_id)
+            db.execute("INSERT INTO jobs VALUES (?, ?, 'queued', ?, 0, ?, ?, NULL, ?)",
+                       (job_id, flight_id, len(frames), now, now, json.dumps(defaults)))
+            db.executemany(
+                "INSERT INTO job_frames VALUES (?, ?, ?, ?, ?, ?, 0)",
+                [(job_id, i, f.frame_id, f.t, None if f.prior is None else json.dumps(f.prior),
+                  f.data) for i, f in enumerate(frames)])
+
+    def job(self, job_id: str) -> dict[str, Any] | None:
+        rows = self._query("SELECT id, flight_id, state, total, done, created_utc, updated_utc, "
+                           "error, defaults FROM jobs WHERE id=?", (job_id,))
+        if not rows:
+            return None
+        jid, flight, state, total, done, created, updated, error, defaults = rows[0]
+        counts = dict(self._query("SELECT status, COUNT(*) FROM fixes WHERE job_id=? "
+                                  "GROUP BY status", (job_id,)))
+        return {"id": jid, "flight_id": flight, "state": state, "total": total, "done": done,
+                "progress": round(done / total, 4) if total else 1.0,
+                "statuses": {str(k): int(v) for k, v in counts.items()},
+                "created_utc": created, "updated_utc": updated, "error": error,
+                "defaults": json.loads(defaults)}
+
+    def pending_frames(self, job_id: str) -> Iterator[PendingFrame]:
+        """The job's frames not yet done, in timestamp order, one at a time (bounded memory)."""
+        keys = self._query("SELECT idx FROM job_frames WHERE job_id=? AND done=0 "
+                           "ORDER BY t, idx", (job_id,))
+        for (idx,) in keys:
+            rows = self._query("SELECT frame_id, t, prior, data FROM job_frames "
+                               "WHERE job_id=? AND idx=?", (job_id, idx))
+            frame_id, t, prior, data = rows[0]
+            yield PendingFrame(int(idx), frame_id, float(t),
+                               None if prior is None else json.loads(prior), bytes(data))
+
+    def complete_frame(self, job_id: str, flight_id: str, frame: PendingFrame,
+                       fix: dict[str, Any]) -> None:
+        """Record a job frame's fix, release its bytes and advance the job, atomically."""
+        with self._tx() as db:
+            self._insert_fix(db, flight_id, frame.frame_id, frame.t, fix, job_id)
+            db.execute("UPDATE job_frames SET done=1, data=NULL WHERE job_id=? AND idx=?",
+                       (job_id, frame.idx))
+            db.execute("UPDATE jobs SET done=done+1, updated_utc=? WHERE id=?",
+                       (utc_now(), job_id))
+
+    def set_job_state(self, job_id: str, state: JobState, error: str | None = None) -> None:
+        with self._tx() as db:
+            db.execute("UPDATE jobs SET state=?, error=?, updated_utc=? WHERE id=?",
+                       (state, error, utc_now(), job_id))
+
+    def unfinished_jobs(self) -> list[str]:
+        """Jobs queued or interrupted while running, oldest first."""
+        return [r[0] for r in self._query(
+            "SELECT id FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_utc")]

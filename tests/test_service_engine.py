@@ -1,0 +1,254 @@
+"""Engine stages on small synthetic GeoTIFFs (SIFT extractors: fast and deterministic)."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from models.types import Features
+from service.engine import (
+    EngineConfig,
+    Prior,
+    Reference,
+    frame_gsd_m,
+    gather_reference,
+    homography_covariance,
+    localize,
+    prepare_frame,
+    validate_prior,
+)
+from tests.conftest_tiles import utm_geotiff
+from tiles.extract import SiftExtractor
+from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
+from tiles.index import IndexSettings, build_index
+from tiles.raster import open_reference
+from tiles.store import TileStore, open_store
+
+GSD = 0.5
+
+
+class UprightSift(SiftExtractor):
+    """SIFT with every keypoint's orientation forced to 0: *not* rotation invariant, like LLFE."""
+
+    name = "sift-upright"
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(b"upright " + super().sha256.encode()).hexdigest()
+
+    def extract(self, image: NDArray[Any], *, valid: NDArray[np.bool_] | None = None,
+                max_keypoints: int = 2048, score_threshold: float = 0.0) -> Features:
+        from models.preprocess import normalize
+
+        grey = (normalize(image, valid) * 255).astype(np.uint8)
+        mask = None if valid is None else valid.astype(np.uint8) * 255
+        sift = cv2.SIFT_create(nfeatures=max_keypoints,  # type: ignore[attr-defined]
+                               contrastThreshold=self.contrast_threshold)
+        kps = sift.detect(grey, mask)
+        h, w = grey.shape
+        if not kps:
+            return Features.empty(128, (w, h))
+        seen: set[tuple[float, float]] = set()
+        upright = []
+        for k in kps:  # SIFT repeats a point once per orientation: keep one, upright
+            if (round(k.pt[0], 1), round(k.pt[1], 1)) not in seen:
+                seen.add((round(k.pt[0], 1), round(k.pt[1], 1)))
+                k.angle = 0.0
+                upright.append(k)
+        kps = upright
+        kps, desc = sift.compute(grey, kps)
+        if desc is None:
+            return Features.empty(128, (w, h))
+        xy = np.array([k.pt for k in kps], np.float32) + 0.5
+        desc = desc.astype(np.float32)
+        desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+        scores = np.array([k.response for k in kps], np.float32)
+        scores = scores / max(float(scores.max()), 1e-9)
+        order = np.argsort(-scores, kind="stable")[:max_keypoints]
+        return Features(xy[order], scores[order], desc[order], (w, h))
+
+    @property
+    def preprocessing(self) -> Mapping[str, object]:
+        return {**super().preprocessing, "upright": True}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """A 1100×900 px (550 m × 450 m) UTM reference, indexed in 256 px tiles with SIFT."""
+    tmp = tmp_path_factory.mktemp("engine")
+    tif = utm_geotiff(tmp / "ref.tif", height=900, width=1100, gsd_m=GSD, nodata_corner=False,
+                      seed=3)
+    extractor = UprightSift()
+    build_index(tif, tmp / "cache", extractor, IndexSettings(tile_px=256, overlap_px=32))
+    with open_reference(tif) as reader:
+        pixels = reader.read_bounds(reader.frame.bounds).pixels
+    with open_store(tmp / "cache") as store:
+        yield {"pixels": pixels, "store": store, "extractor": extractor,
+               "ref": Reference("synthetic", store)}
+
+
+def truth(store: TileStore, col: float, row: float) -> tuple[float, float]:
+    f = store.grid.frame
+    lon, lat = map_to_lonlat(parse_crs(f.crs), f.west + col * f.gsd_m, f.north - row * f.gsd_m)
+    return float(lat), float(lon)
+
+
+def test_prepare_frame_maps_points_consistently() -> None:
+    img = np.zeros((100, 200), np.uint8)
+    img[10, 20] = 255
+    p = prepare_frame(img, Prior(0, 0, altitude_m=100, hfov_deg=90), target_gsd_m=1.0,
+                      rotation_deg=90)
+    # 200 px over a 200 m footprint: GSD 1 m → no rescale; rotated 90° clockwise: 100×200
+    assert frame_gsd_m(200, 100, 90) == pytest.approx(1.0)
+    assert p.image.shape == (200, 100) and p.scale == pytest.approx(1.0)
+    x, y, w = p.from_original @ np.array([20.5, 10.5, 1.0])
+    row, col = np.unravel_index(int(np.argmax(p.image)), p.image.shape)
+    assert (col + 0.5, row + 0.5) == pytest.approx((x / w, y / w), abs=0.75)
+    assert p.valid is not None and p.valid.mean() > 0.95
+    half = prepare_frame(img, Prior(0, 0, altitude_m=50, hfov_deg=90), 1.0, 0.0)
+    assert half.image.shape == (50, 100) and half.scale == pytest.approx(0.5)
+
+
+def test_gather_reference_keeps_each_overlap_point_once(world: dict[str, Any]) -> None:
+    ref: Reference = world["ref"]
+    keys = ref.store.tile_keys()[:6]
+    union = gather_reference(ref, keys)
+    total = sum(len(t) for t in (ref.store.get(k) for k in keys) if t is not None)
+    assert 0 < len(union.features) < total
+    xy = np.round(union.features.xy.astype(np.float64), 1)
+    assert len(np.unique(xy, axis=0)) >= 0.97 * len(xy)  # no duplicated overlap points
+
+
+def test_covariance_is_calibrated_on_noisy_correspondences() -> None:
+    """Monte Carlo: the propagated covariance predicts the centre's scatter (NEES ≈ 2)."""
+    rng = np.random.default_rng(0)
+    h = np.array([[0.9, -0.2, 300.0], [0.25, 0.95, 120.0], [1e-5, -2e-5, 1.0]])
+    src = rng.uniform(0, 600, size=(80, 2))
+    clean = np.c_[src, np.ones(80)] @ h.T
+    clean = clean[:, :2] / clean[:, 2:]
+    centre = np.array([300.0, 256.0, 1.0]) @ h.T
+    centre = centre[:2] / centre[2]
+    nees = []
+    for _ in range(200):
+        dst = clean + rng.normal(0, 1.5, clean.shape)
+        fit, _ = cv2.findHomography(src, dst, 0)
+        cov, rmse = homography_covariance(fit, src, dst, (300.0, 256.0), sigma_floor_px=0.0)
+        p = fit @ np.array([300.0, 256.0, 1.0])
+        err = p[:2] / p[2] - centre
+        nees.append(float(err @ np.linalg.solve(cov, err)))
+        assert 1.6 < rmse < 2.5  # 2-D RMSE: about sqrt(2) · 1.5 px
+    assert 1.6 < float(np.mean(nees)) < 2.5  # χ²(2) has mean 2
+
+
+@pytest.mark.parametrize(("col", "row", "heading"), [(520, 430, None), (240, 250, 0.0)])
+def test_localize_frame_across_tile_borders(world: dict[str, Any], col: int, row: int,
+                                            heading: float | None) -> None:
+    store = world["store"]
+    frame = world["pixels"][row - 128:row + 128, col - 160:col + 160]  # spans 4 tiles
+    lat, lon = truth(store, col, row)
+    fix = localize(frame, Prior(lat + 2e-4, lon - 2e-4, 50.0, heading_deg=heading),
+                   [world["ref"]], world["extractor"])
+    assert fix.status == "ok", fix.reason
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(lat, lon, fix.lat, fix.lon) < 0.5
+    assert fix.heading_deg is not None and min(fix.heading_deg, 360 - fix.heading_deg) < 1.0
+    assert len(fix.diagnostics["candidate_tiles"]) >= 4
+    assert fix.inliers >= 25 and fix.rmse_px is not None and fix.rmse_px < 2.0
+    assert fix.covariance_m is not None and fix.sigma_m is not None and fix.sigma_m < 2.0
+    assert fix.footprint is not None and len(fix.footprint) == 5
+    assert {"extract", "match", "ransac", "total"} <= set(fix.timings_ms)
+    h = np.array(fix.homography)
+    c = h @ np.array([160.0, 128.0, 1.0])
+    assert (c[0] / c[2], c[1] / c[2]) == pytest.approx((fix.x, fix.y), abs=1e-6)
+
+
+def test_rotation_search_finds_an_unknown_heading(world: dict[str, Any]) -> None:
+    store = world["store"]
+    col, row = 600, 400
+    north_up = world["pixels"][row - 150:row + 150, col - 150:col + 150]
+    frame = np.ascontiguousarray(np.rot90(north_up, k=1))  # top edge now faces east
+    lat, lon = truth(store, col, row)
+    fix = localize(frame, Prior(lat, lon, 40.0), [world["ref"]], world["extractor"])
+    assert fix.status == "ok", fix.reason
+    assert fix.heading_deg == pytest.approx(90.0, abs=1.0)
+    assert fix.diagnostics["rotation_deg"] == 90.0
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(lat, lon, fix.lat, fix.lon) < 0.5
+    told = localize(frame, Prior(lat, lon, 40.0, heading_deg=90.0), [world["ref"]],
+                    world["extractor"])
+    assert told.status == "ok" and len(told.diagnostics["hypotheses"]) == 1
+
+
+def test_altitude_and_fov_rescale_a_finer_frame(world: dict[str, Any]) -> None:
+    store = world["store"]
+    col, row = 550, 450
+    patch = world["pixels"][row - 100:row + 100, col - 120:col + 120]
+    fine = cv2.resize(patch, (480, 400), interpolation=cv2.INTER_CUBIC)  # 0.25 m/px
+    altitude = 100.0
+    hfov = float(np.degrees(2 * np.arctan(480 * 0.25 / 2 / altitude)))
+    lat, lon = truth(store, col, row)
+    fix = localize(fine, Prior(lat, lon, 30.0, altitude_m=altitude, heading_deg=0.0,
+                               hfov_deg=hfov), [world["ref"]], world["extractor"])
+    assert fix.status == "ok", fix.reason
+    assert fix.diagnostics["rescale"] == pytest.approx(0.5, abs=0.01)
+    assert fix.frame_gsd_m == pytest.approx(0.25, rel=0.05)
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(lat, lon, fix.lat, fix.lon) < 0.5
+
+
+def test_unmatchable_and_uncovered_frames_are_results_not_errors(world: dict[str, Any]) -> None:
+    store = world["store"]
+    lat, lon = truth(store, 500, 400)
+    noise = np.random.default_rng(1).integers(0, 255, (256, 320), dtype=np.uint8)
+    fix = localize(noise, Prior(lat, lon, 30.0, heading_deg=0.0), [world["ref"]],
+                   world["extractor"])
+    assert fix.status == "no_match" and fix.reason and fix.lat is None
+    far = localize(noise, Prior(lat + 0.5, lon, 30.0), [world["ref"]], world["extractor"])
+    assert far.status == "out_of_coverage" and far.lat is None
+
+
+@pytest.mark.parametrize("chunk", [4096, 37])
+def test_match_union_equals_models_match(chunk: int) -> None:
+    from models.match import MatchConfig, match_features
+    from service.engine import match_union
+
+    rng = np.random.default_rng(4)
+    ref = rng.normal(size=(900, 32)).astype(np.float32)
+    q = ref[rng.choice(900, 300, replace=False)] + rng.normal(0, 0.6, (300, 32))
+    q = np.vstack([q, rng.normal(size=(100, 32))]).astype(np.float32)
+    for arr in (ref, q):
+        arr /= np.linalg.norm(arr, axis=1, keepdims=True)
+
+    def feats(d: NDArray[np.float32]) -> Features:
+        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
+                        (10, 10))
+
+    for config in (MatchConfig(chunk=chunk), MatchConfig(ratio=1.0, chunk=chunk),
+                   MatchConfig(ratio=0.8, min_similarity=0.5, chunk=chunk)):
+        expected = match_features(feats(q), feats(ref), config)
+        got = match_union(feats(q), feats(ref), config)
+        assert len(got) > 50 and np.array_equal(got.index0, expected.index0)
+        assert np.array_equal(got.index1, expected.index1)
+
+
+def test_validate_prior_names_the_problem() -> None:
+    assert validate_prior(Prior(10, 20)) == []
+    problems = validate_prior(Prior(95, 200, sigma_m=-1, hfov_deg=0))
+    assert any("lat" in p for p in problems) and any("lon" in p for p in problems)
+    assert any("prior_sigma_m" in p for p in problems) and any("hfov" in p for p in problems)
+
+
+def test_engine_config_defaults_try_four_rotations() -> None:
+    assert len(EngineConfig().rotations_deg) >= 4
+
+
+def test_reference_gsd(world: dict[str, Any]) -> None:
+    assert world["ref"].gsd_m == pytest.approx(GSD)
+    assert isinstance(Path(world["store"].cache_dir), Path)
