@@ -228,7 +228,8 @@ def partial_manifests(cache_dir: Path) -> list[tuple[Path, Manifest]]:
     out = []
     for path in sorted(cache_dir.glob("tiles-*.sqlite")):
         try:
-            with contextlib.closing(sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True)) as db:
+            uri = f"{path.resolve().as_uri()}?mode=ro"
+            with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
                 row = db.execute("SELECT value FROM meta WHERE name='manifest'").fetchone()
             if row:
                 out.append((path, manifest_from_dict(json.loads(row[0]))))
@@ -252,7 +253,7 @@ class TileStore:
         self.cache_bytes = cache_bytes
         path = cache_dir / manifest.tiles_file
         try:
-            self._db = sqlite3.connect(f"{path.as_uri()}?mode=ro&immutable=1", uri=True,
+            self._db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro&immutable=1", uri=True,
                                        check_same_thread=False)
             self._db.execute("PRAGMA mmap_size=268435456")
             row = self._db.execute("SELECT value FROM meta WHERE name='cache_key'").fetchone()
@@ -421,7 +422,8 @@ def describe_cache(cache_dir: str | Path) -> CacheInfo:
     if not partial:
         raise CacheError(f"{path}: not an irfix cache (no manifest.json, no tile database)")
     db_path, draft = max(partial, key=lambda item: item[0].stat().st_mtime_ns)
-    with contextlib.closing(sqlite3.connect(f"{db_path.as_uri()}?mode=ro", uri=True)) as db:
+    uri = f"{db_path.resolve().as_uri()}?mode=ro"
+    with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
         done, with_kp, kp = db.execute(
             "SELECT COUNT(*), COALESCE(SUM(n > 0), 0), COALESCE(SUM(n), 0) FROM tiles").fetchone()
     stats = CacheStats(int(done), int(with_kp), int(kp), directory_bytes(path))
