@@ -28,8 +28,9 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        ModelSpec("llfe-fast", "llfe-fast.onnx", "SHA_FAST", "llfe-fast"),
-        ModelSpec("llfe-ref", "llfe-ref.onnx", "SHA_REF", "llfe-ref"),
+        ModelSpec("llfe-fast", "llfe-fast.onnx",
+                  "b9b8c3aaf07d7cab89082d74796907bb780b1c848f32fd105728fdc03c0c8c6c",
+                  "llfe-fast"),
     )
 }
 DEFAULT_MODEL = "llfe-fast"
