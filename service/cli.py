@@ -25,7 +25,10 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="irfix", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="irfix",
+        description="Localize UAV infrared frames against georeferenced satellite imagery "
+                    "with LLFE learned local features.")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more logging (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
