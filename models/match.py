@@ -38,39 +38,46 @@ class Matches:
         return int(self.index0.shape[0])
 
 
-def _best_two(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
-              ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
-    """For each row of a: index and similarity of the best and second-best row of b."""
-    n = a.shape[0]
+def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
+          ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]:
+    """One chunked pass over the similarity matrix a @ b.T.
+
+    Returns, per row of ``a``, the best column, its similarity and the second-best similarity
+    (−inf when b has one row), and per column of ``b`` its best row (for the mutual check).
+    """
+    n, m = len(a), len(b)
     best = np.zeros(n, np.intp)
-    s1 = np.full(n, -np.inf, np.float32)
+    s1 = np.empty(n, np.float32)
     s2 = np.full(n, -np.inf, np.float32)
+    col_best = np.full(m, -np.inf, np.float32)
+    col_arg = np.zeros(m, np.intp)
     for start in range(0, n, chunk):
         sims = a[start:start + chunk] @ b.T
-        if sims.shape[1] >= 2:
-            top2 = np.argpartition(-sims, 1, axis=1)[:, :2]
-            v = np.take_along_axis(sims, top2, axis=1)
-            order = np.argsort(-v, axis=1)
-            top2 = np.take_along_axis(top2, order, axis=1)
-            v = np.take_along_axis(v, order, axis=1)
-            best[start:start + chunk], s1[start:start + chunk] = top2[:, 0], v[:, 0]
-            s2[start:start + chunk] = v[:, 1]
-        else:
-            best[start:start + chunk] = 0
-            s1[start:start + chunk] = sims[:, 0]
-    return best, s1, s2
+        rows = np.arange(sims.shape[0])
+        j = np.argmax(sims, axis=1)
+        top = sims[rows, j]
+        best[start:start + len(rows)], s1[start:start + len(rows)] = j, top
+        if m > 1:
+            sims[rows, j] = -np.inf
+            s2[start:start + len(rows)] = sims.max(axis=1)
+            sims[rows, j] = top
+        i = np.argmax(sims, axis=0)
+        v = sims[i, np.arange(m)]
+        better = v > col_best
+        col_best[better], col_arg[better] = v[better], i[better] + start
+    return best, s1, s2, col_arg
 
 
 def match_features(query: Features, reference: Features,
                    config: MatchConfig | None = None) -> Matches:
-    """Match query descriptors to reference descriptors."""
+    """Match query descriptors to reference descriptors (one pass over the similarities)."""
     config = config or MatchConfig()
     if len(query) == 0 or len(reference) == 0:
         empty = np.zeros(0, np.intp)
         return Matches(empty, empty, np.zeros(0, np.float32))
     a = query.descriptors.astype(np.float32, copy=False)
     b = reference.descriptors.astype(np.float32, copy=False)
-    nn01, s1, s2 = _best_two(a, b, config.chunk)
+    nn01, s1, s2, nn10 = _scan(a, b, config.chunk)
     keep = s1 >= config.min_similarity
     if config.ratio < 1.0:
         # ratio test on cosine distances: d1 < ratio · d2 with d = sqrt(2 − 2s)
@@ -78,7 +85,6 @@ def match_features(query: Features, reference: Features,
         d2 = np.sqrt(np.maximum(2 - 2 * s2, 0))
         keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
     if config.mutual:
-        nn10, _, _ = _best_two(b, a, config.chunk)
         keep &= nn10[nn01] == np.arange(len(a))
     idx0 = np.nonzero(keep)[0]
     return Matches(idx0, nn01[idx0], s1[idx0].astype(np.float32))

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography
-from models.match import MatchConfig, Matches, match_features
+from models.match import MatchConfig, match_features
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
@@ -303,44 +303,6 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
 # stage 4: matching and geometry
 
 
-def match_union(query: Features, reference: Features, config: MatchConfig) -> Matches:
-    """Same result as ``models.match.match_features(query, reference, config)`` (mutual
-    nearest neighbours, ratio test on cosine distance, minimum similarity), with one similarity
-    product instead of two and row chunks: the reference union is ~10⁴ points."""
-    if not config.mutual or len(query) == 0 or len(reference) < 2:
-        return match_features(query, reference, config)
-    a = query.descriptors.astype(np.float32, copy=False)
-    b = reference.descriptors.astype(np.float32, copy=False)
-    n, m = len(a), len(b)
-    best = np.zeros(n, np.intp)
-    s1 = np.empty(n, np.float32)
-    s2 = np.empty(n, np.float32)
-    col_best = np.full(m, -np.inf, np.float32)
-    col_arg = np.zeros(m, np.intp)
-    rows = np.arange(config.chunk)
-    for start in range(0, n, config.chunk):
-        sims = a[start:start + config.chunk] @ b.T
-        k = sims.shape[0]
-        j = np.argmax(sims, axis=1)
-        top = sims[rows[:k], j]  # a copy (fancy indexing)
-        sims[rows[:k], j] = -np.inf
-        best[start:start + k], s1[start:start + k] = j, top
-        s2[start:start + k] = sims.max(axis=1)
-        sims[rows[:k], j] = top
-        i = np.argmax(sims, axis=0)
-        v = sims[i, np.arange(m)]
-        better = v > col_best
-        col_best[better], col_arg[better] = v[better], i[better] + start
-    keep = s1 >= config.min_similarity
-    if config.ratio < 1.0:
-        d1 = np.sqrt(np.maximum(2 - 2 * s1, 0))
-        d2 = np.sqrt(np.maximum(2 - 2 * s2, 0))
-        keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
-    keep &= col_arg[best] == np.arange(n)
-    idx = np.nonzero(keep)[0]
-    return Matches(idx, best[idx], s1[idx].astype(np.float32))
-
-
 def footprint_ok(matrix: Matrix, size: tuple[int, int]) -> bool:
     """The frame's outline maps to a convex, same-orientation quadrilateral (no fold-over)."""
     w, h = size
@@ -371,7 +333,7 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
                         "no keypoints in the frame" if len(feats) == 0 else
                         "no reference keypoints around the prior")
     t0 = time.perf_counter()
-    m = match_union(feats, ref.features, config.match)
+    m = match_features(feats, ref.features, config.match)
     t1 = time.perf_counter()
     src = feats.xy[m.index0].astype(np.float64)
     dst = ref.features.xy[m.index1].astype(np.float64)

@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from models.homography import HomographyConfig, estimate_homography
 from models.match import MatchConfig, match_features
@@ -29,6 +30,44 @@ def test_ratio_test_drops_ambiguous() -> None:
                    np.r_[a.descriptors, a.descriptors], a.image_size)
     assert len(match_features(a, dup, MatchConfig(ratio=0.9, mutual=False))) == 0
     assert len(match_features(a, dup, MatchConfig(ratio=1.0, mutual=False))) == 50
+
+
+def brute_force(q: np.ndarray, r: np.ndarray, config: MatchConfig) -> np.ndarray:
+    """Reference implementation on the full similarity matrix: (index0, index1) rows."""
+    sims = q @ r.T
+    order = np.argsort(-sims, axis=1)
+    s1 = sims[np.arange(len(q)), order[:, 0]]
+    s2 = sims[np.arange(len(q)), order[:, 1]]
+    keep = s1 >= config.min_similarity
+    if config.ratio < 1.0:
+        keep &= np.sqrt(np.maximum(2 - 2 * s1, 0)) < config.ratio * np.sqrt(
+            np.maximum(2 - 2 * s2, 0))
+    if config.mutual:
+        keep &= np.argmax(sims, axis=0)[order[:, 0]] == np.arange(len(q))
+    idx = np.nonzero(keep)[0]
+    return np.stack([idx, order[idx, 0]], axis=1)
+
+
+@pytest.mark.parametrize("chunk", [4096, 37])
+def test_single_pass_equals_brute_force(chunk: int) -> None:
+    rng = np.random.default_rng(4)
+    ref = rng.normal(size=(900, 32)).astype(np.float32)
+    q = ref[rng.choice(900, 300, replace=False)] + rng.normal(0, 0.6, (300, 32))
+    q = np.vstack([q, rng.normal(size=(100, 32))]).astype(np.float32)
+    for arr in (ref, q):
+        arr /= np.linalg.norm(arr, axis=1, keepdims=True)
+
+    def feats(d: np.ndarray) -> Features:
+        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
+                        (10, 10))
+
+    for config in (MatchConfig(chunk=chunk), MatchConfig(ratio=1.0, chunk=chunk),
+                   MatchConfig(ratio=0.8, min_similarity=0.5, chunk=chunk),
+                   MatchConfig(mutual=False, chunk=chunk)):
+        got = match_features(feats(q), feats(ref), config)
+        expected = brute_force(q, ref, config)
+        assert len(got) > 50
+        assert np.array_equal(np.stack([got.index0, got.index1], axis=1), expected)
 
 
 def test_homography_recovered_with_outliers() -> None:

@@ -214,30 +214,6 @@ def test_unmatchable_and_uncovered_frames_are_results_not_errors(world: dict[str
     assert far.status == "out_of_coverage" and far.lat is None
 
 
-@pytest.mark.parametrize("chunk", [4096, 37])
-def test_match_union_equals_models_match(chunk: int) -> None:
-    from models.match import MatchConfig, match_features
-    from service.engine import match_union
-
-    rng = np.random.default_rng(4)
-    ref = rng.normal(size=(900, 32)).astype(np.float32)
-    q = ref[rng.choice(900, 300, replace=False)] + rng.normal(0, 0.6, (300, 32))
-    q = np.vstack([q, rng.normal(size=(100, 32))]).astype(np.float32)
-    for arr in (ref, q):
-        arr /= np.linalg.norm(arr, axis=1, keepdims=True)
-
-    def feats(d: NDArray[np.float32]) -> Features:
-        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
-                        (10, 10))
-
-    for config in (MatchConfig(chunk=chunk), MatchConfig(ratio=1.0, chunk=chunk),
-                   MatchConfig(ratio=0.8, min_similarity=0.5, chunk=chunk)):
-        expected = match_features(feats(q), feats(ref), config)
-        got = match_union(feats(q), feats(ref), config)
-        assert len(got) > 50 and np.array_equal(got.index0, expected.index0)
-        assert np.array_equal(got.index1, expected.index1)
-
-
 def test_validate_prior_names_the_problem() -> None:
     assert validate_prior(Prior(10, 20)) == []
     problems = validate_prior(Prior(95, 200, sigma_m=-1, hfov_deg=0))
