@@ -1,13 +1,14 @@
 """Reading user images: any format OpenCV or rasterio reads, 8/16-bit or float, 1–4 bands.
 
-``read_image`` reads a file; ``decode_image`` decodes uploaded bytes (same rules) and prefers the
-raw radiometric uint16 frame of a DJI R-JPEG over its palette rendering.
+``decode_image`` decodes bytes (uploads) and prefers the raw radiometric uint16 frame of a DJI
+R-JPEG over its palette rendering; ``read_image`` is the same for a file.
 """
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -23,53 +24,6 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 class ImageReadError(InvalidImageError, ValueError):
     """The file is missing, not an image, corrupt, or unusable."""
-
-
-def _from_opencv(path: Path) -> NDArray[np.generic] | None:
-    data = np.fromfile(str(path), dtype=np.uint8)
-    if data.size == 0:
-        raise ImageReadError(f"{path}: file is empty")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        return None
-    if img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    elif img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-    return np.asarray(img)
-
-
-def _from_rasterio(path: Path) -> NDArray[np.generic] | None:
-    import rasterio
-    from rasterio.errors import RasterioError
-
-    try:
-        with rasterio.open(path) as src:
-            if src.width * src.height > MAX_PIXELS:
-                raise ImageReadError(
-                    f"{path}: {src.width}×{src.height} px is larger than {MAX_PIXELS} px")
-            data = src.read(indexes=list(range(1, min(src.count, 4) + 1)))
-    except RasterioError:
-        return None
-    img = np.transpose(data, (1, 2, 0))
-    return img[:, :, 0] if img.shape[2] == 1 else img
-
-
-def read_image(path: Path) -> NDArray[np.generic]:
-    """(H, W) or (H, W, C) array in the file's own dtype; RGB order for colour images."""
-    if not path.is_file():
-        raise ImageReadError(f"{path}: no such file")
-    img = _from_opencv(path)
-    if img is None or (img.ndim == 3 and img.shape[2] > 4):
-        img = _from_rasterio(path)
-    if img is None:
-        raise ImageReadError(f"{path}: not an image OpenCV or rasterio can decode "
-                             "(unknown format or corrupt file)")
-    if img.ndim not in (2, 3) or min(img.shape[:2]) < 16:
-        raise ImageReadError(f"{path}: unusable image shape {img.shape} (need ≥ 16×16 px)")
-    if img.dtype.kind == "f" and not np.isfinite(img).any():
-        raise ImageReadError(f"{path}: no finite pixel values")
-    return img
 
 
 def _check(img: NDArray[np.generic], name: str) -> NDArray[np.generic]:
@@ -102,6 +56,25 @@ def _bytes_from_rasterio(data: bytes, name: str, max_pixels: int) -> NDArray[np.
     return img[:, :, 0] if img.shape[2] == 1 else img
 
 
+def read_image(path: Path, *, max_pixels: int = MAX_PIXELS) -> NDArray[np.generic]:
+    """(H, W) or (H, W, C) array of an image file in its own dtype; RGB order for colour.
+
+    Same rules as ``decode_image`` (a DJI R-JPEG gives its raw radiometric frame).
+    """
+    if not path.is_file():
+        raise ImageReadError(f"{path}: no such file")
+    return decode_image(path.read_bytes(), str(path), max_pixels=max_pixels)[0]
+
+
+def _opencv_rgb(decoded: NDArray[Any]) -> NDArray[np.generic]:
+    """OpenCV's BGR(A) channel order → RGB(A)."""
+    if decoded.ndim == 3 and decoded.shape[2] == 3:
+        return np.asarray(cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB))
+    if decoded.ndim == 3 and decoded.shape[2] == 4:
+        return np.asarray(cv2.cvtColor(decoded, cv2.COLOR_BGRA2RGBA))
+    return np.asarray(decoded)
+
+
 def decode_image(data: bytes, name: str = "upload", *, max_pixels: int = MAX_PIXELS,
                  radiometric: bool = True) -> tuple[NDArray[np.generic], str]:
     """Decode an uploaded image: (array, how) with ``how`` one of ``"rjpeg"`` (raw uint16 DJI
@@ -123,11 +96,7 @@ def decode_image(data: bytes, name: str = "upload", *, max_pixels: int = MAX_PIX
     buf = np.frombuffer(data, dtype=np.uint8)
     decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if len(data) > 16 else None
     if decoded is not None and not (decoded.ndim == 3 and decoded.shape[2] > 4):
-        if decoded.ndim == 3 and decoded.shape[2] == 3:
-            decoded = cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
-        elif decoded.ndim == 3 and decoded.shape[2] == 4:
-            decoded = cv2.cvtColor(decoded, cv2.COLOR_BGRA2RGBA)
-        img = np.asarray(decoded)
+        img = _opencv_rgb(decoded)
     elif not kind:  # PNG and JPEG are OpenCV's: only other formats go to GDAL
         img, how = _bytes_from_rasterio(data, name, max_pixels), "rasterio"
     if img is None:

@@ -27,11 +27,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from service.bench import geometry as geo
+from service.imageio import ImageReadError, decode_image
 
 log = logging.getLogger(__name__)
 
@@ -131,14 +131,10 @@ def _read_file(path: str) -> NDArray[np.generic]:
             arr = ds.read()
         out = arr[0] if arr.shape[0] == 1 else np.moveaxis(arr, 0, -1)
     else:
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise BenchDataError(f"cannot decode image: {p}")
-        if img.ndim == 3 and img.shape[2] == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        elif img.ndim == 3 and img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-        out = img
+        try:
+            out = decode_image(p.read_bytes(), str(p), radiometric=False)[0]
+        except ImageReadError as exc:
+            raise BenchDataError(f"cannot decode image: {exc}") from exc
     out.setflags(write=False)
     return out
 
