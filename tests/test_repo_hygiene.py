@@ -1,6 +1,5 @@
 """Repository invariants: README set-up commands match CI; ruff and mypy are clean."""
 
-import shutil
 import subprocess
 import sys
 
@@ -23,9 +22,8 @@ def test_readme_starts_with_two_setup_commands_and_ci_runs_the_test_one() -> Non
     assert test_cmd in ci
 
 
-@pytest.mark.skipif(shutil.which("ruff") is None and not (REPO / ".venv").exists(),
-                    reason="ruff not installed")
 def test_ruff_clean() -> None:
+    pytest.importorskip("ruff")
     r = subprocess.run([sys.executable, "-m", "ruff", "check", "."], cwd=REPO,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

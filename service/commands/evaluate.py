@@ -13,8 +13,12 @@ import platform
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from models.registry import MODELS
+
+if TYPE_CHECKING:
+    from training.evaluate import Extractor
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -29,14 +33,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(handler=run)
 
 
-def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, object]:
+def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, Extractor]:
     import torch
 
     from models.network import CONFIGS, build
     from training.evaluate import onnx_extractor, sift_extractor
     from training.export import export_onnx
 
-    methods: dict[str, object] = {}
+    methods: dict[str, Extractor] = {}
     for name in args.models:
         spec = MODELS.get(name)
         path = spec.path if spec else Path(name)
@@ -70,13 +74,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods = _methods(args, Path(tmp))
-        results = evaluate(args.data, methods, args.pairs)  # type: ignore[arg-type]
+        results = evaluate(args.data, methods, args.pairs)
         timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items() if m != "sift"}
         for net_name in CONFIGS:
             timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
                                                                   args.max_keypoints)
         timing_methods["sift"] = methods["sift"]
-        timing = time_extraction(timing_methods)  # type: ignore[arg-type]
+        timing = time_extraction(timing_methods)
     print(markdown(results))
     print()
     print("| 640×512 extraction | ms (median of 5) | × SIFT |")
