@@ -49,6 +49,28 @@ class PairConfig:
         "hit_thermal": 0.1, "srif_vis_thermal": 0.15})
 
 
+STAGE2_WEIGHTS = {
+    "naip_same": 0.12, "naip_year": 0.1, "naip_nir": 0.1, "naip_thermal": 0.08,
+    "hit_thermal": 0.05, "hit_synthetic": 0.1, "srif_vis_thermal": 0.1, "pseudo": 0.35}
+"""Stage-2 mix: the pseudo-labelled cross-modal pairs plus the stage-1 sources (so the model
+keeps what it learnt), and real thermal frames against a synthetic-modality view of themselves."""
+
+
+@dataclass(frozen=True)
+class PseudoPair:
+    """A cross-modal pair whose geometry comes from verified matches, not from ground truth.
+
+    ``a``/``b`` are normalised (H, W) images (reference, frame), ``a_to_b`` the verified
+    homography (pixel centres at integers) and ``b_valid`` the frame's data mask.
+    """
+
+    pair_id: str
+    a: Array
+    b: Array
+    a_to_b: NDArray[np.float64]
+    b_valid: NDArray[np.bool_] | None = None
+
+
 @dataclass
 class TrainingImages:
     """Real imagery held in memory: NAIP groups by ground, thermal frames, SRIF pairs."""
@@ -56,6 +78,7 @@ class TrainingImages:
     naip: list[list[NDArray[np.uint8]]]  # per ground: one (H, W, 4) array per year
     thermal: list[NDArray[np.uint8]]
     srif: list[tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.float64]]]
+    pseudo: list[PseudoPair] = field(default_factory=list)
 
 
 def read_naip(path: Path) -> NDArray[np.uint8]:
@@ -168,6 +191,23 @@ def thermal_like(bands: NDArray[np.uint8], rng: np.random.Generator) -> Array:
     return photometric(img, rng)
 
 
+def synthetic_view(base: Array, rng: np.random.Generator) -> Array:
+    """A synthetic other-modality view of a single-band image: random inversion, local
+    contrast equalisation (CLAHE) and a blend with its gradient magnitude, which moves edges
+    and flat regions the way a visible↔thermal change does; then photometric noise."""
+    img = 1.0 - base if rng.uniform() < 0.5 else base
+    u8 = (np.clip(img, 0, 1) * 255).astype(np.uint8)
+    clahe = cv2.createCLAHE(clipLimit=float(rng.uniform(1.5, 4.0)), tileGridSize=(8, 8))
+    eq = clahe.apply(u8).astype(np.float32) / 255.0
+    gx = cv2.Sobel(eq, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(eq, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.sqrt(gx * gx + gy * gy)
+    mag = mag / max(float(np.percentile(mag, 99)), 1e-6)
+    alpha = float(rng.uniform(0.5, 1.0))
+    out = np.asarray(alpha * eq + (1 - alpha) * np.clip(mag, 0, 1), np.float32)
+    return photometric(out, rng)
+
+
 def _valid_crop(shape: tuple[int, ...], size: int, rng: np.random.Generator) -> tuple[int, int]:
     h, w = shape[:2]
     return int(rng.integers(0, w - size + 1)), int(rng.integers(0, h - size + 1))
@@ -188,8 +228,12 @@ class Pair:
 
 
 def make_pair(a_img: Array, b_img: Array, a_to_b: NDArray[np.float64],
-              rng: np.random.Generator, cfg: PairConfig) -> Pair:
-    """Crop img1 from A, render img2 from B under a random homography, dense ground truth."""
+              rng: np.random.Generator, cfg: PairConfig,
+              b_valid: NDArray[np.bool_] | None = None) -> Pair:
+    """Crop img1 from A, render img2 from B under a random homography, dense ground truth.
+
+    ``b_valid`` (B's shape) marks where B has data; correspondences elsewhere are invalid.
+    """
     s = cfg.size
     ox, oy = _valid_crop(a_img.shape, s, rng)
     img1 = a_img[oy:oy + s, ox:ox + s]
@@ -199,7 +243,8 @@ def make_pair(a_img: Array, b_img: Array, a_to_b: NDArray[np.float64],
     img2 = cv2.warpPerspective(b_img, dst_to_b, (s, s),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    inside_b = cv2.warpPerspective(np.ones(b_img.shape[:2], np.uint8), dst_to_b, (s, s),
+    b_mask = np.ones(b_img.shape[:2], np.uint8) if b_valid is None else b_valid.astype(np.uint8)
+    inside_b = cv2.warpPerspective(b_mask, dst_to_b, (s, s),
                                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
     ys, xs = np.mgrid[0:s, 0:s].astype(np.float64)
     pts = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ H.T
@@ -218,7 +263,7 @@ class PairSampler:
         self.images = images
         self.cfg = cfg
         self.seed = seed
-        kinds = [k for k in cfg.weights if self._available(k)]
+        kinds = [k for k in cfg.weights if cfg.weights[k] > 0 and self._available(k)]
         if not kinds:
             raise ValueError("no training images found (NAIP, thermal or SRIF)")
         w = np.array([cfg.weights[k] for k in kinds])
@@ -229,13 +274,19 @@ class PairSampler:
             if kind == "naip_year":
                 return any(len(g) > 1 for g in self.images.naip)
             return bool(self.images.naip)
-        if kind == "hit_thermal":
+        if kind in ("hit_thermal", "hit_synthetic"):
             return bool(self.images.thermal)
+        if kind == "pseudo":
+            return bool(self.images.pseudo)
         return bool(self.images.srif)
 
     def sample(self, index: int) -> tuple[str, Pair]:
         rng = np.random.default_rng([self.seed, index])
         kind = str(rng.choice(self.kinds, p=self.probs))
+        if kind == "pseudo":
+            p = self.images.pseudo[int(rng.integers(len(self.images.pseudo)))]
+            return kind, make_pair(photometric(p.a, rng, 0.5), photometric(p.b, rng, 0.5),
+                                   p.a_to_b, rng, self.cfg, p.b_valid)
         a, b, m = self._sources(kind, rng)
         return kind, make_pair(a, b, m, rng, self.cfg)
 
@@ -261,10 +312,12 @@ class PairSampler:
             else:
                 b = thermal_like(tile, rng)
             return a, b, eye
-        if kind == "hit_thermal":
+        if kind in ("hit_thermal", "hit_synthetic"):
             frame = self.images.thermal[int(rng.integers(len(self.images.thermal)))]
             base = normalize(frame)
-            return photometric(base, rng, light), photometric(base, rng), eye
+            first = photometric(base, rng, light)
+            second = photometric(base, rng) if kind == "hit_thermal" else synthetic_view(base, rng)
+            return first, second, eye
         vis, ir, affine = self.images.srif[int(rng.integers(len(self.images.srif)))]
         return (photometric(normalize(to_grey(vis)), rng, light), photometric(normalize(ir), rng),
                 affine)

@@ -66,8 +66,14 @@ def save_atomic(obj: object, path: Path) -> None:
 
 
 def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False,
-          device: torch.device | None = None, progress: bool = True) -> Path:
-    """Train stage 1; returns the path of the final checkpoint (``out_dir/checkpoint.pt``)."""
+          device: torch.device | None = None, progress: bool = True,
+          sampler: PairSampler | None = None, init: Path | None = None) -> Path:
+    """Train stage 1; returns the path of the final checkpoint (``out_dir/checkpoint.pt``).
+
+    ``sampler`` replaces the stage-1 pair stream (stage 2 passes its own); ``init`` starts a
+    fresh run from another checkpoint's weights and optimiser state (fine-tuning); both are
+    ignored for what ``resume`` restores from ``out_dir``.
+    """
     device = device or pick_device()
     torch.manual_seed(cfg.seed)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -85,8 +91,16 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
         sched.load_state_dict(state["scheduler"])
         step, elapsed = int(state["step"]), float(state.get("elapsed_s", 0.0))
         log.info("resumed from %s at step %d", ckpt_path, step)
-    images = load_images(data_root)
-    sampler = PairSampler(images, PairConfig(size=cfg.crop_px), seed=cfg.seed)
+    elif init is not None:
+        state = torch.load(init, map_location=device, weights_only=False)
+        net.load_state_dict(state["model"])
+        if "optimizer" in state:
+            opt.load_state_dict(state["optimizer"])
+            for group in opt.param_groups:
+                group["lr"] = group["initial_lr"] = cfg.lr
+        log.info("initialised from %s", init)
+    if sampler is None:
+        sampler = PairSampler(load_images(data_root), PairConfig(size=cfg.crop_px), seed=cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     log_file = (out_dir / "train_log.jsonl").open("a")

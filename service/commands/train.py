@@ -11,7 +11,7 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("train", help="train an LLFE model (stage 1)")
+    p = sub.add_parser("train", help="train an LLFE model (stage 1 or stage 2)")
     stages = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     s1 = stages.add_parser("stage1", help="Algorithm 1: self-supervised pairs from real imagery")
     s1.add_argument("--data", type=Path, required=True,
@@ -29,6 +29,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s1.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     s1.add_argument("--device", default=None, help="torch device (default: cuda if present)")
     s1.set_defaults(handler=run_stage1)
+    s2 = stages.add_parser("stage2", help="Algorithm 2: iterative fine-tuning on geometrically "
+                           "verified pseudo-labels of RGB–IR pairs")
+    s2.add_argument("--from", dest="start", type=Path, required=True, metavar="CHECKPOINT",
+                    help="stage-1 checkpoint (e.g. training/checkpoints/llfe-fast-stage1.pt)")
+    s2.add_argument("--data", type=Path, required=True,
+                    help="data root holding train/ and cross_modal/ (e.g. ../shared/data)")
+    s2.add_argument("--out", type=Path, required=True,
+                    help="run directory: iterK/ checkpoints and labels, iterK.onnx, summary")
+    s2.add_argument("--iterations", type=int, default=5)
+    s2.add_argument("--steps-per-iteration", type=int, default=400)
+    s2.add_argument("--batch-pairs", type=int, default=6)
+    s2.add_argument("--crop", type=int, default=160)
+    s2.add_argument("--lr", type=float, default=2.5e-4)
+    s2.add_argument("--seed", type=int, default=0)
+    s2.add_argument("--max-minutes", type=float, default=0.0,
+                    help="wall-time budget of the whole run, shared by the iterations left")
+    s2.add_argument("--limit-pairs", type=int, default=0, metavar="N",
+                    help="quick run: pseudo-label only the first N pairs of each dataset")
+    s2.set_defaults(handler=run_stage2)
 
 
 def run_stage1(args: argparse.Namespace) -> int:
@@ -57,5 +76,50 @@ def run_stage1(args: argparse.Namespace) -> int:
         print(f"irfix train: error: cannot create {args.out}: {exc}", file=sys.stderr)
         return 2
     path = train(args.data, args.out, cfg, resume=args.resume, device=pick_device(args.device))
+    print(path)
+    return 0
+
+
+def run_stage2(args: argparse.Namespace) -> int:
+    """Run or resume stage 2 (an existing OUT resumes where it stopped)."""
+    try:
+        import pycolmap  # noqa: F401
+
+        from training.stage2 import Stage2Config, markdown, run
+    except ImportError as exc:
+        print(f"irfix train: error: stage 2 needs the 'train' extra "
+              f"(pip install '.[train]', includes pycolmap): {exc}", file=sys.stderr)
+        return 2
+    if not args.start.is_file():
+        print(f"irfix train: error: --from {args.start} is not a file", file=sys.stderr)
+        return 2
+    for sub in ("train/naip_ca", "train/hit_uav_thermal", "train/srif_nighttime_vis_thermal",
+                "cross_modal"):
+        if not (args.data / sub).is_dir():
+            print(f"irfix train: error: {args.data / sub} is not a directory", file=sys.stderr)
+            return 2
+    if args.iterations < 1 or args.steps_per_iteration < 1:
+        print("irfix train: error: --iterations and --steps-per-iteration must be >= 1",
+              file=sys.stderr)
+        return 2
+    import torch
+
+    net = str(torch.load(args.start, map_location="cpu", weights_only=False).get("net",
+                                                                                  "llfe-fast"))
+    cfg = Stage2Config(net=net, iterations=args.iterations,
+                       steps_per_iteration=args.steps_per_iteration,
+                       batch_pairs=args.batch_pairs, crop_px=args.crop, lr=args.lr,
+                       seed=args.seed, max_minutes=args.max_minutes,
+                       max_pairs=max(0, args.limit_pairs))
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"irfix train: error: cannot create {args.out}: {exc}", file=sys.stderr)
+        return 2
+    path = run(args.data, args.start, args.out, cfg)
+    summary = (args.out / "summary.json").read_text()
+    import json
+
+    print(markdown(json.loads(summary)))
     print(path)
     return 0
