@@ -182,7 +182,8 @@ def test_tiny_real_stage2_run_and_resume(shared_data: Path, tmp_path: Path) -> N
                               max_pairs=2,
                               verify=stage2.VerifyConfig(rotations_deg=(0.0,)))
     out = tmp_path / "s2"
-    last = stage2.run(shared_data, start, out, cfg, progress=False)
+    small = _images([])  # the self-supervised sources: a small synthetic set, not all NAIP
+    last = stage2.run(shared_data, start, out, cfg, progress=False, images=small)
     assert last == out / "iter1" / "checkpoint.pt" and last.is_file()
     assert (out / "iter0.onnx").is_file() and (out / "iter1.onnx").is_file()
     summary = json.loads((out / "summary.json").read_text())
@@ -191,5 +192,5 @@ def test_tiny_real_stage2_run_and_resume(shared_data: Path, tmp_path: Path) -> N
     assert labels["nirvis_rs"]["accepted"] >= 1  # the stage-1 model matches VIS↔NIR
     assert labels["nirvis_rs"]["precision_dense"] > 0.8
     mtime = last.stat().st_mtime
-    stage2.run(shared_data, start, out, cfg, progress=False)  # done: nothing is redone
+    stage2.run(shared_data, start, out, cfg, progress=False, images=small)  # done: not redone
     assert last.stat().st_mtime == mtime

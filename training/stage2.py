@@ -30,7 +30,14 @@ from tqdm import tqdm
 
 from models.match import MatchConfig, match_features
 from models.preprocess import normalize
-from training.data import STAGE2_WEIGHTS, PairConfig, PairSampler, PseudoPair, load_images
+from training.data import (
+    STAGE2_WEIGHTS,
+    PairConfig,
+    PairSampler,
+    PseudoPair,
+    TrainingImages,
+    load_images,
+)
 
 log = logging.getLogger(__name__)
 SPLIT_FILE = Path(__file__).with_name("split.json")
@@ -317,8 +324,8 @@ def label_summary(labels: list[Label]) -> dict[str, Any]:
 def _export(checkpoint: Path, out: Path, net: str) -> Path:
     from training.export import export_onnx, load_checkpoint
 
-    if not out.exists():
-        report = export_onnx(load_checkpoint(checkpoint, net), out)
+    if not out.exists():  # a quick parity check: `irfix export` does the full one to ship
+        report = export_onnx(load_checkpoint(checkpoint, net), out, check_shapes=((128, 160),))
         log.info("exported %s (max |Δ| desc %.2e)", out, report.max_abs_diff_descriptors)
     return out
 
@@ -328,12 +335,13 @@ def _read_labels(path: Path) -> list[Label]:
 
 
 def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
-        progress: bool = True) -> Path:
+        progress: bool = True, images: TrainingImages | None = None) -> Path:
     """Run (or resume) K stage-2 iterations from the stage-1 checkpoint ``start``.
 
     Writes ``out_dir/iter{k}/`` (checkpoint, labels.json, done.json), ``out_dir/iter{k}.onnx``
     (``iter0.onnx`` = the starting model) and ``out_dir/summary.json``. Returns the last
-    iteration's checkpoint.
+    iteration's checkpoint. ``images`` replaces the self-supervised sources loaded from
+    ``data_root / "train"`` (tests pass a small set).
     """
     import time
 
@@ -345,7 +353,7 @@ def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
     specs = training_pairs(data_root, max_pairs=cfg.max_pairs)
     if not specs:
         raise FileNotFoundError(f"no stage-2 training pairs under {data_root / 'cross_modal'}")
-    images = load_images(data_root / "train")
+    images = images if images is not None else load_images(data_root / "train")
     prev = start
     t0 = time.monotonic()
     summary: dict[str, Any] = {"start": str(start), "iterations": []}
