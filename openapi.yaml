@@ -5,6 +5,35 @@ info:
   summary: "Where is this UAV infrared frame? LLFE features against a satellite reference."
   version: "0.1.0"
 paths:
+  /metrics:
+    get:
+      tags:
+        - "service"
+      summary: "Prometheus Metrics"
+      description: "Prometheus metrics (needs the API key when keys are configured, unless\n``metrics_public``)."
+      operationId: "prometheus_metrics_metrics_get"
+      responses:
+        "200":
+          description: "Prometheus text exposition format"
+          content:
+            text/plain:
+              schema:
+                type: "string"
+        "500":
+          description: "server error"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
   /health:
     get:
       tags:
@@ -28,6 +57,7 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+      security: []
   /ready:
     get:
       tags:
@@ -59,6 +89,12 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
   /references:
     get:
       tags:
@@ -83,6 +119,12 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
             application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
               schema:
                 "$ref": "#/components/schemas/Problem"
   /localize:
@@ -114,6 +156,24 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+        "400":
+          description: "malformed multipart body, or a form field over 1 MiB"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "409":
+          description: "flight id held by another API key"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
         "413":
           description: "upload over the size limit"
           content:
@@ -124,7 +184,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "415":
-          description: "not an image, or a corrupt one"
+          description: "not multipart/form-data, not an image, or a corrupt one"
           content:
             "application/problem+json":
               schema:
@@ -141,6 +201,18 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+        "429":
+          description: "server busy: every inference slot taken and the wait queue full; retry after `Retry-After` seconds"
+          headers:
+            Retry-After:
+              description: "seconds to wait before retrying"
+              schema:
+                type: "integer"
+                minimum: 1.0
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
         "503":
           description: "model or references not loaded"
           content:
@@ -148,6 +220,12 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
             application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
               schema:
                 "$ref": "#/components/schemas/Problem"
   /trajectory/{flight}:
@@ -164,6 +242,7 @@ paths:
           schema:
             type: "string"
             description: "flight id"
+            pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
             title: "Flight"
           description: "flight id"
         - name: "format"
@@ -172,6 +251,11 @@ paths:
           schema:
             type: "string"
             description: "json, geojson, gpx or csv"
+            enum:
+              - "json"
+              - "geojson"
+              - "gpx"
+              - "csv"
             default: "json"
             title: "Format"
           description: "json, geojson, gpx or csv"
@@ -204,11 +288,20 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "422":
-          description: "Validation Error"
+          description: "invalid field, or a prior outside every reference"
           content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
             application/json:
               schema:
-                "$ref": "#/components/schemas/HTTPValidationError"
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
   /flights/{flight}/frames:
     post:
       tags:
@@ -223,6 +316,7 @@ paths:
           schema:
             type: "string"
             description: "flight id (created if new)"
+            pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
             title: "Flight"
           description: "flight id (created if new)"
       requestBody:
@@ -246,6 +340,24 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+        "400":
+          description: "malformed multipart body, or a form field over 1 MiB"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "409":
+          description: "flight id held by another API key"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
         "413":
           description: "upload over the size limit"
           content:
@@ -256,7 +368,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "415":
-          description: "not an image, or a corrupt one"
+          description: "not multipart/form-data, not an image, or a corrupt one"
           content:
             "application/problem+json":
               schema:
@@ -273,6 +385,18 @@ paths:
             application/json:
               schema:
                 "$ref": "#/components/schemas/Problem"
+        "429":
+          description: "server busy: every inference slot taken and the wait queue full; retry after `Retry-After` seconds"
+          headers:
+            Retry-After:
+              description: "seconds to wait before retrying"
+              schema:
+                type: "integer"
+                minimum: 1
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
         "503":
           description: "model or references not loaded"
           content:
@@ -280,6 +404,12 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
             application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
               schema:
                 "$ref": "#/components/schemas/Problem"
   /jobs/{job_id}:
@@ -324,11 +454,20 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "422":
-          description: "Validation Error"
+          description: "invalid field, or a prior outside every reference"
           content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
             application/json:
               schema:
-                "$ref": "#/components/schemas/HTTPValidationError"
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
 components:
   schemas:
     Body_localize_frame_localize_post:
@@ -375,6 +514,7 @@ components:
           anyOf:
             - type: "string"
             - type: "null"
+          pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
           title: "Flight Id"
           description: "record the fix in this flight"
         timestamp:
@@ -619,15 +759,6 @@ components:
         - "status"
       title: "FixOut"
       description: "One frame's localization."
-    HTTPValidationError:
-      properties:
-        detail:
-          items:
-            "$ref": "#/components/schemas/ValidationError"
-          type: "array"
-          title: "Detail"
-      type: "object"
-      title: "HTTPValidationError"
     Health:
       properties:
         status:
@@ -746,6 +877,12 @@ components:
             - type: "string"
             - type: "null"
           title: "Instance"
+        request_id:
+          anyOf:
+            - type: "string"
+            - type: "null"
+          title: "Request Id"
+          description: "the request's X-Request-ID (for logs)"
       type: "object"
       required:
         - "type"
@@ -896,29 +1033,16 @@ components:
         - "fixes"
         - "track"
       title: "TrajectoryOut"
-    ValidationError:
-      properties:
-        loc:
-          items:
-            anyOf:
-              - type: "string"
-              - type: "integer"
-          type: "array"
-          title: "Location"
-        msg:
-          type: "string"
-          title: "Message"
-        type:
-          type: "string"
-          title: "Error Type"
-        input:
-          title: "Input"
-        ctx:
-          type: "object"
-          title: "Context"
-      type: "object"
-      required:
-        - "loc"
-        - "msg"
-        - "type"
-      title: "ValidationError"
+  securitySchemes:
+    ApiKeyHeader:
+      type: "apiKey"
+      in: "header"
+      name: "X-API-Key"
+      description: "An API key of the server (IRFIX_API_KEYS or IRFIX_API_KEYS_FILE). Needed only when keys are configured; each key sees only its own flights and jobs."
+    BearerKey:
+      type: "http"
+      scheme: "bearer"
+      description: "The same API key as `Authorization: Bearer KEY`."
+security:
+  - ApiKeyHeader: []
+  - BearerKey: []

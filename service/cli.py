@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "service.commands.evaluate",
     "service.commands.bench",
     "service.commands.serve",
+    "service.commands.fuzz",
+    "service.commands.load",
 )
 
 

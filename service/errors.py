@@ -24,6 +24,10 @@ class InvalidImageError(ServiceError):
     """An uploaded frame is not an image, is corrupt, or has an unusable shape."""
 
 
+class UnsupportedMediaTypeError(ServiceError):
+    """The request body is not of the content type the endpoint takes (multipart/form-data)."""
+
+
 class PayloadTooLargeError(ServiceError):
     """An upload is over the configured size limit."""
 
@@ -44,6 +48,14 @@ class UnknownJobError(ServiceError):
     """No job of that id exists."""
 
 
+class FlightUnavailableError(ServiceError):
+    """The flight id is taken by another API key (409; the flight itself stays invisible)."""
+
+
+class UnauthorizedError(ServiceError):
+    """No API key, or an unknown one, on a server that requires keys."""
+
+
 class NotReadyError(ServiceError):
     """The model or the reference caches are not loaded (yet)."""
 
@@ -56,17 +68,25 @@ class StoreError(ServiceError):
     """The service database cannot be opened or written."""
 
 
+class OverloadedError(ServiceError):
+    """Every inference slot is busy and the wait queue is full (429 with Retry-After)."""
+
+
 # The one table: exception class → (HTTP status, problem title). Looked up along the MRO, so
 # subclasses inherit their base's entry unless they have their own.
 HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     InvalidImageError: (415, "Unsupported or corrupt image"),
+    UnsupportedMediaTypeError: (415, "Unsupported media type"),
     ImageInputError: (415, "Unsupported or corrupt image"),
     PayloadTooLargeError: (413, "Payload too large"),
     InvalidParameterError: (422, "Invalid parameter"),
     OutOfCoverageError: (422, "Prior outside every reference"),
     UnknownFlightError: (404, "Unknown flight"),
     UnknownJobError: (404, "Unknown job"),
+    FlightUnavailableError: (409, "Flight id not available"),
+    UnauthorizedError: (401, "Unauthorized"),
     NotReadyError: (503, "Service not ready"),
+    OverloadedError: (429, "Too many requests"),
     ConfigurationError: (500, "Server configuration error"),
     StoreError: (500, "Storage error"),
     IncompleteCacheError: (503, "Reference cache incomplete"),

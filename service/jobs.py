@@ -5,6 +5,11 @@ jobs one after another; within a job, frames run in timestamp order. A frame wit
 position gets the flight's last good fix carried forward by the constant-velocity motion model
 (``trajectory.predict_prior``). Progress is the job's ``done / total`` in the database, so a
 restarted server resumes exactly where it stopped.
+
+Crash safety: each frame's fix is committed with the frame's claim (``Store.complete_frame``),
+so a frame is either done (never redone) or pending (redone after a restart). ``stop`` lets
+the frame in flight commit, then leaves the job ``running`` for the next start to resume; an
+error while stopping does not fail the job.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 from service.engine import Prior
-from service.errors import InvalidImageError
+from service.errors import InvalidImageError, StoreError
 from service.store import PendingFrame, Store
 from service.trajectory import Observation, predict_prior
 
@@ -120,10 +125,19 @@ class JobRunner:
             try:
                 self.run_job(job_id)
             except Exception as exc:  # a bug or a storage failure: the job fails, not the thread
-                log.exception("job %s failed", job_id)
-                self.store.set_job_state(job_id, "failed", f"{type(exc).__name__}: {exc}")
+                self._failed(job_id, exc)
             finally:
                 self.current = None
+
+    def _failed(self, job_id: str, exc: Exception) -> None:
+        if self._stop.is_set():  # e.g. the database closed under us: resume at the next start
+            log.warning("job %s interrupted by shutdown: %s", job_id, exc)
+            return
+        log.exception("job %s failed", job_id)
+        try:
+            self.store.set_job_state(job_id, "failed", f"{type(exc).__name__}: {exc}")
+        except StoreError:
+            log.exception("job %s: cannot record the failure", job_id)
 
     def run_job(self, job_id: str) -> None:
         """Localize the job's pending frames in timestamp order."""
@@ -139,7 +153,9 @@ class JobRunner:
                 return
             history = observations(self.store.recent_fixes(flight, frame.t))
             fix = self._one(frame, defaults, history)
-            self.store.complete_frame(job_id, flight, frame, fix)
+            if not self.store.complete_frame(job_id, flight, frame, fix):
+                log.warning("job %s: frame %s was already done; fix discarded", job_id,
+                            frame.frame_id)
         self.store.set_job_state(job_id, "done")
         log.info("job %s done (%d frames)", job_id, job["total"])
 

@@ -6,8 +6,9 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -45,6 +46,21 @@ class Settings(BaseSettings):
     confident_inliers: int = Field(default=25, ge=4,
                                    description="fewer inliers: low_confidence")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
+    max_queue: int = Field(
+        default=16, ge=0,
+        description="localize / flight-upload requests that may wait for a slot beyond "
+                    "`concurrency`; more at once are refused with 429 and Retry-After")
     accel_sigma_mps2: float = Field(default=1.5, gt=0,
                                     description="motion model: white-acceleration 1-σ (m/s²)")
     job_poll_s: float = Field(default=0.5, gt=0, description="job worker idle poll period")
+    api_keys: tuple[SecretStr, ...] = Field(
+        default=(), description="API keys, a JSON list of 'NAME=KEY' or bare 'KEY' entries; when "
+                                "any key is configured every endpoint but /health needs one")
+    api_keys_file: Path | None = Field(
+        default=None, description="file of API keys, one 'NAME=KEY' or 'KEY' a line (# comments)")
+    metrics_public: bool = Field(
+        default=False, description="serve /metrics without an API key even when keys are set")
+    cors_origins: tuple[str, ...] = Field(
+        default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
+    log_format: Literal["text", "json"] = Field(
+        default="text", description="log lines: text, or JSON lines (one object a line)")

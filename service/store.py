@@ -3,7 +3,10 @@
 Every write is one transaction, so a crash leaves either all or nothing of it: a batch upload
 (job + all its frames) is one transaction, and each processed frame (its fix, the frame marked
 done, its bytes released, the job's counter) is another. A restarted server finds unfinished
-jobs with ``unfinished_jobs`` and resumes them from their pending frames.
+jobs with ``unfinished_jobs`` and resumes them from their pending frames. Completing a frame
+claims it first (``done=0 → 1``), so a frame is never recorded twice, even by two workers.
+``synchronous=FULL``: a commit (the 202 of an upload, a stored fix) is on disk before the
+answer, so a power cut loses nothing acknowledged either.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
-from service.errors import InvalidParameterError, StoreError
+from service.errors import FlightUnavailableError, InvalidParameterError, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +52,24 @@ CREATE TABLE IF NOT EXISTS job_frames (
     t REAL NOT NULL, prior TEXT, data BLOB, done INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (job_id, idx)
 ) WITHOUT ROWID;
+CREATE UNIQUE INDEX IF NOT EXISTS job_frames_by_name ON job_frames (job_id, frame_id);
 """
+
+
+# Additive migrations, applied to new and existing database files alike: (table, column, type).
+# ``owner`` is the name of the API key that created a flight or job (NULL: no keys configured).
+_COLUMNS = (("flights", "owner", "TEXT"), ("jobs", "owner", "TEXT"))
+
+
+def _migrate(db: sqlite3.Connection) -> None:
+    for table, column, kind in _COLUMNS:
+        have = {r[1] for r in db.execute(f"PRAGMA table_info({table})")}
+        if column not in have:
+            try:
+                db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
+            except sqlite3.OperationalError:  # another process added it in the meantime
+                if column not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
+                    raise
 
 
 def utc_now() -> str:
@@ -58,7 +78,7 @@ def utc_now() -> str:
 
 def check_flight_id(flight_id: str) -> str:
     """A flight id is 1–64 characters of letters, digits, '.', '_' or '-'."""
-    if not FLIGHT_ID.match(flight_id):
+    if not FLIGHT_ID.fullmatch(flight_id):
         raise InvalidParameterError(
             f"flight id {flight_id[:80]!r} must be 1–64 letters, digits, '.', '_' or '-'")
     return flight_id
@@ -95,9 +115,10 @@ class Store:
             self._db = sqlite3.connect(self.path, isolation_level=None,
                                        check_same_thread=False, timeout=30.0)
             self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute("PRAGMA foreign_keys=ON")
             self._db.executescript(_SCHEMA)
+            _migrate(self._db)
         except (sqlite3.Error, OSError) as exc:
             raise StoreError(f"{self.path}: cannot open the service database: {exc}") from exc
         self._lock = threading.RLock()
@@ -141,21 +162,40 @@ class Store:
 
     # flights and fixes ---------------------------------------------------------------------
 
-    def flight_exists(self, flight_id: str) -> bool:
-        return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
+    def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
+        """Whether the flight exists (and, given an owner, belongs to it)."""
+        if owner is None:
+            return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
+        return bool(self._query("SELECT 1 FROM flights WHERE id=? AND owner=?",
+                                (flight_id, owner)))
+
+    def check_flight_owner(self, flight_id: str, owner: str | None) -> None:
+        """Raise ``FlightUnavailableError`` if another owner holds this flight id."""
+        if owner is not None:
+            rows = self._query("SELECT owner FROM flights WHERE id=?", (flight_id,))
+            if rows and rows[0][0] != owner:
+                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
+                                             "choose another")
 
     def flights(self) -> list[str]:
         return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
 
     @staticmethod
-    def _ensure_flight(db: sqlite3.Connection, flight_id: str) -> None:
-        db.execute("INSERT OR IGNORE INTO flights VALUES (?, ?)", (flight_id, utc_now()))
+    def _ensure_flight(db: sqlite3.Connection, flight_id: str, owner: str | None = None,
+                       ) -> None:
+        db.execute("INSERT OR IGNORE INTO flights (id, created_utc, owner) VALUES (?, ?, ?)",
+                   (flight_id, utc_now(), owner))
+        if owner is not None:
+            row = db.execute("SELECT owner FROM flights WHERE id=?", (flight_id,)).fetchone()
+            if row[0] != owner:
+                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
+                                             "choose another")
 
     def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
-                job_id: str | None = None) -> None:
-        """Record (or replace) a frame's fix."""
+                job_id: str | None = None, owner: str | None = None) -> None:
+        """Record (or replace) a frame's fix (in a flight of ``owner``, when given)."""
         with self._tx() as db:
-            self._ensure_flight(db, flight_id)
+            self._ensure_flight(db, flight_id, owner)
             self._insert_fix(db, flight_id, frame_id, t, fix, job_id)
 
     @staticmethod
@@ -192,21 +232,26 @@ class Store:
     # jobs ----------------------------------------------------------------------------------
 
     def create_job(self, job_id: str, flight_id: str, frames: Sequence[NewFrame],
-                   defaults: dict[str, Any]) -> None:
-        """Store a job and all its frames in one transaction."""
+                   defaults: dict[str, Any], owner: str | None = None) -> None:
+        """Store a job and all its frames in one transaction (owned by ``owner``)."""
         now = utc_now()
         with self._tx() as db:
-            self._ensure_flight(db, flight_id)
-            db.execute("INSERT INTO jobs VALUES (?, ?, 'queued', ?, 0, ?, ?, NULL, ?)",
-                       (job_id, flight_id, len(frames), now, now, json.dumps(defaults)))
+            self._ensure_flight(db, flight_id, owner)
+            db.execute("INSERT INTO jobs (id, flight_id, state, total, done, created_utc, "
+                       "updated_utc, error, defaults, owner) "
+                       "VALUES (?, ?, 'queued', ?, 0, ?, ?, NULL, ?, ?)",
+                       (job_id, flight_id, len(frames), now, now, json.dumps(defaults), owner))
             db.executemany(
                 "INSERT INTO job_frames VALUES (?, ?, ?, ?, ?, ?, 0)",
                 [(job_id, i, f.frame_id, f.t, None if f.prior is None else json.dumps(f.prior),
                   f.data) for i, f in enumerate(frames)])
 
-    def job(self, job_id: str) -> dict[str, Any] | None:
-        rows = self._query("SELECT id, flight_id, state, total, done, created_utc, updated_utc, "
-                           "error, defaults FROM jobs WHERE id=?", (job_id,))
+    def job(self, job_id: str, owner: str | None = None) -> dict[str, Any] | None:
+        """The job (None when unknown, or when ``owner`` is given and does not own it)."""
+        sql = ("SELECT id, flight_id, state, total, done, created_utc, updated_utc, error, "
+               "defaults FROM jobs WHERE id=?")
+        rows = (self._query(sql, (job_id,)) if owner is None else
+                self._query(sql + " AND owner=?", (job_id, owner)))
         if not rows:
             return None
         jid, flight, state, total, done, created, updated, error, defaults = rows[0]
@@ -230,14 +275,18 @@ class Store:
                                None if prior is None else json.loads(prior), bytes(data))
 
     def complete_frame(self, job_id: str, flight_id: str, frame: PendingFrame,
-                       fix: dict[str, Any]) -> None:
-        """Record a job frame's fix, release its bytes and advance the job, atomically."""
+                       fix: dict[str, Any]) -> bool:
+        """Claim a job frame, record its fix, release its bytes and advance the job, atomically.
+        False (and nothing written) when the frame was already done."""
         with self._tx() as db:
+            claimed = db.execute("UPDATE job_frames SET done=1, data=NULL "
+                                 "WHERE job_id=? AND idx=? AND done=0", (job_id, frame.idx))
+            if claimed.rowcount != 1:
+                return False
             self._insert_fix(db, flight_id, frame.frame_id, frame.t, fix, job_id)
-            db.execute("UPDATE job_frames SET done=1, data=NULL WHERE job_id=? AND idx=?",
-                       (job_id, frame.idx))
             db.execute("UPDATE jobs SET done=done+1, updated_utc=? WHERE id=?",
                        (utc_now(), job_id))
+        return True
 
     def set_job_state(self, job_id: str, state: JobState, error: str | None = None) -> None:
         with self._tx() as db:
@@ -248,3 +297,11 @@ class Store:
         """Jobs queued or interrupted while running, oldest first."""
         return [r[0] for r in self._query(
             "SELECT id FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_utc")]
+
+    def job_stats(self) -> tuple[dict[str, int], int]:
+        """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""
+        states = {str(k): int(v) for k, v in
+                  self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
+        pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
+                              "WHERE state IN ('queued', 'running')")
+        return states, int(pending[0][0])

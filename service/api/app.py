@@ -14,7 +14,7 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import FastAPI, File, Form, Path, Query, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -22,7 +22,11 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.errors import ModelError
 from service.api.context import ServiceContext
+from service.api.limits import RESPONSE_429, Admission, AdmissionLimit
+from service.api.observability import REQUEST_ID_HEADER, current_request_id, install_observability
 from service.api.schemas import (
+    FLIGHT_ID_SCHEMA,
+    FORMAT_SCHEMA,
     FixOut,
     Health,
     JobAccepted,
@@ -31,14 +35,18 @@ from service.api.schemas import (
     ReferenceOut,
     TrajectoryOut,
 )
+from service.api.security import current_owner, install_security
 from service.api.uploads import (
     TelemetryRow,
     UploadedFile,
+    check_flight_id,
+    check_name,
     check_prior_fields,
     expand_archives,
     name_timestamp,
     parse_telemetry,
     parse_timestamp,
+    require_form,
     split_telemetry,
 )
 from service.engine import Prior
@@ -56,7 +64,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
-from service.store import NewFrame, check_flight_id
+from service.store import NewFrame
 from service.trajectory import FORMATS, assemble, point_dict, to_csv, to_geojson, to_gpx
 from tiles.errors import TilesError
 
@@ -68,15 +76,20 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "description": text,
            "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
     for code, text in ((404, "unknown flight or job"), (413, "upload over the size limit"),
-                       (415, "not an image, or a corrupt one"),
+                       (400, "malformed multipart body, or a form field over 1 MiB"),
+                       (415, "not multipart/form-data, not an image, or a corrupt one"),
                        (422, "invalid field, or a prior outside every reference"),
                        (503, "model or references not loaded"))
 }
+ERRORS[429] = RESPONSE_429
+ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key"}
 
 
 def problem(status: int, title: str, detail: str, type_: str, instance: str) -> JSONResponse:
+    rid = current_request_id()
     return JSONResponse({"type": type_, "title": title, "status": status, "detail": detail,
-                         "instance": instance}, status_code=status, media_type=PROBLEM_JSON)
+                         "instance": instance, "request_id": rid}, status_code=status,
+                        media_type=PROBLEM_JSON, headers={REQUEST_ID_HEADER: rid} if rid else None)
 
 
 class BodyLimit:
@@ -147,13 +160,20 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         return settings.max_upload_bytes + FORM_SLACK_BYTES
 
     app.add_middleware(BodyLimit, limit_for=limit_for)
+    app.state.admission = Admission(settings.concurrency, settings.max_queue)
+    app.add_middleware(AdmissionLimit, admission=app.state.admission)  # 429 when overloaded
+    install_security(app, settings)  # API keys, CORS: outside the limits above
+    install_observability(app, settings, ctx)  # request id, logs, /metrics: outermost
 
     async def on_error(request: Request, exc: Exception) -> JSONResponse:
         status, title = http_status(exc)
+        ours = isinstance(exc, ServiceError | TilesError | ModelError)
         if status >= 500:
-            log.error("%s %s: %s", request.method, request.url.path, exc,
-                      exc_info=not isinstance(exc, ServiceError | TilesError))
-        return problem(status, title, str(exc) or title, problem_type(exc), request.url.path)
+            log.error("%s %s: %s", request.method, request.url.path, exc, exc_info=not ours)
+        # our own errors carry messages written for the client; anything else may carry
+        # library internals (paths, source lines), which stay in the server log
+        detail = (str(exc) or title) if ours else "unexpected server error (see the server log)"
+        return problem(status, title, detail, problem_type(exc), request.url.path)
 
     for base in (ServiceError, TilesError, ModelError, Exception):
         app.add_exception_handler(base, on_error)
@@ -186,7 +206,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         ok, why = ctx.ready
         body = {"ready": ok, "model": None if ctx.extractor is None else ctx.extractor.name,
                 "references": len(ctx.references),
-                "jobs_running": None if ctx.runner is None else ctx.runner.current}
+                "jobs_running": _own_job(ctx, None if ctx.runner is None else ctx.runner.current)}
         if ok:
             return JSONResponse(body)
         return problem(503, "Service not ready", why, "urn:irfix:problem:not-ready", "/ready")
@@ -208,7 +228,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
     # --- localize ------------------------------------------------------------------------
 
     @app.post("/localize", response_model=FixOut, response_model_exclude_none=False,
-              tags=["localize"], responses={k: ERRORS[k] for k in (413, 415, 422, 503)})
+              tags=["localize"], dependencies=[Depends(require_form)],
+              responses={k: ERRORS[k] for k in (400, 409, 413, 415, 422, 429, 503)})
     def localize_frame(
         frame: Annotated[UploadFile, File(description="IR frame: PNG/TIFF (8/16-bit), JPEG, "
                                                       "DJI R-JPEG")],
@@ -219,7 +240,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         heading_deg: Annotated[float | None, Form(description="frame top edge heading, deg "
                                                               "clockwise from north")] = None,
         hfov_deg: Annotated[float | None, Form(description="horizontal field of view")] = None,
-        flight_id: Annotated[str | None, Form(description="record the fix in this flight")]
+        flight_id: Annotated[str | None, Form(description="record the fix in this flight",
+                                              json_schema_extra=FLIGHT_ID_SCHEMA)]
         = None,
         timestamp: Annotated[str | None, Form(description="ISO 8601 or epoch seconds")] = None,
         frame_id: Annotated[str | None, Form(description="id of the frame in its flight")]
@@ -233,11 +255,15 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                   "heading_deg": _finite("heading_deg", heading_deg),
                   "hfov_deg": _finite("hfov_deg", hfov_deg)}
         check_prior_fields(fields, "request")
+        owner = current_owner()
         if flight_id is not None:
             check_flight_id(flight_id)
+            store.check_flight_owner(flight_id, owner)
+        if frame_id is not None:
+            check_name(frame_id, "frame_id")
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
-        name = frame.filename or "frame"
+        name = check_name(frame.filename or "frame", "frame file name")
         prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading_deg, hfov_deg)
         if not ctx.covered(prior):
             raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
@@ -246,21 +272,24 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         out = ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
                                                      "flight_id": flight_id})
         if flight_id is not None:
-            store.put_fix(flight_id, fid, t, out)
+            store.put_fix(flight_id, fid, t, out, owner=owner)
         return out
 
     # --- flights -------------------------------------------------------------------------
 
     @app.get("/trajectory/{flight}", tags=["flights"], response_model=TrajectoryOut,
-             responses={404: ERRORS[404], 200: {"content": {
+             responses={404: ERRORS[404], 422: ERRORS[422], 200: {"content": {
                  "application/geo+json": {}, "application/gpx+xml": {}, "text/csv": {}}}})
-    def trajectory(flight: Annotated[str, Path(description="flight id")],
-                   format: Annotated[str, Query(description="json, geojson, gpx or csv")]
+    def trajectory(flight: Annotated[str, Path(description="flight id",
+                                               json_schema_extra=FLIGHT_ID_SCHEMA)],
+                   format: Annotated[str, Query(description="json, geojson, gpx or csv",
+                                                json_schema_extra=FORMAT_SCHEMA)]
                    = "json") -> Response:
         """A flight's fixes in timestamp order and the smoothed track (position, velocity,
         covariance)."""
+        check_flight_id(flight)
         store = ctx.store
-        if store is None or not store.flight_exists(flight):
+        if store is None or not store.flight_exists(flight, current_owner()):
             raise UnknownFlightError(f"no flight {flight[:80]!r}")
         if format not in FORMATS:
             raise InvalidParameterError(f"format {format[:20]!r} is not one of "
@@ -277,9 +306,11 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                              "track": [point_dict(p) for p in track.points]})
 
     @app.post("/flights/{flight}/frames", status_code=202, response_model=JobAccepted,
-              tags=["flights"], responses={k: ERRORS[k] for k in (413, 415, 422, 503)})
+              tags=["flights"], dependencies=[Depends(require_form)],
+              responses={k: ERRORS[k] for k in (400, 409, 413, 415, 422, 429, 503)})
     def upload_flight(
-        flight: Annotated[str, Path(description="flight id (created if new)")],
+        flight: Annotated[str, Path(description="flight id (created if new)",
+                                    json_schema_extra=FLIGHT_ID_SCHEMA)],
         files: Annotated[list[UploadFile], File(description="frames, zip archives of frames, "
                                                             "telemetry .csv/.json")] = [],  # noqa: B006
         telemetry: Annotated[UploadFile | None, File(description="telemetry CSV or JSON: file, "
@@ -296,6 +327,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         (202 + a job id; poll ``GET /jobs/{id}``)."""
         _, store = ctx.require_ready()
         check_flight_id(flight)
+        owner = current_owner()
+        store.check_flight_owner(flight, owner)
         defaults = {k: _finite(k, v) for k, v in (
             ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
             ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg))
@@ -310,7 +343,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             budget -= len(data)
             uploads.append(UploadedFile(up.filename or f"file{len(uploads)}", data))
         everything = expand_archives(uploads, settings.max_batch_bytes,
-                                     settings.max_batch_frames + 16)
+                                     max_member_bytes=settings.max_upload_bytes,
+                                     max_members=settings.max_batch_frames + 16)
         frames, tele_files = split_telemetry(everything)
         if not frames:
             raise InvalidParameterError("no frame in the upload (send files=@frame.png … or a "
@@ -337,23 +371,31 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise OutOfCoverageError(f"flight {flight!r}: the priors are outside every loaded "
                                      "reference (see GET /references)")
         job_id = uuid.uuid4().hex
-        store.create_job(job_id, flight, batch, defaults)
+        store.create_job(job_id, flight, batch, defaults, owner=owner)
         assert ctx.runner is not None
         ctx.runner.submit(job_id)
         return {"job_id": job_id, "flight_id": flight, "frames": len(batch),
                 "status_url": f"/jobs/{job_id}", "trajectory_url": f"/trajectory/{flight}"}
 
     @app.get("/jobs/{job_id}", response_model=JobOut, tags=["flights"],
-             responses={404: ERRORS[404]})
+             responses={404: ERRORS[404], 422: ERRORS[422]})
     def job(job_id: Annotated[str, Path(description="job id from the upload")]
             ) -> dict[str, Any]:
         """Progress of a flight upload."""
-        found = None if ctx.store is None else ctx.store.job(job_id)
+        found = None if ctx.store is None else ctx.store.job(job_id, current_owner())
         if found is None:
             raise UnknownJobError(f"no job {job_id[:80]!r}")
         return found
 
     return app
+
+
+def _own_job(ctx: ServiceContext, job_id: str | None) -> str | None:
+    """``job_id`` if the caller may see it (another API key's job id is not shown)."""
+    owner = current_owner()
+    if job_id is None or owner is None or ctx.store is None:
+        return job_id
+    return job_id if ctx.store.job(job_id, owner) is not None else None
 
 
 def _batch(frames: list[UploadedFile], rows: dict[str, TelemetryRow],

@@ -58,9 +58,10 @@ class ServiceContext:
     _stack: contextlib.ExitStack = field(default_factory=contextlib.ExitStack)
     _slots: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(1))
 
-    def open(self, extractor: FeatureExtractor | None = None) -> None:
+    def open(self, extractor: FeatureExtractor | None = None, *, start_jobs: bool = True) -> None:
         """Load the model, open every cache (checked against the model) and the database,
-        start the job runner (resuming unfinished jobs)."""
+        start the job runner (resuming unfinished jobs) unless ``start_jobs`` is False (a
+        start-up check must not process frames)."""
         s = self.settings
         self.config = engine_config(s)
         self._slots = threading.Semaphore(s.concurrency)
@@ -81,6 +82,8 @@ class ServiceContext:
             store.spatial_index()  # build the R-tree now, not on the first request
             self.references.append(Reference(name, store))
         self.store = self._stack.enter_context(Store(s.db))
+        if not start_jobs:
+            return
         self.runner = JobRunner(self.store, self.localize_bytes, accel_sigma=s.accel_sigma_mps2)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)

@@ -6,7 +6,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.store import FLIGHT_ID
+from service.trajectory import FORMATS
+
 StatusField = Literal["ok", "low_confidence", "no_match", "out_of_coverage"]
+#: JSON Schema of parameters the handlers validate themselves (friendlier messages than
+#: FastAPI's), so that the spec still says what is accepted.
+FLIGHT_ID_SCHEMA: dict[str, Any] = {"pattern": FLIGHT_ID.pattern}
+FORMAT_SCHEMA: dict[str, Any] = {"enum": list(FORMATS)}
 
 
 class Problem(BaseModel):
@@ -17,6 +24,7 @@ class Problem(BaseModel):
     status: int
     detail: str
     instance: str | None = None
+    request_id: str | None = Field(None, description="the request's X-Request-ID (for logs)")
 
 
 class FixOut(BaseModel):

@@ -11,9 +11,13 @@ Every option can also come from the environment (``IRFIX_CACHES``, ``IRFIX_DB``,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -71,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         from service.api.context import ServiceContext
 
         probe = ServiceContext(settings)  # fail fast (exit 2) on a bad model or cache
-        probe.open()
+        probe.open(start_jobs=False)
         extractor = probe.extractor
         probe.close()
         app = create_app(settings, extractor=extractor)
@@ -85,5 +89,25 @@ def run(args: argparse.Namespace) -> int:
             print(f"{PROG}: error: model {settings.model!r}: {exc}", file=sys.stderr)
             return 2
         raise
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False)
+    with _graceful_sigterm():
+        uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False,
+                    timeout_graceful_shutdown=SHUTDOWN_TIMEOUT_S)
     return 0
+
+
+SHUTDOWN_TIMEOUT_S = 30
+
+
+@contextlib.contextmanager
+def _graceful_sigterm() -> Iterator[None]:
+    """SIGTERM → uvicorn's graceful shutdown (in-flight requests answered, the job runner lets
+    its frame commit), then exit 0: uvicorn re-raises the signal once done, and this handler
+    takes it instead of the default one that would kill the process (status 143)."""
+    def stopped(signum: int, frame: FrameType | None) -> None:
+        log.info("stopped by SIGTERM after a graceful shutdown")
+
+    previous = signal.signal(signal.SIGTERM, stopped)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

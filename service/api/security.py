@@ -1,0 +1,225 @@
+"""Access control: optional API keys, per-key ownership of flights and jobs, CORS.
+
+Keys come from ``IRFIX_API_KEYS`` (a JSON list of ``NAME=KEY`` or bare ``KEY`` entries) and/or
+``IRFIX_API_KEYS_FILE`` (one entry a line, ``#`` comments). With no key configured the API is
+open (single tenant). With keys, every request but ``GET /health`` (and ``/metrics`` when
+``metrics_public``) must send one as ``X-API-Key: KEY`` or ``Authorization: Bearer KEY``;
+otherwise 401 problem+json with ``WWW-Authenticate``.
+
+* A key is compared as its SHA-256 digest with ``hmac.compare_digest`` against *every*
+  configured key (no early exit, equal-length inputs), and only digests are kept in memory.
+* Neither the key nor its digest is ever logged: a key is known by its *name* — the ``NAME``
+  of ``NAME=KEY``, else ``key-`` + 12 hex of its SHA-256. The name is the owner stored on the
+  flights and jobs the key creates; another key gets 404 for them (ids do not leak).
+* CORS is off (no ``Access-Control-Allow-Origin`` at all) unless ``cors_origins`` lists origins.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import hashlib
+import hmac
+import logging
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.responses import JSONResponse
+from starlette.middleware.cors import CORSMiddleware
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.api.observability import KEY_NAME_SCOPE, current_request_id
+from service.errors import HTTP_STATUS, ConfigurationError, UnauthorizedError, problem_type
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+KEY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+MIN_KEY_CHARS = 16
+MAX_KEY_CHARS = 1024
+PUBLIC_PATHS = frozenset({"/health"})
+CHALLENGE = 'Bearer realm="irfix"'
+SCHEMES: dict[str, dict[str, Any]] = {
+    "ApiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
+                     "description": "An API key of the server (IRFIX_API_KEYS or "
+                                    "IRFIX_API_KEYS_FILE). Needed only when keys are "
+                                    "configured; each key sees only its own flights and jobs."},
+    "BearerKey": {"type": "http", "scheme": "bearer",
+                  "description": "The same API key as `Authorization: Bearer KEY`."},
+}
+
+OWNER: contextvars.ContextVar[str | None] = contextvars.ContextVar("irfix_owner", default=None)
+
+
+def current_owner() -> str | None:
+    """The name of the request's API key (None when the server has no keys)."""
+    return OWNER.get()
+
+
+def _digest(key: str) -> bytes:
+    return hashlib.sha256(key.encode("utf-8")).digest()
+
+
+@dataclass(frozen=True)
+class ApiKey:
+    """A configured key: its name (the owner recorded on flights and jobs) and digest."""
+
+    name: str
+    digest: bytes = field(repr=False)
+
+
+def parse_key(entry: str, where: str) -> ApiKey:
+    """``NAME=KEY`` or a bare ``KEY``. Errors name the entry's position, never its text."""
+    entry = entry.strip()
+    name, sep, key = entry.partition("=")
+    if not (sep and key and KEY_NAME.match(name)):
+        name, key = "", entry
+    if not MIN_KEY_CHARS <= len(key) <= MAX_KEY_CHARS or not key.isprintable() or any(
+            c.isspace() for c in key):
+        raise ConfigurationError(
+            f"{where}: an API key must be {MIN_KEY_CHARS}–{MAX_KEY_CHARS} printable "
+            "characters without spaces (write entries as NAME=KEY)")
+    digest = _digest(key)
+    return ApiKey(name or f"key-{digest.hex()[:12]}", digest)
+
+
+def _file_entries(path: Path) -> list[tuple[str, str]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigurationError(f"api_keys_file {path}: cannot read it: "
+                                 f"{type(exc).__name__}") from exc
+    return [(line, f"api_keys_file {path} line {i}") for i, line in
+            enumerate(text.splitlines(), 1) if line.strip() and not line.lstrip().startswith("#")]
+
+
+class KeyRing:
+    """The configured keys; ``authenticate`` maps a presented key to its ``ApiKey``."""
+
+    def __init__(self, keys: Iterable[ApiKey]) -> None:
+        self.keys = tuple(keys)
+        names = [k.name for k in self.keys]
+        if len(set(names)) != len(names):
+            raise ConfigurationError("two API keys have the same name")
+        if len({k.digest for k in self.keys}) != len(self.keys):
+            raise ConfigurationError("the same API key is configured twice")
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> KeyRing:
+        entries = [(s.get_secret_value(), f"IRFIX_API_KEYS entry {i}")
+                   for i, s in enumerate(settings.api_keys, 1)]
+        if settings.api_keys_file is not None:
+            entries += _file_entries(settings.api_keys_file)
+        return cls(parse_key(text, where) for text, where in entries)
+
+    def __bool__(self) -> bool:
+        return bool(self.keys)
+
+    def authenticate(self, presented: str) -> ApiKey | None:
+        """The key whose digest equals the presented key's, comparing against all keys."""
+        digest = _digest(presented)
+        found = None
+        for key in self.keys:
+            same = hmac.compare_digest(digest, key.digest)
+            found = key if same else found
+        return found
+
+
+def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> str | None:
+    """``X-API-Key``, else the token of ``Authorization: Bearer``."""
+    api_key = bearer = None
+    for name, value in headers:
+        lname = name.lower()
+        if lname == b"x-api-key" and api_key is None:
+            api_key = value.decode("latin-1").strip()
+        elif lname == b"authorization" and bearer is None:
+            scheme, _, token = value.decode("latin-1").strip().partition(" ")
+            if scheme.lower() == "bearer":
+                bearer = token.strip()
+    key = api_key or bearer
+    return key[:MAX_KEY_CHARS + 1] if key else None
+
+
+def unauthorized(path: str, detail: str, invalid: bool) -> JSONResponse:
+    challenge = CHALLENGE + (', error="invalid_token"' if invalid else "")
+    status, title = HTTP_STATUS[UnauthorizedError]
+    return JSONResponse({"type": problem_type(UnauthorizedError()), "title": title,
+                         "status": status, "detail": detail, "instance": path,
+                         "request_id": current_request_id()}, status_code=status,
+                        media_type="application/problem+json",
+                        headers={"WWW-Authenticate": challenge})
+
+
+class ApiKeyAuth:
+    """Refuse requests without a configured key (401); record the key's name as the owner."""
+
+    def __init__(self, app: ASGIApp, ring: KeyRing, public: frozenset[str]) -> None:
+        self.app = app
+        self.ring = ring
+        self.public = public
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in self.public:
+            OWNER.set(None)
+            await self.app(scope, receive, send)
+            return
+        presented = presented_key(scope.get("headers") or [])
+        key = self.ring.authenticate(presented) if presented else None
+        if key is None:
+            why = "unknown API key" if presented else "no API key"
+            log.warning("refused %s %s: %s", scope["method"], scope["path"][:200], why)
+            resp = unauthorized(scope["path"], f"{why}: send X-API-Key: KEY or "
+                                "Authorization: Bearer KEY", invalid=bool(presented))
+            await resp(scope, receive, send)
+            return
+        OWNER.set(key.name)
+        scope[KEY_NAME_SCOPE] = key.name
+        await self.app(scope, receive, send)
+
+
+def document(app: FastAPI, public: Iterable[str]) -> None:
+    """Add the security schemes, the requirement and a 401 response to the OpenAPI."""
+    build = app.openapi
+    public = frozenset(public)
+
+    def openapi() -> dict[str, Any]:
+        spec = build()
+        components = spec.setdefault("components", {})
+        if "securitySchemes" in components:
+            return spec
+        components["securitySchemes"] = SCHEMES
+        spec["security"] = [{name: []} for name in SCHEMES]
+        for path, ops in spec.get("paths", {}).items():
+            for op in ops.values():
+                if path in public:
+                    op["security"] = []
+                    continue
+                op.setdefault("responses", {})["401"] = {
+                    "description": "missing or unknown API key (when keys are configured)",
+                    "content": {"application/problem+json": {
+                        "schema": {"$ref": "#/components/schemas/Problem"}}}}
+        return spec
+
+    setattr(app, "openapi", openapi)  # noqa: B010 (FastAPI's documented override)
+
+
+def install_security(app: FastAPI, settings: Settings) -> KeyRing:
+    """API-key middleware (when keys are configured), CORS (when origins are), OpenAPI
+    security. Call it after the app's own middleware and before ``install_observability``."""
+    ring = KeyRing.from_settings(settings)
+    public = PUBLIC_PATHS | ({"/metrics"} if settings.metrics_public else set())
+    if ring:
+        app.add_middleware(ApiKeyAuth, ring=ring, public=frozenset(public))
+        log.info("API keys required (%d configured: %s)", len(ring.keys),
+                 ", ".join(k.name for k in ring.keys))
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins),
+                           allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "X-API-Key", "Content-Type",
+                                          "X-Request-ID"],
+                           expose_headers=["X-Request-ID"], max_age=600)
+    document(app, PUBLIC_PATHS)
+    return ring
