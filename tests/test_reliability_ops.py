@@ -79,7 +79,7 @@ def test_an_insane_request_id_is_replaced(client: TestClient, bad: str) -> None:
 def test_problem_bodies_carry_the_request_id(client: TestClient, world: dict[str, Any],
                                              tmp_path: Path) -> None:
     def boom() -> None:
-        raise RuntimeError("bug")
+        raise RuntimeError("bug in /usr/lib/secret/path.py line 42")
 
     client.app.add_api_route("/boom", boom)  # type: ignore[attr-defined]
     for method, path, status in (("GET", "/jobs/nope", 404), ("GET", "/nowhere", 404),
@@ -88,6 +88,8 @@ def test_problem_bodies_carry_the_request_id(client: TestClient, world: dict[str
         r = client.request(method, path, headers={"X-Request-ID": f"rid-{status}"})
         is_problem(r, status)
         assert r.json()["request_id"] == r.headers["x-request-id"] == f"rid-{status}", path
+        if status == 500:  # library internals stay in the log, not in the answer
+            assert "secret" not in r.text and "server log" in r.json()["detail"]
     r = client.post("/localize", data={"lat": "95", "lon": "0"},
                     files={"frame": ("f.png", frame_png(world, 480, 400))})
     is_problem(r, 422)
