@@ -199,10 +199,15 @@ def decode_image(data: bytes, name: str = "upload", *, max_pixels: int = MAX_PIX
             return _check(raw, name), "rjpeg"
     img: NDArray[np.generic] | None = None
     how = "opencv"
-    decoded = _opencv_decode(data, name) if kind else None
-    if decoded is not None and not (decoded.ndim == 3 and decoded.shape[2] > 4):
-        img = _opencv_rgb(decoded)
-    elif kind in ("", "tiff"):  # PNG and JPEG are OpenCV's: only TIFF and others go to GDAL
+    if kind == "tiff":
+        # GDAL first: OpenCV 5 decodes some multi-band (e.g. 3- or 4-band uint16) TIFFs as one
+        # band without complaint; OpenCV stays the fallback for what GDAL refuses
+        img, how = _bytes_from_rasterio(data, name, max_pixels), "rasterio"
+    if img is None and kind:
+        decoded = _opencv_decode(data, name)
+        if decoded is not None and not (decoded.ndim == 3 and decoded.shape[2] > 4):
+            img, how = _opencv_rgb(decoded), "opencv"
+    if img is None and not kind:  # a format with no parsed header: GDAL only (GTiff, JP2)
         img, how = _bytes_from_rasterio(data, name, max_pixels), "rasterio"
     if img is None and header is not None:
         raise ImageReadError(f"{name}: truncated or corrupt {kind.upper()} (its "

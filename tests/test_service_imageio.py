@@ -27,7 +27,23 @@ def test_formats(ext: str, dtype: type) -> None:
     img = (np.arange(64 * 80).reshape(64, 80) % 251).astype(dtype) * (100 if dtype == np.uint16
                                                                        else 1)
     out, how = decode_image(encoded(ext, img), f"x{ext}")
-    assert out.shape == (64, 80) and out.dtype == dtype and how == "opencv"
+    assert out.shape == (64, 80) and out.dtype == dtype
+    assert how == ("rasterio" if ext == ".tif" else "opencv")
+    assert ext == ".jpg" or np.array_equal(out, img)  # JPEG is lossy
+
+
+@pytest.mark.parametrize("bands", [1, 3, 4, 5])
+def test_multiband_uint16_tiff_keeps_its_bands(bands: int) -> None:
+    from rasterio.io import MemoryFile
+
+    arr = np.random.default_rng(bands).integers(0, 4000, (bands, 64, 80)).astype(np.uint16)
+    with MemoryFile() as mem:
+        with mem.open(driver="GTiff", width=80, height=64, count=bands, dtype="uint16") as ds:
+            ds.write(arr)
+        data = mem.read()
+    out, how = decode_image(data, "rgbn.tif")
+    want = arr[0] if bands == 1 else np.moveaxis(arr[:4], 0, -1)  # at most 4 bands are kept
+    assert how == "rasterio" and np.array_equal(out, want)
 
 
 def test_float_geotiff_goes_through_rasterio() -> None:
