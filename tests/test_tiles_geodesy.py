@@ -41,6 +41,11 @@ def test_utm_epsg() -> None:
     assert utm_epsg(151.2, -33.9) == 32756
     assert utm_epsg(-180.0, 10.0) == 32601
     assert utm_epsg(180.0, 10.0) == 32660
+    assert utm_epsg(5.32, 60.39) == 32632  # Bergen: zone 32V is widened west to 3° E
+    assert utm_epsg(2.9, 60.0) == 32631 and utm_epsg(5.32, 55.9) == 32631
+    assert utm_epsg(15.6, 78.2) == 32633  # Longyearbyen, Svalbard: 33X
+    assert utm_epsg(8.9, 79.0) == 32631 and utm_epsg(25.0, 80.0) == 32635
+    assert utm_epsg(40.0, 80.0) == 32637 and utm_epsg(15.6, 71.9) == 32633
     with pytest.raises(ValueError):
         utm_epsg(200.0, 0.0)
 

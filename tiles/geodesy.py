@@ -49,10 +49,16 @@ def crs_string(crs: pyproj.CRS) -> str:
 
 
 def utm_epsg(lon: float, lat: float) -> int:
-    """EPSG code of the WGS 84 / UTM zone containing (lon, lat) (no Norway/Svalbard exceptions)."""
+    """EPSG code of the WGS 84 / UTM zone containing (lon, lat), with the standard exceptions:
+    zone 32V widened over south-west Norway (56–64° N, 3–12° E) and zones 31X/33X/35X/37X over
+    Svalbard (72–84° N, 0–42° E)."""
     if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
         raise ValueError(f"not a longitude/latitude: ({lon}, {lat})")
     zone = min(int((lon + 180.0) // 6.0) + 1, 60)
+    if 56.0 <= lat < 64.0 and 3.0 <= lon < 12.0:
+        zone = 32
+    elif 72.0 <= lat <= 84.0 and 0.0 <= lon < 42.0:
+        zone = 31 if lon < 9.0 else 33 if lon < 21.0 else 35 if lon < 33.0 else 37
     return (32600 if lat >= 0 else 32700) + zone
 
 
