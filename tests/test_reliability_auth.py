@@ -20,6 +20,7 @@ from fastapi.testclient import TestClient
 import service.api.security as security
 from service.api import create_app
 from service.api.app import create_app as create_app_fn
+from service.api.live import LiveServer
 from service.api.observability import JsonFormatter
 from service.api.security import KeyRing, parse_key, presented_key
 from service.errors import ConfigurationError
@@ -27,7 +28,6 @@ from service.settings import Settings
 from service.store import NewFrame, Store
 from tests.test_service_api import frame_png, is_problem, latlon, path_frames, wait_job
 from tests.test_service_api import world as world  # the module-scoped fixture
-from tests.test_service_e2e import LiveServer
 
 KEY_A = "alice-k3y-0123456789abcdef"
 KEY_B = "bob-k3y-fedcba9876543210xyz"

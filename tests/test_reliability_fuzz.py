@@ -15,7 +15,8 @@ from fastapi import FastAPI
 from pydantic import BaseModel
 
 from service.api import create_app
-from service.api.fuzz import LiveServer, format_table, fuzz
+from service.api.fuzz import format_table, fuzz
+from service.api.live import LiveServer
 from service.settings import Settings
 from tests.conftest import REPO
 from tests.conftest_tiles import utm_geotiff

@@ -4,7 +4,6 @@ queue is full. The longer run is ``irfix load`` (docs/RELIABILITY.md §4)."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -16,6 +15,7 @@ import pytest
 import service.api.context as context_module
 from service.api import create_app
 from service.api.limits import Admission, heavy_request
+from service.api.live import LiveServer
 from service.cli import main
 from service.commands.load import build_reference, load, multipart, synthetic_positions
 from service.settings import Settings
@@ -28,33 +28,6 @@ uvicorn = pytest.importorskip("uvicorn")
 def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     cache, grey = build_reference(tmp_path_factory.mktemp("load"))
     return {"cache": cache, "grey": grey}
-
-
-class LiveServer:
-    """uvicorn in a thread on an ephemeral loopback port (the app stays inspectable)."""
-
-    def __init__(self, app: Any) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
-                                                    access_log=False))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
-                                       daemon=True)
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
-        self.sock.close()
 
 
 class Gauge:

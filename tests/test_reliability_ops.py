@@ -17,11 +17,11 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.api import create_app
+from service.api.live import LiveServer
 from service.api.observability import JsonFormatter, configure_logging, request_id_from
 from service.settings import Settings
 from tests.test_service_api import frame_png, is_problem, latlon, path_frames, wait_job
 from tests.test_service_api import world as world  # the module-scoped fixture
-from tests.test_service_e2e import LiveServer
 
 KEY = "ops-key-0123456789abcdef"
 

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import statistics
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,6 +30,7 @@ from affine import Affine
 from models.registry import DEFAULT_MODEL, MODELS
 from service.api import create_app
 from service.api.context import load_extractor
+from service.api.live import LiveServer
 from service.settings import Settings
 from tests.conftest_tiles import write_geotiff
 from tiles.extract import FeatureExtractor
@@ -64,33 +63,6 @@ def need(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"real data not present: {path}")
     return path
-
-
-class LiveServer:
-    """uvicorn in a thread on an ephemeral loopback port."""
-
-    def __init__(self, app: Any) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        config = uvicorn.Config(app, log_level="warning", access_log=False)
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
-                                       daemon=True)
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
-        self.sock.close()
 
 
 def geotiff_from_rgb(path: Path, rgb: np.ndarray, gsd_m: float) -> Path:

@@ -3,7 +3,8 @@
 and every response is checked: never a 5xx, a documented status code, a documented content
 type and a body that validates against the documented schema.
 
-    from service.api.fuzz import fuzz, synthetic_cache, LiveServer
+    from service.api.fuzz import fuzz, synthetic_cache
+    from service.api.live import LiveServer
     with LiveServer(create_app(settings, extractor=SiftExtractor())) as live:
         report = fuzz(live.url, Path("openapi.yaml"), examples=2000)
 
@@ -14,9 +15,6 @@ fuzz run needs no real data (``irfix fuzz`` without ``--url`` serves one).
 from __future__ import annotations
 
 import logging
-import socket
-import threading
-import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -52,36 +50,6 @@ class OperationReport:
             self.failures += 1
             if len(self.samples) < keep:
                 self.samples.append(failure)
-
-
-class LiveServer:
-    """uvicorn serving ``app`` in a thread on an ephemeral loopback port."""
-
-    def __init__(self, app: Any, start_timeout_s: float = 60.0) -> None:
-        import uvicorn
-
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
-                                       daemon=True)
-        self.start_timeout_s = start_timeout_s
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + self.start_timeout_s
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                self.sock.close()
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
-        self.sock.close()
 
 
 def _texture(height: int, width: int, seed: int) -> np.ndarray:

@@ -49,7 +49,8 @@ def _error(msg: str) -> int:
 def _run_local(args: argparse.Namespace) -> tuple[list[Any], float]:
     """Serve a synthetic reference on loopback and fuzz it."""
     from service.api import create_app
-    from service.api.fuzz import LiveServer, fuzz, synthetic_cache
+    from service.api.fuzz import fuzz, synthetic_cache
+    from service.api.live import LiveServer
     from service.settings import Settings
     from tiles.extract import SiftExtractor
 
