@@ -194,3 +194,29 @@ def test_tiny_real_stage2_run_and_resume(shared_data: Path, tmp_path: Path) -> N
     mtime = last.stat().st_mtime
     stage2.run(shared_data, start, out, cfg, progress=False, images=small)  # done: not redone
     assert last.stat().st_mtime == mtime
+
+
+def _bench_json(path: Path, f1s: dict[str, float]) -> Path:
+    rows = [{"method": m, "budget": b, "dataset": d, "viewpoint": v, "f1": f}
+            for m, f in f1s.items() for b in (2048, 6144) for v in (0.0, 30.0, 45.0)
+            for d in ("all", "nirvis_rs")]
+    path.write_text(json.dumps({"benchmark": "matching", "split": "test", "rows": rows}))
+    return path
+
+
+def test_report_table_and_best_iteration(tmp_path: Path) -> None:
+    from training import report
+
+    a = _bench_json(tmp_path / "a.json", {"llfe:iter0": 0.30, "llfe:iter1": 0.40, "sift": 0.9})
+    b = _bench_json(tmp_path / "b.json", {"llfe:iter2": 0.35, "llfe:iter1": 0.0})
+    rows = report.load_rows([a, b])
+    assert report.best_iteration(rows) == ("llfe:iter1", pytest.approx(0.40))  # first file wins
+    md = report.table(rows)
+    lines = md.splitlines()
+    assert [ln.split(" | ")[0] for ln in lines[2:]] == ["| llfe:iter0", "| llfe:iter1",
+                                                       "| llfe:iter2", "| sift"]
+    assert "0.40/0.40/0.40" in lines[3]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"benchmark": "localization", "split": "test", "rows": []}))
+    assert report.main([str(bad)]) == 2
+    assert report.main([str(a)]) == 0
