@@ -28,7 +28,12 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
+        # default: stage 1 + five stage-2 iterations (models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
+                  "bea54c8c38e3091710336dd3bcf65259099ba38d65af66153388e1c32d58e54b",
+                  "llfe-fast"),
+        # the stage-1 model it was fine-tuned from, kept for comparison and old caches
+        ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",
                   "b9b8c3aaf07d7cab89082d74796907bb780b1c848f32fd105728fdc03c0c8c6c",
                   "llfe-fast"),
     )
