@@ -8,7 +8,6 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import rasterio
@@ -16,6 +15,8 @@ from affine import Affine
 from numpy.typing import NDArray
 from rasterio.enums import ColorInterp
 from rasterio.errors import NotGeoreferencedWarning
+
+from tiles.synthetic import texture as textured
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 GEOTIFF_DIR = SHARED_DATA / "geotiff"
@@ -27,23 +28,6 @@ def real_file(relative: str) -> Path:
     if not path.exists():
         pytest.skip(f"real data not present: {path}")
     return path
-
-
-def textured(height: int, width: int, bands: int = 3, dtype: str = "uint8",
-             seed: int = 0) -> NDArray[np.generic]:
-    """(bands, H, W) image with multi-scale texture and blobs, so detectors find corners."""
-    rng = np.random.default_rng(seed)
-    img = np.zeros((height, width), np.float32)
-    for sigma, weight in ((1.5, 0.3), (4.0, 0.5), (12.0, 1.0)):
-        noise = rng.standard_normal((height, width)).astype(np.float32)
-        img += weight * cv2.GaussianBlur(noise, (0, 0), sigma) * sigma
-    for _ in range(max(height * width // 4000, 4)):
-        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
-        cv2.circle(img, (x, y), int(rng.integers(3, 12)), float(rng.uniform(-3, 3)), -1)
-    img = (img - img.min()) / max(float(np.ptp(img)), 1e-6)
-    top = 255 if dtype == "uint8" else 4000
-    out = np.stack([img * (0.8 + 0.1 * b) for b in range(bands)], axis=0)
-    return np.clip(out * top, 0, top).astype(dtype)
 
 
 def write_geotiff(path: Path, data: NDArray[np.generic], *, crs: str | None,

@@ -21,8 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 log = logging.getLogger(__name__)
 
 CHECK_NAMES = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
@@ -52,23 +50,6 @@ class OperationReport:
                 self.samples.append(failure)
 
 
-def _texture(height: int, width: int, seed: int) -> np.ndarray:
-    """(3, H, W) uint8 multi-scale texture with blobs (corners for SIFT), no zero pixel."""
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    img = np.zeros((height, width), np.float32)
-    for sigma, weight in ((1.5, 0.3), (4.0, 0.5), (12.0, 1.0)):
-        noise = rng.standard_normal((height, width)).astype(np.float32)
-        img += weight * cv2.GaussianBlur(noise, (0, 0), sigma) * sigma
-    for _ in range(max(height * width // 4000, 4)):
-        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
-        cv2.circle(img, (x, y), int(rng.integers(3, 12)), float(rng.uniform(-3, 3)), -1)
-    img = (img - img.min()) / max(float(np.ptp(img)), 1e-6)
-    out = np.stack([img * (0.8 + 0.1 * b) for b in range(3)], axis=0)
-    return np.clip(out * 255, 1, 255).astype(np.uint8)
-
-
 def synthetic_cache(directory: Path, *, height: int = 512, width: int = 640,
                     gsd_m: float = 0.5, seed: int = 5) -> Path:
     """Write a small textured UTM GeoTIFF under ``directory`` and index it with SIFT; the
@@ -79,10 +60,11 @@ def synthetic_cache(directory: Path, *, height: int = 512, width: int = 640,
 
     from tiles.extract import SiftExtractor
     from tiles.index import IndexSettings, build_index
+    from tiles.synthetic import texture
 
     directory.mkdir(parents=True, exist_ok=True)
     tif = directory / "reference.tif"
-    data = _texture(height, width, seed)
+    data = texture(height, width, seed=seed, floor=1)
     profile = {"driver": "GTiff", "width": width, "height": height, "count": 3,
                "dtype": "uint8", "crs": SYNTH_CRS, "tiled": True, "blockxsize": 256,
                "blockysize": 256,

@@ -82,18 +82,11 @@ def register(subparsers: Any) -> None:
 # --- synthetic reference and frames -----------------------------------------------------------
 
 
-def texture(height: int, width: int, seed: int) -> NDArray[np.uint8]:
-    """Grey multi-scale noise with blobs: corners at every scale, no repeats."""
-    rng = np.random.default_rng(seed)
-    img = np.zeros((height, width), np.float32)
-    for sigma, weight in ((1.5, 0.3), (4.0, 0.5), (12.0, 1.0)):
-        noise = rng.standard_normal((height, width)).astype(np.float32)
-        img += weight * sigma * cv2.GaussianBlur(noise, (0, 0), sigma)
-    for _ in range(height * width // 4000):
-        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
-        cv2.circle(img, (x, y), int(rng.integers(3, 12)), float(rng.uniform(-3, 3)), -1)
-    img = (img - img.min()) / max(float(np.ptp(img)), 1e-6)
-    return np.clip(1 + img * 254, 1, 255).astype(np.uint8)
+def reference_grey(seed: int) -> NDArray[np.uint8]:
+    """The synthetic reference's grey pixels (no 0: that is its nodata)."""
+    from tiles.synthetic import texture
+
+    return np.asarray(texture(REF_H, REF_W, bands=3, seed=seed, floor=1)[2], np.uint8)  # ×1.0
 
 
 def write_reference(path: Path, grey: NDArray[np.uint8]) -> Path:
@@ -116,7 +109,7 @@ def build_reference(workdir: Path, seed: int = 0) -> tuple[Path, NDArray[np.uint
     from tiles.extract import SiftExtractor
     from tiles.index import IndexSettings, build_index
 
-    grey = texture(REF_H, REF_W, seed)
+    grey = reference_grey(seed)
     tif = write_reference(workdir / "reference.tif", grey)
     build_index(tif, workdir / "cache", SiftExtractor(), IndexSettings(tile_px=256,
                                                                        overlap_px=32))
@@ -607,7 +600,7 @@ def run(args: argparse.Namespace) -> int:
             refs = get_json(args.url, "/references", args.api_key)
             if not refs:
                 raise RuntimeError(f"{args.url} has no reference loaded")
-            grey = texture(REF_H, REF_W, args.seed)
+            grey = reference_grey(args.seed)
             position = remote_positions(refs[0]["lonlat_bounds"], grey, args.flights,
                                         args.frame_px, args.seed)
             result = load(args.url, args.clients, args.frames, args.flights, position, args.seed,
