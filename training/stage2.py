@@ -345,6 +345,8 @@ def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
     """
     import time
 
+    import torch
+
     from models.runtime import load_model
     from training.stage1 import TrainConfig, pick_device, train
 
@@ -391,8 +393,6 @@ def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
         ckpt = train(data_root / "train", it, tcfg, resume=True, device=pick_device(),
                      progress=progress, sampler=sampler, init=prev)
         _export(ckpt, out_dir / f"iter{k}.onnx", cfg.net)
-        import torch
-
         steps = int(torch.load(ckpt, map_location="cpu", weights_only=False)["step"])
         record = {"iteration": k, "labelled_with": onnx_prev.name, "steps": steps,
                   "minutes": round((time.monotonic() - t0) / 60, 1), "labels": stats,

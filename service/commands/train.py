@@ -50,6 +50,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s2.set_defaults(handler=run_stage2)
 
 
+def _input_error(data: Path, subdirs: tuple[str, ...], out: Path) -> str | None:
+    """What is wrong with the data root or the run directory (None: nothing; OUT is created)."""
+    for sub in subdirs:
+        if not (data / sub).is_dir():
+            return f"{data / sub} is not a directory"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create {out}: {exc}"
+    return None
+
+
 def run_stage1(args: argparse.Namespace) -> int:
     try:
         from training.stage1 import TrainConfig, pick_device, train
@@ -63,18 +75,14 @@ def run_stage1(args: argparse.Namespace) -> int:
         print(f"irfix train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
               file=sys.stderr)
         return 2
-    for sub in ("naip_ca", "hit_uav_thermal", "srif_nighttime_vis_thermal"):
-        if not (args.data / sub).is_dir():
-            print(f"irfix train: error: {args.data / sub} is not a directory", file=sys.stderr)
-            return 2
+    error = _input_error(args.data, ("naip_ca", "hit_uav_thermal",
+                                     "srif_nighttime_vis_thermal"), args.out)
+    if error:
+        print(f"irfix train: error: {error}", file=sys.stderr)
+        return 2
     cfg = TrainConfig(net=args.net, steps=args.steps, batch_pairs=args.batch_pairs,
                       crop_px=args.crop, lr=args.lr, seed=args.seed,
                       max_minutes=args.max_minutes)
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"irfix train: error: cannot create {args.out}: {exc}", file=sys.stderr)
-        return 2
     path = train(args.data, args.out, cfg, resume=args.resume, device=pick_device(args.device))
     print(path)
     return 0
@@ -93,14 +101,14 @@ def run_stage2(args: argparse.Namespace) -> int:
     if not args.start.is_file():
         print(f"irfix train: error: --from {args.start} is not a file", file=sys.stderr)
         return 2
-    for sub in ("train/naip_ca", "train/hit_uav_thermal", "train/srif_nighttime_vis_thermal",
-                "cross_modal"):
-        if not (args.data / sub).is_dir():
-            print(f"irfix train: error: {args.data / sub} is not a directory", file=sys.stderr)
-            return 2
     if args.iterations < 1 or args.steps_per_iteration < 1:
         print("irfix train: error: --iterations and --steps-per-iteration must be >= 1",
               file=sys.stderr)
+        return 2
+    error = _input_error(args.data, ("train/naip_ca", "train/hit_uav_thermal",
+                                     "train/srif_nighttime_vis_thermal", "cross_modal"), args.out)
+    if error:
+        print(f"irfix train: error: {error}", file=sys.stderr)
         return 2
     import torch
 
@@ -111,11 +119,6 @@ def run_stage2(args: argparse.Namespace) -> int:
                        batch_pairs=args.batch_pairs, crop_px=args.crop, lr=args.lr,
                        seed=args.seed, max_minutes=args.max_minutes,
                        max_pairs=max(0, args.limit_pairs))
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"irfix train: error: cannot create {args.out}: {exc}", file=sys.stderr)
-        return 2
     path = run(args.data, args.start, args.out, cfg)
     summary = (args.out / "summary.json").read_text()
     import json
