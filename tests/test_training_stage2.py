@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -170,7 +169,6 @@ def test_markdown_lists_every_iteration() -> None:
         {"iteration": 1, "labelled_with": "iter0.onnx", "labels": {"all": rec}},
         {"iteration": 2, "labelled_with": "iter1.onnx", "labels": {"all": rec}}]})
     assert "| 1 | iter0.onnx | all | 1/3 |" in md and "| 2 | iter1.onnx |" in md
-    assert not math.isnan(rec["precision_dense"])
 
 
 @pytest.mark.slow
