@@ -4,7 +4,8 @@ Stages, each a pure function with frozen dataclasses between them:
 
 1. ``prepare_frame`` — rescale the frame to the reference GSD when altitude and field of view
    are known, then rotate it north-up for a heading hypothesis (``heading_deg`` when given,
-   else 0/90/180/270°);
+   else every 45°, the 90° ones first: the model tolerates about ±30° of rotation, see
+   ``models.rotation``);
 2. extraction — any ``tiles.extract.FeatureExtractor`` (LLFE on onnxruntime, or SIFT);
 3. ``candidate_tiles`` / ``gather_reference`` — the tiles of a reference cache around the prior
    (radius from ``prior_sigma_m``), merged into one feature set in working-frame pixels, each
@@ -36,6 +37,7 @@ from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography
 from models.match import MatchConfig, match_features
+from models.rotation import ROTATIONS_45, rotate_image
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
@@ -84,7 +86,7 @@ class EngineConfig:
     confident_inliers: int = 25
     confident_inlier_ratio: float = 0.08
     early_accept_inliers: int = 60
-    rotations_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    rotations_deg: tuple[float, ...] = ROTATIONS_45
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -190,12 +192,6 @@ def frame_gsd_m(width_px: int, altitude_m: float, hfov_deg: float) -> float:
     return 2.0 * altitude_m * math.tan(math.radians(hfov_deg) / 2.0) / width_px
 
 
-def _corner_affine_to_index(m: Matrix) -> Matrix:
-    """An affine in corner-origin coordinates → the same map in OpenCV's pixel-centre indices."""
-    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)
-    return np.linalg.inv(t) @ m @ t
-
-
 def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
                   rotation_deg: float, max_side_px: int = 2048) -> PreparedFrame:
     """Rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) and rotate the image
@@ -212,27 +208,9 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
         out = cv2.resize(out, (nw, nh), interpolation=interp)
         m = np.diag([nw / w, nh / h, 1.0])
-    valid: NDArray[np.bool_] | None = None
-    angle = rotation_deg % 360.0
-    if angle > 1e-6:
-        ph, pw = out.shape[:2]
-        theta = math.radians(angle)
-        c, s = math.cos(theta), math.sin(theta)
-        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float64)  # clockwise, y down
-        corners = np.array([[0, 0, 1], [pw, 0, 1], [pw, ph, 1], [0, ph, 1]], np.float64)
-        centred = np.array([[1, 0, -pw / 2], [0, 1, -ph / 2], [0, 0, 1]], np.float64)
-        moved = (rot @ centred @ corners.T)[:2]
-        nw = math.ceil(float(np.ptp(moved[0])) - 1e-6)
-        nh = math.ceil(float(np.ptp(moved[1])) - 1e-6)
-        r = np.array([[1, 0, nw / 2], [0, 1, nh / 2], [0, 0, 1]], np.float64) @ rot @ centred
-        mi = _corner_affine_to_index(r)[:2]
-        out = cv2.warpAffine(out, mi, (nw, nh), flags=cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        ones = np.ones((ph, pw), np.uint8)
-        valid = cv2.warpAffine(ones, mi, (nw, nh), flags=cv2.INTER_NEAREST,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-        m = r @ m
-    return PreparedFrame(out, valid, m, (w, h), angle, float(scale))
+    turned = rotate_image(out, rotation_deg)
+    return PreparedFrame(turned.image, turned.valid, turned.from_original @ m, (w, h),
+                         turned.rotation_deg, float(scale))
 
 
 def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -45,6 +45,11 @@ class Settings(BaseSettings):
     min_inliers: int = Field(default=12, ge=4, description="fewer inliers: no_match")
     confident_inliers: int = Field(default=25, ge=4,
                                    description="fewer inliers: low_confidence")
+    rotation_step_deg: int = Field(
+        default=45, gt=0, le=360,
+        description="frames without heading_deg are tried under rotations this far apart (the "
+                    "90° multiples first, stopping at a clear match); the model tolerates about "
+                    "±30° of residual rotation; must divide 360")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,
@@ -64,3 +69,10 @@ class Settings(BaseSettings):
         default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
     log_format: Literal["text", "json"] = Field(
         default="text", description="log lines: text, or JSON lines (one object a line)")
+
+    @field_validator("rotation_step_deg")
+    @classmethod
+    def _divides_360(cls, v: int) -> int:
+        if 360 % v:
+            raise ValueError(f"{v}° does not divide 360°")
+        return v

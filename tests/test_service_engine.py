@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from models.rotation import rotate_image
 from models.types import Features
 from service.engine import (
     EngineConfig,
@@ -186,6 +187,26 @@ def test_rotation_search_finds_an_unknown_heading(world: dict[str, Any]) -> None
     assert told.status == "ok" and len(told.diagnostics["hypotheses"]) == 1
 
 
+def test_a_frame_turned_45_degrees_is_found_between_the_right_angles(
+        world: dict[str, Any]) -> None:
+    store = world["store"]
+    col, row = 600, 420
+    north_up = world["pixels"][row - 200:row + 200, col - 200:col + 200]
+    turned = rotate_image(north_up, 315.0)  # content turned 45° anticlockwise: top faces NE
+    h, w = turned.image.shape[:2]
+    frame = np.ascontiguousarray(turned.image[h // 2 - 130:h // 2 + 130, w // 2 - 130:w // 2 + 130])
+    lat, lon = truth(store, col, row)
+    fix = localize(frame, Prior(lat, lon, 40.0), [world["ref"]], world["extractor"])
+    assert fix.status == "ok", fix.reason
+    assert fix.diagnostics["rotation_deg"] == 45.0
+    assert fix.heading_deg == pytest.approx(45.0, abs=1.5)
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(lat, lon, fix.lat, fix.lon) < 1.0
+    # the upright extractor gets nowhere near as far under the right-angle hypotheses alone
+    tried = {d["rotation_deg"]: d["inliers"] for d in fix.diagnostics["hypotheses"]}
+    assert tried[45.0] > 3 * max(tried[r] for r in (0.0, 90.0, 180.0, 270.0))
+
+
 def test_altitude_and_fov_rescale_a_finer_frame(world: dict[str, Any]) -> None:
     store = world["store"]
     col, row = 550, 450
@@ -221,8 +242,8 @@ def test_validate_prior_names_the_problem() -> None:
     assert any("prior_sigma_m" in p for p in problems) and any("hfov" in p for p in problems)
 
 
-def test_engine_config_defaults_try_four_rotations() -> None:
-    assert len(EngineConfig().rotations_deg) >= 4
+def test_engine_config_defaults_try_every_45_degrees_right_angles_first() -> None:
+    assert EngineConfig().rotations_deg == (0.0, 90.0, 180.0, 270.0, 45.0, 135.0, 225.0, 315.0)
 
 
 def test_reference_gsd(world: dict[str, Any]) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,11 +23,13 @@ from numpy.typing import NDArray
 from models.homography import HomographyConfig, estimate_homography
 from models.match import match_features
 from models.preprocess import normalize, to_grey
+from models.rotation import ROTATIONS_45, rotate_image, rotation_search
 from models.types import Features
 from training.data import PairConfig, TrainingImages, load_images, make_pair, read_naip
 
 log = logging.getLogger(__name__)
 Extractor = Callable[[NDArray[np.float32]], Features]
+MaskedExtractor = Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features]
 THRESHOLDS_PX = (1, 3, 5)
 GEOTIFFS = ("rasterio/cogeo.tif", "neon_osbs/OSBS_029.tif", "geowombat/rgbn.tif",
             "rasterio/RGB.byte.tif")
@@ -85,12 +87,12 @@ def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
             yield EvalPair("geotiff-rgb", p.img1, p.img2, _corner_h(p.H))
 
 
-def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
-               hconfig: HomographyConfig) -> PairResult:
-    m = match_features(f1, f2)
-    if len(m) == 0:
+def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[np.float64],
+                  size: int, hconfig: HomographyConfig) -> PairResult:
+    """MMA of matched points p1 → p2 under the true ``H`` and the corner error of the
+    homography estimated from them (``size`` = side of the square first image)."""
+    if len(p1) == 0:
         return PairResult(0, tuple(0.0 for _ in THRESHOLDS_PX), float("inf"))
-    p1, p2 = f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64)
     proj = cv2.perspectiveTransform(p1[None], H)[0]
     err = np.linalg.norm(proj - p2, axis=1)
     mma = tuple(float((err <= t).mean()) for t in THRESHOLDS_PX)
@@ -100,7 +102,25 @@ def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
         c = np.array([[0, 0], [size, 0], [size, size], [0, size]], np.float64)[None]
         corner = float(np.linalg.norm(cv2.perspectiveTransform(c, res.matrix)[0]
                                       - cv2.perspectiveTransform(c, H)[0], axis=1).mean())
-    return PairResult(len(m), mma, corner)
+    return PairResult(len(p1), mma, corner)
+
+
+def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
+               hconfig: HomographyConfig) -> PairResult:
+    m = match_features(f1, f2)
+    return score_matches(f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64),
+                         H, size, hconfig)
+
+
+def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
+                          H: NDArray[np.float64], size: int, hconfig: HomographyConfig,
+                          rotations_deg: tuple[float, ...] = ROTATIONS_45) -> PairResult:
+    """``score_pair`` with the first image matched under every rotation hypothesis; the one
+    with the most RANSAC inliers is scored (no ground truth used in the choice)."""
+    best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig)
+    m = best.matches
+    return score_matches(best.features.xy[m.index0].astype(np.float64),
+                         f2.xy[m.index1].astype(np.float64), H, size, hconfig)
 
 
 def sift_extractor(max_keypoints: int) -> Extractor:
@@ -121,10 +141,16 @@ def sift_extractor(max_keypoints: int) -> Extractor:
 
 
 def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
+    masked = onnx_masked_extractor(path, max_keypoints)
+    return lambda img01: masked(img01, None)
+
+
+def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
+    """LLFE on onnxruntime; the mask keeps keypoints off a rotated canvas' empty corners."""
     from models.runtime import load_model
 
     model = load_model(str(path))
-    return lambda img01: model.extract(img01, max_keypoints=max_keypoints)
+    return lambda img, valid: model.extract(img, valid=valid, max_keypoints=max_keypoints)
 
 
 def summarise(results: list[PairResult]) -> dict[str, float]:
@@ -139,16 +165,74 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
 
 
 def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
-             hconfig: HomographyConfig | None = None) -> dict[str, dict[str, dict[str, float]]]:
-    """{suite: {method: metrics}} over the held-out pairs."""
+             hconfig: HomographyConfig | None = None,
+             rotation_methods: dict[str, tuple[str, MaskedExtractor]] | None = None,
+             ) -> dict[str, dict[str, dict[str, float]]]:
+    """{suite: {method: metrics}} over the held-out pairs.
+
+    ``rotation_methods`` maps a row name to (the plain method whose second-image features it
+    reuses, a masked extractor for the first image under ``ROTATIONS_45``).
+    """
     hconfig = hconfig or HomographyConfig()
     per: dict[str, dict[str, list[PairResult]]] = {}
     for pair in eval_pairs(data_root, n_per_suite):
+        size = pair.img1.shape[0]
+        second: dict[str, Features] = {}
         for name, extract in methods.items():
-            f1, f2 = extract(pair.img1), extract(pair.img2)
+            f1, second[name] = extract(pair.img1), extract(pair.img2)
             per.setdefault(pair.suite, {}).setdefault(name, []).append(
-                score_pair(f1, f2, pair.H, pair.img1.shape[0], hconfig))
+                score_pair(f1, second[name], pair.H, size, hconfig))
+        for name, (base, masked) in (rotation_methods or {}).items():
+            per[pair.suite].setdefault(name, []).append(
+                score_rotation_search(masked, pair.img1, second[base], pair.H, size, hconfig))
     return {s: {m: summarise(r) for m, r in d.items()} for s, d in per.items()}
+
+
+def rotation_pairs(data_root: Path, n_tiles: int, angles_deg: Sequence[float],
+                   side: int = 180) -> Iterator[tuple[float, EvalPair]]:
+    """Held-out NAIP RGB tiles against themselves turned in-plane by each angle (no tilt, no
+    scale): the central ``side``² of the tile vs the central ``side``² of the turned tile, so
+    neither image has empty pixels (``side`` ≤ 256/√2)."""
+    held = load_images(data_root / "train", holdout=True)
+    for group in held.naip[:n_tiles]:
+        img = normalize(group[0][:, :, :3])
+        h, w = img.shape
+        ox, oy = (w - side) // 2, (h - side) // 2
+        crop1 = np.array([[1, 0, -ox], [0, 1, -oy], [0, 0, 1.0]])
+        img1 = np.ascontiguousarray(img[oy:oy + side, ox:ox + side])
+        for angle in angles_deg:
+            turned = rotate_image(img, angle)
+            th, tw = turned.image.shape[:2]
+            x0, y0 = (tw - side) // 2, (th - side) // 2
+            crop2 = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+            img2 = np.asarray(turned.image, np.float32)[y0:y0 + side, x0:x0 + side]
+            H = crop2 @ turned.from_original @ np.linalg.inv(crop1)
+            yield float(angle), EvalPair("naip-rgb-rotation", img1,
+                                         np.ascontiguousarray(img2), H)
+
+
+def rotation_sweep(data_root: Path, methods: dict[str, Extractor], n_tiles: int,
+                   angles_deg: Sequence[float] = (0, 15, 30, 45, 60, 90, 135, 180),
+                   hconfig: HomographyConfig | None = None,
+                   ) -> dict[str, dict[str, dict[str, float]]]:
+    """{method: {angle: metrics}}: the in-plane rotation a method tolerates."""
+    hconfig = hconfig or HomographyConfig()
+    per: dict[str, dict[str, list[PairResult]]] = {}
+    for angle, pair in rotation_pairs(data_root, n_tiles, angles_deg):
+        for name, extract in methods.items():
+            per.setdefault(name, {}).setdefault(f"{angle:g}", []).append(
+                score_pair(extract(pair.img1), extract(pair.img2), pair.H,
+                           pair.img1.shape[0], hconfig))
+    return {m: {a: summarise(r) for a, r in d.items()} for m, d in per.items()}
+
+
+def sweep_markdown(sweep: dict[str, dict[str, dict[str, float]]], metric: str = "mma@3") -> str:
+    angles = list(next(iter(sweep.values())))
+    lines = [f"| {metric} vs in-plane rotation | " + " | ".join(f"{a}°" for a in angles) + " |",
+             "|---|" + "---|" * len(angles)]
+    for m, d in sweep.items():
+        lines.append(f"| {m} | " + " | ".join(f"{d[a][metric]:.2f}" for a in angles) + " |")
+    return "\n".join(lines)
 
 
 def time_extraction(methods: dict[str, Extractor], repeats: int = 5,

@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
     p.add_argument("--requests", type=int, default=20)
     p.add_argument("--no-heading", action="store_true",
-                   help="omit heading_deg: the engine tries 4 rotations")
+                   help="omit heading_deg: the engine tries up to 8 rotations")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)

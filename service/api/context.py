@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from models.rotation import rotation_hypotheses
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
 from service.errors import ConfigurationError, NotReadyError
 from service.imageio import decode_image
@@ -31,7 +32,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         max_candidate_tiles=settings.max_candidate_tiles,
         frame_max_keypoints=settings.frame_max_keypoints,
         ransac_threshold_px=settings.ransac_threshold_px, min_inliers=settings.min_inliers,
-        confident_inliers=settings.confident_inliers)
+        confident_inliers=settings.confident_inliers,
+        rotations_deg=rotation_hypotheses(settings.rotation_step_deg))
 
 
 def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from models.registry import MODELS
 
 if TYPE_CHECKING:
-    from training.evaluate import Extractor
+    from training.evaluate import Extractor, MaskedExtractor
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -29,6 +29,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="registered model names or .onnx paths (missing weights are skipped)")
     p.add_argument("--pairs", type=int, default=20, help="pairs per suite")
     p.add_argument("--max-keypoints", type=int, default=1024)
+    p.add_argument("--rotation-search", action="store_true",
+                   help="also score each trained model under the 8 rotation hypotheses 45° apart "
+                        "(models.rotation), the way the service matches a frame of unknown "
+                        "heading")
+    p.add_argument("--rotation-sweep", type=int, default=0, metavar="TILES",
+                   help="also measure MMA / H accuracy against pure in-plane rotation "
+                        "0–180° on this many held-out tiles")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -57,12 +64,28 @@ def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, Extractor]:
     return methods
 
 
+def _rotation_methods(args: argparse.Namespace, methods: dict[str, Extractor],
+                      ) -> dict[str, tuple[str, MaskedExtractor]]:
+    from training.evaluate import onnx_masked_extractor
+
+    out: dict[str, tuple[str, MaskedExtractor]] = {}
+    for name in args.models:
+        if name not in methods:
+            continue
+        spec = MODELS.get(name)
+        path = spec.path if spec else Path(name)
+        out[f"{name} + rotation search"] = (name, onnx_masked_extractor(path, args.max_keypoints))
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         from models.network import CONFIGS
         from training.evaluate import (
             evaluate,
             markdown,
+            rotation_sweep,
+            sweep_markdown,
             time_extraction,
             torch_extractor,
         )
@@ -74,7 +97,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods = _methods(args, Path(tmp))
-        results = evaluate(args.data, methods, args.pairs)
+        rot = _rotation_methods(args, methods) if args.rotation_search else None
+        results = evaluate(args.data, methods, args.pairs, rotation_methods=rot)
+        sweep = {}
+        if args.rotation_sweep > 0:
+            plain = {m: fn for m, fn in methods.items() if "random" not in m}
+            sweep = rotation_sweep(args.data, plain, args.rotation_sweep)
         timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items() if m != "sift"}
         for net_name in CONFIGS:
             timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
@@ -87,8 +115,14 @@ def run(args: argparse.Namespace) -> int:
     print("|---|---|---|")
     for name, ms in timing.items():
         print(f"| {name} | {ms:.0f} | {ms / timing['sift']:.1f} |")
+    if sweep:
+        print()
+        print(sweep_markdown(sweep, "mma@3"))
+        print()
+        print(sweep_markdown(sweep, "hacc@5"))
     print(f"\nmachine: {platform.machine()}, {platform.processor() or 'cpu'}, "
           f"python {platform.python_version()}")
     if args.json:
-        args.json.write_text(json.dumps({"matching": results, "timing_ms": timing}, indent=2))
+        args.json.write_text(json.dumps({"matching": results, "timing_ms": timing,
+                                         "rotation_sweep": sweep}, indent=2))
     return 0

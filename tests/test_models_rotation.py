@@ -1,0 +1,70 @@
+"""Rotation hypotheses: canvas geometry and the search that picks the right one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.rotation import ROTATIONS_45, rotate_image, rotation_hypotheses, rotation_search
+from models.runtime import load_model
+from models.types import Features
+from tiles.synthetic import texture
+
+
+def test_hypotheses_put_the_90_degree_multiples_first() -> None:
+    assert ROTATIONS_45 == (0.0, 90.0, 180.0, 270.0, 45.0, 135.0, 225.0, 315.0)
+    assert rotation_hypotheses(90) == (0.0, 90.0, 180.0, 270.0)
+    assert len(rotation_hypotheses(30)) == 12
+    with pytest.raises(ValueError, match="does not divide"):
+        rotation_hypotheses(50)
+
+
+@pytest.mark.parametrize("angle", [30.0, 90.0, 135.0, 200.0])
+def test_rotate_image_moves_a_pixel_where_the_matrix_says(angle: float) -> None:
+    img = np.zeros((60, 90), np.float32)
+    img[20, 70] = 1.0  # pixel centre (70.5, 20.5)
+    turned = rotate_image(img, angle)
+    assert turned.valid is not None and turned.rotation_deg == angle
+    x, y, w = turned.from_original @ np.array([70.5, 20.5, 1.0])
+    row, col = np.unravel_index(np.argmax(turned.image), turned.image.shape)
+    assert abs(col + 0.5 - x / w) <= 1.0 and abs(row + 0.5 - y / w) <= 1.0
+    # the canvas holds every original pixel: the valid area is the original area
+    assert turned.valid.sum() == pytest.approx(60 * 90, rel=0.03)
+    # clockwise on screen (y down): the right-pointing x axis turns towards +y
+    dx, dy = (turned.from_original[:2, :2] @ np.array([1.0, 0.0]))
+    assert np.degrees(np.arctan2(dy, dx)) % 360 == pytest.approx(angle, abs=1e-6)
+
+
+def test_rotate_image_by_zero_resamples_nothing() -> None:
+    img = np.arange(64 * 64, dtype=np.float32).reshape(64, 64)
+    turned = rotate_image(img, 360.0)
+    assert turned.image is img and turned.valid is None
+    assert np.array_equal(turned.from_original, np.eye(3))
+
+
+def test_rotation_search_finds_the_turn_the_model_cannot_absorb() -> None:
+    model = load_model("llfe-fast")
+    grey = texture(224, 224, bands=1, seed=3)[0].astype(np.float32)
+    reference = model.extract(grey, max_keypoints=1024)
+    turned = rotate_image(grey, 135.0)  # far beyond the model's ±30° tolerance
+
+    def extract(image: np.ndarray, valid: np.ndarray | None) -> Features:
+        return model.extract(image, valid=valid, max_keypoints=1024)
+
+    plain = rotation_search(extract, turned.image, reference, (0.0,))
+    best = rotation_search(extract, turned.image, reference)
+    assert best.rotation_deg == 225.0  # 135° + 225° = a full turn
+    assert [h.rotation_deg for h in best.tried] == list(ROTATIONS_45)
+    assert best.homography.n_inliers > 5 * max(plain.homography.n_inliers, 4)
+    # keypoints come back in the turned image's own pixels; H maps them onto the reference
+    h = best.homography.matrix
+    assert h is not None
+    expected = np.linalg.inv(turned.from_original)
+    probe = np.array([[112.0, 112.0, 1.0], [60.0, 150.0, 1.0]]).T
+    got = (h @ (turned.from_original @ probe))
+    want = expected @ (turned.from_original @ probe)
+    assert np.allclose(got[:2] / got[2], want[:2] / want[2], atol=1.5)
+    # early acceptance stops at the first clear match
+    early = rotation_search(extract, turned.image, reference, early_accept_inliers=30)
+    assert early.tried[-1].inliers >= 30 and len(early.tried) < len(ROTATIONS_45)
+    assert all(h.inliers < 30 for h in early.tried[:-1])

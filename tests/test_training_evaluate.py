@@ -1,0 +1,49 @@
+"""``irfix evaluate``'s held-out pairs and rotation rows, on the real shared data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from training.evaluate import (
+    evaluate,
+    onnx_extractor,
+    onnx_masked_extractor,
+    rotation_pairs,
+    rotation_sweep,
+    sift_extractor,
+)
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights" / "llfe-fast.onnx"
+pytestmark = pytest.mark.skipif(not (DATA / "train" / "naip_ca").is_dir(),
+                                reason=f"real training data not found under {DATA}")
+
+
+def test_rotation_pairs_carry_the_true_homography() -> None:
+    for angle, pair in rotation_pairs(DATA, 1, (0.0, 30.0, 135.0)):
+        assert pair.img1.shape == pair.img2.shape == (180, 180)
+        # the true H warps the first image onto the second (interior, away from the border)
+        t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])  # H is pixel-corner based
+        h_index = np.linalg.inv(t) @ pair.H @ t
+        warped = cv2.warpPerspective(pair.img1, h_index, (180, 180), flags=cv2.INTER_LINEAR)
+        inner = (slice(60, 120), slice(60, 120))
+        err = np.abs(warped[inner] - pair.img2[inner]).mean()
+        assert err < 0.03, (angle, err)
+        assert np.abs(pair.img1[inner] - pair.img2[inner]).mean() > err or angle == 0.0
+
+
+def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> None:
+    plain = {"llfe": onnx_extractor(WEIGHTS, 512), "sift": sift_extractor(512)}
+    sweep = rotation_sweep(DATA, plain, 2, (0.0, 90.0))
+    assert sweep["llfe"]["0"]["mma@3"] > 0.8 and sweep["llfe"]["90"]["mma@3"] < 0.2
+    assert sweep["sift"]["90"]["mma@3"] > 0.8  # SIFT is rotation invariant by construction
+    rot = {"llfe + rotation search": ("llfe", onnx_masked_extractor(WEIGHTS, 512))}
+    res = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot)
+    assert set(res["naip-rgb"]) == {"llfe", "llfe + rotation search"}
+    for suite in res.values():
+        assert 0.0 <= suite["llfe + rotation search"]["mma@3"] <= 1.0
+        assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]
