@@ -68,6 +68,27 @@ def test_match_recovers_known_homography(weights: str,
     assert err.mean() < 4.0, (err, out)
 
 
+def test_match_rotation_step_finds_a_frame_turned_upside_down(
+        weights: str, aerial_pair: tuple[Path, Path, np.ndarray], tmp_path: Path) -> None:
+    ref, frame, H = aerial_pair
+    upside_down = tmp_path / "frame180.png"
+    cv2.imwrite(str(upside_down), cv2.rotate(cv2.imread(str(frame), cv2.IMREAD_UNCHANGED),
+                                             cv2.ROTATE_180))
+    flip = np.array([[-1.0, 0, 512], [0, -1, 512], [0, 0, 1]])  # turned px → frame px
+    plain = json.loads(irfix("match", str(ref), str(upside_down), "--json").stdout)
+    assert plain["homography"] is None and "rotation_deg" not in plain
+    r = irfix("match", str(ref), str(upside_down), "--json", "--rotation-step", "90")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["rotation_deg"] == 180.0 and out["homography"] is not None, out
+    c = np.array([[[0, 0], [512, 0], [512, 512], [0, 512]]], np.float64)
+    err = np.linalg.norm(cv2.perspectiveTransform(c, np.array(out["homography"]))
+                         - cv2.perspectiveTransform(c, H @ flip), axis=2)
+    assert err.mean() < 4.0, (err, out)
+    bad = irfix("match", str(ref), str(upside_down), "--rotation-step", "50")
+    assert bad.returncode == 2 and "does not divide" in bad.stderr
+
+
 def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n garbage")

@@ -9,8 +9,7 @@ import time
 from pathlib import Path
 
 from models.errors import ModelError
-from models.homography import HomographyConfig, estimate_homography
-from models.match import match_features
+from models.homography import HomographyConfig
 from models.registry import DEFAULT_MODEL
 from service.imageio import ImageReadError, read_image
 
@@ -24,12 +23,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--threshold-px", type=float, default=3.0, help="RANSAC threshold")
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
+    p.add_argument("--rotation-step", type=int, default=0, metavar="DEG",
+                   help="frame heading unknown: also try the frame turned by multiples of DEG "
+                        "(e.g. 45; must divide 360) and keep the hypothesis with the most "
+                        "inliers; the homography still maps the frame as given")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from models.rotation import rotation_hypotheses, rotation_search
     from models.runtime import load_model
 
+    try:
+        rotations = rotation_hypotheses(args.rotation_step) if args.rotation_step else (0.0,)
+    except ValueError as exc:
+        print(f"irfix match: error: --rotation-step: {exc}", file=sys.stderr)
+        return 2
     try:
         reference = read_image(args.reference)
         frame = read_image(args.frame)
@@ -39,18 +48,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     t0 = time.perf_counter()
     f_ref = model.extract(reference, max_keypoints=args.max_keypoints)
-    f_frame = model.extract(frame, max_keypoints=args.max_keypoints)
-    matches = match_features(f_frame, f_ref)
-    result = estimate_homography(
-        f_frame.xy[matches.index0], f_ref.xy[matches.index1],
-        HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers))
+    hconfig = HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers)
+    best = rotation_search(
+        lambda img, valid: model.extract(img, valid=valid, max_keypoints=args.max_keypoints),
+        frame, f_ref, rotations, homography_config=hconfig)
+    result = best.homography
     elapsed = (time.perf_counter() - t0) * 1000
-    out = {
+    out: dict[str, object] = {
         "homography": None if result.matrix is None else result.matrix.tolist(),
         "inliers": result.n_inliers,
-        "matches": len(matches),
+        "matches": len(best.matches),
         "time_ms": round(elapsed, 1),
     }
+    if args.rotation_step:
+        out["rotation_deg"] = best.rotation_deg
     if result.reason:
         out["reason"] = result.reason
     print(json.dumps(out))
