@@ -61,7 +61,12 @@ CHI2_2DOF_95 = 5.991
 @dataclass(frozen=True)
 class Prior:
     """What the caller knows: a rough position and optionally its 1-σ, the height above ground,
-    the heading of the frame's top edge (degrees clockwise from north) and the horizontal FOV."""
+    the heading of the frame's top edge (degrees clockwise from north) and the horizontal FOV.
+
+    ``heading_deg`` is trusted: only that rotation is tried. ``heading_hint_deg`` (e.g. the
+    heading of the flight's previous fix) is only a first guess: tried first, then the usual
+    hypotheses, nearest to it first.
+    """
 
     lat: float
     lon: float
@@ -69,6 +74,7 @@ class Prior:
     altitude_m: float | None = None
     heading_deg: float | None = None
     hfov_deg: float | None = None
+    heading_hint_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -463,6 +469,24 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
 # the pipeline
 
 
+def _angle_between(a: float, b: float) -> float:
+    d = abs(a - b) % 360.0
+    return min(d, 360.0 - d)
+
+
+def rotation_order(prior: Prior, hypotheses: Sequence[float]) -> tuple[float, ...]:
+    """The rotations to try for ``prior``: its heading alone; else its heading hint, then the
+    hypotheses by distance from the hint; else the hypotheses as configured."""
+    if prior.heading_deg is not None:
+        return (prior.heading_deg % 360.0,)
+    if prior.heading_hint_deg is None:
+        return tuple(hypotheses)
+    hint = prior.heading_hint_deg % 360.0
+    rest = sorted((h for h in hypotheses if _angle_between(h, hint) > 1e-6),
+                  key=lambda h: _angle_between(h, hint))
+    return (hint, *rest)
+
+
 def validate_prior(prior: Prior) -> list[str]:
     """Problems with a prior (empty when it is usable)."""
     problems = []
@@ -480,6 +504,8 @@ def validate_prior(prior: Prior) -> list[str]:
         problems.append(f"hfov_deg {prior.hfov_deg} must be in (0, 180)")
     if prior.heading_deg is not None and not math.isfinite(prior.heading_deg):
         problems.append(f"heading_deg {prior.heading_deg} is not finite")
+    if prior.heading_hint_deg is not None and not math.isfinite(prior.heading_hint_deg):
+        problems.append(f"heading_hint_deg {prior.heading_hint_deg} is not finite")
     return problems
 
 
@@ -515,8 +541,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
         return Fix("out_of_coverage", "no reference tile within the search radius of the prior",
                    diagnostics={"references": [r.name for r in references]}, timings_ms=timings)
-    rotations = ((prior.heading_deg % 360.0,) if prior.heading_deg is not None
-                 else config.rotations_deg)
+    rotations = rotation_order(prior, config.rotations_deg)
     expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
     tried: list[dict[str, Any]] = []
     best: tuple[Estimate, PreparedFrame, Reference] | None = None

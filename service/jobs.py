@@ -41,9 +41,11 @@ def observations(fixes: list[dict[str, Any]]) -> list[Observation]:
     out = []
     for f in fixes:
         cov = f.get("covariance_m")
+        heading = f.get("heading_deg")
         out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
                                f.get("lon"), None if cov is None else
-                               ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1]))))
+                               ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1])),
+                               None if heading is None else float(heading)))
     return out
 
 
@@ -52,7 +54,11 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                   ) -> tuple[Prior | None, str]:
     """The prior of one frame of a job and where its position came from: the frame's own
     telemetry, else the motion model over the flight's fixes so far, else the upload's
-    defaults. (None, reason) when there is no position at all."""
+    defaults. (None, reason) when there is no position at all.
+
+    Without a heading, the heading of the flight's last fix becomes the prior's
+    ``heading_hint_deg``: tried first, so the rotation search usually stops at one hypothesis.
+    """
     merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
     source = "telemetry"
@@ -69,11 +75,15 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
         else:
             return None, "no prior position: no telemetry, no earlier fix, no flight default"
     merged.update(own)
+    hint = None
+    if merged.get("heading_deg") is None:
+        hint = next((o.heading_deg for o in reversed(history)
+                     if o.usable and o.t <= t and o.heading_deg is not None), None)
     return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
                  sigma_m=_opt(merged.get("prior_sigma_m")),
                  altitude_m=_opt(merged.get("altitude_m")),
                  heading_deg=_opt(merged.get("heading_deg")),
-                 hfov_deg=_opt(merged.get("hfov_deg"))), source
+                 hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint), source
 
 
 def _opt(v: Any) -> float | None:

@@ -224,9 +224,10 @@ class Store:
                            (flight_id, before_t, limit))
         out = []
         for frame_id, t, status, lat, lon, result in reversed(rows):
-            cov = json.loads(result).get("covariance_m")
+            fix = json.loads(result)
             out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
-                        "covariance_m": cov})
+                        "covariance_m": fix.get("covariance_m"),
+                        "heading_deg": fix.get("heading_deg")})
         return out
 
     # jobs ----------------------------------------------------------------------------------

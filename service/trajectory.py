@@ -41,6 +41,7 @@ class Observation:
     lat: float | None = None
     lon: float | None = None
     covariance_m: tuple[tuple[float, float], tuple[float, float]] | None = None
+    heading_deg: float | None = None  # of the frame's top edge, from the fix's homography
 
     @property
     def usable(self) -> bool:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from models.rotation import rotate_image
+from models.rotation import ROTATIONS_45, rotate_image
 from models.types import Features
 from service.engine import (
     EngineConfig,
@@ -23,6 +23,7 @@ from service.engine import (
     homography_covariance,
     localize,
     prepare_frame,
+    rotation_order,
     validate_prior,
 )
 from tests.conftest_tiles import utm_geotiff
@@ -205,6 +206,32 @@ def test_a_frame_turned_45_degrees_is_found_between_the_right_angles(
     # the upright extractor gets nowhere near as far under the right-angle hypotheses alone
     tried = {d["rotation_deg"]: d["inliers"] for d in fix.diagnostics["hypotheses"]}
     assert tried[45.0] > 3 * max(tried[r] for r in (0.0, 90.0, 180.0, 270.0))
+
+
+def test_a_heading_hint_is_tried_first_and_only_ordered_the_search(
+        world: dict[str, Any]) -> None:
+    hint = Prior(0.0, 0.0, heading_hint_deg=100.0)
+    assert rotation_order(hint, ROTATIONS_45)[:3] == (100.0, 90.0, 135.0)
+    assert sorted(rotation_order(hint, ROTATIONS_45)[1:]) == sorted(ROTATIONS_45)
+    assert rotation_order(Prior(0.0, 0.0, heading_deg=-90.0, heading_hint_deg=5.0),
+                          ROTATIONS_45) == (270.0,)
+    assert rotation_order(Prior(0.0, 0.0), ROTATIONS_45) == ROTATIONS_45
+    store = world["store"]
+    col, row = 600, 400
+    frame = np.ascontiguousarray(np.rot90(world["pixels"][row - 150:row + 150,
+                                                          col - 150:col + 150], k=1))
+    lat, lon = truth(store, col, row)
+    # the last fix said 93°: tried first, the frame (truly 90°) verifies at once
+    fix = localize(frame, Prior(lat, lon, 40.0, heading_hint_deg=93.0), [world["ref"]],
+                   world["extractor"])
+    assert fix.status == "ok" and fix.diagnostics["rotation_deg"] == 93.0
+    assert len(fix.diagnostics["hypotheses"]) == 1
+    # a wrong hint costs tries, not the fix
+    wrong = localize(frame, Prior(lat, lon, 40.0, heading_hint_deg=250.0), [world["ref"]],
+                     world["extractor"])
+    assert wrong.status == "ok" and wrong.diagnostics["rotation_deg"] == 90.0
+    assert wrong.heading_deg == pytest.approx(90.0, abs=1.0)
+    assert validate_prior(Prior(0.0, 0.0, heading_hint_deg=float("nan")))
 
 
 def test_altitude_and_fov_rescale_a_finer_frame(world: dict[str, Any]) -> None:

@@ -57,3 +57,22 @@ def test_unusable_database_path(tmp_path: Path) -> None:
     (tmp_path / "file").write_text("x")
     with pytest.raises(StoreError, match="cannot open"):
         Store(tmp_path / "file" / "db.sqlite")
+
+
+def test_a_flight_carries_its_last_heading_as_a_hint(tmp_path: Path) -> None:
+    from service.jobs import observations, resolve_prior
+
+    with Store(tmp_path / "s.sqlite") as store:
+        store.put_fix("fl", "a", 10.0, {"status": "ok", "lat": 1.0, "lon": 2.0,
+                                        "heading_deg": 41.5})
+        store.put_fix("fl", "b", 11.0, {"status": "no_match"})
+        history = observations(store.recent_fixes("fl", 12.0))
+    assert history[0].heading_deg == 41.5 and history[1].heading_deg is None
+    prior, source = resolve_prior({"lat": 1.0, "lon": 2.0}, {}, history, 12.0, 1.5)
+    assert prior is not None and source == "telemetry"
+    assert prior.heading_deg is None and prior.heading_hint_deg == 41.5
+    told, _ = resolve_prior({"lat": 1.0, "lon": 2.0, "heading_deg": 10.0}, {}, history, 12.0,
+                            1.5)
+    assert told is not None and told.heading_deg == 10.0 and told.heading_hint_deg is None
+    first, _ = resolve_prior({"lat": 1.0, "lon": 2.0}, {}, [], 12.0, 1.5)
+    assert first is not None and first.heading_hint_deg is None
