@@ -28,9 +28,9 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + five stage-2 iterations (models/MODEL_CARD.md)
+        # default: stage 1 + eight stage-2 iterations (5, then 3 more; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "bea54c8c38e3091710336dd3bcf65259099ba38d65af66153388e1c32d58e54b",
+                  "f2b3f8054cdc9143a92305ddf6132110952776456ba91fbb00c95d2ef9f2f16e",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",

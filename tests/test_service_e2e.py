@@ -187,8 +187,8 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
 
 
 STGL_XFAIL = ("LLFE cannot yet localize real night-time thermal against the satellite image: "
-              "with the 2026-12-13 19:41 UTC checkpoint (sha256 a363a23a0888…) 0/8 frames "
-              "verified, all no_match (docs/BENCHMARKS.md, 'Localization service')")
+              "with every model so far, the shipped llfe-fast (sha256 f2b3f8054cdc…) included, "
+              "0/8 frames verify, all no_match (docs/BENCHMARKS.md, 'Localization service')")
 
 
 @pytest.mark.xfail(strict=True, reason=STGL_XFAIL)
