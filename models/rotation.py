@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -142,6 +142,8 @@ def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | 
     ``extract(image, valid)`` computes features (``valid`` None or the canvas mask). The search
     stops early once a hypothesis has ``early_accept_inliers`` inliers.
     """
+    if not rotations_deg:
+        raise ValueError("rotation_search needs at least one rotation")
     height, width = image.shape[:2]
     tried: list[Hypothesis] = []
     best: RotationMatch | None = None
@@ -156,7 +158,5 @@ def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | 
             best = RotationMatch(turned.rotation_deg if res.ok else None, feats, m, res, ())
         if early_accept_inliers is not None and res.n_inliers >= early_accept_inliers:
             break
-    if best is None:
-        raise ValueError("rotation_search needs at least one rotation")
-    return RotationMatch(best.rotation_deg, best.features, best.matches, best.homography,
-                         tuple(tried))
+    assert best is not None  # at least one hypothesis ran
+    return replace(best, tried=tuple(tried))

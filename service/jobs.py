@@ -78,7 +78,7 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
     hint = None
     if merged.get("heading_deg") is None:
         hint = next((o.heading_deg for o in reversed(history)
-                     if o.usable and o.t <= t and o.heading_deg is not None), None)
+                     if o.usable and o.heading_deg is not None), None)
     return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
                  sigma_m=_opt(merged.get("prior_sigma_m")),
                  altitude_m=_opt(merged.get("altitude_m")),

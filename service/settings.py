@@ -11,6 +11,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from models.rotation import rotation_hypotheses
+
 
 class Settings(BaseSettings):
     """Everything the service needs to start; immutable once built."""
@@ -73,6 +75,5 @@ class Settings(BaseSettings):
     @field_validator("rotation_step_deg")
     @classmethod
     def _divides_360(cls, v: int) -> int:
-        if 360 % v:
-            raise ValueError(f"{v}° does not divide 360°")
+        rotation_hypotheses(v)  # the one rule: raises ValueError naming the step
         return v

@@ -56,14 +56,13 @@ def test_rotation_search_finds_the_turn_the_model_cannot_absorb() -> None:
     assert best.rotation_deg == 225.0  # 135° + 225° = a full turn
     assert [h.rotation_deg for h in best.tried] == list(ROTATIONS_45)
     assert best.homography.n_inliers > 5 * max(plain.homography.n_inliers, 4)
-    # keypoints come back in the turned image's own pixels; H maps them onto the reference
+    # keypoints come back in the turned image's own pixels; H maps them onto the reference,
+    # i.e. undoes the turn
     h = best.homography.matrix
     assert h is not None
-    expected = np.linalg.inv(turned.from_original)
-    probe = np.array([[112.0, 112.0, 1.0], [60.0, 150.0, 1.0]]).T
-    got = (h @ (turned.from_original @ probe))
-    want = expected @ (turned.from_original @ probe)
-    assert np.allclose(got[:2] / got[2], want[:2] / want[2], atol=1.5)
+    probe = np.array([[112.0, 112.0, 1.0], [60.0, 150.0, 1.0]]).T  # reference px
+    got = h @ (turned.from_original @ probe)
+    assert np.allclose(got[:2] / got[2], probe[:2], atol=1.5)
     # early acceptance stops at the first clear match
     early = rotation_search(extract, turned.image, reference, early_accept_inliers=30)
     assert early.tried[-1].inliers >= 30 and len(early.tried) < len(ROTATIONS_45)

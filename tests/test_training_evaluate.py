@@ -8,12 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
+from models.homography import HomographyConfig
 from training.evaluate import (
     evaluate,
     onnx_extractor,
     onnx_masked_extractor,
     rotation_pairs,
     rotation_sweep,
+    score_rotation_search,
     sift_extractor,
 )
 
@@ -41,9 +43,14 @@ def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> N
     sweep = rotation_sweep(DATA, plain, 2, (0.0, 90.0))
     assert sweep["llfe"]["0"]["mma@3"] > 0.8 and sweep["llfe"]["90"]["mma@3"] < 0.2
     assert sweep["sift"]["90"]["mma@3"] > 0.8  # SIFT is rotation invariant by construction
-    rot = {"llfe + rotation search": ("llfe", onnx_masked_extractor(WEIGHTS, 512))}
-    res = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot)
-    assert set(res["naip-rgb"]) == {"llfe", "llfe + rotation search"}
-    for suite in res.values():
-        assert 0.0 <= suite["llfe + rotation search"]["mma@3"] <= 1.0
+    masked = onnx_masked_extractor(WEIGHTS, 512)
+    # the rotation-search score of the 90° pairs the plain model loses
+    for angle, pair in rotation_pairs(DATA, 2, (90.0,)):
+        f2 = plain["llfe"](pair.img2)
+        res = score_rotation_search(masked, pair.img1, f2, pair.H, 180, HomographyConfig())
+        assert res.mma[1] > 0.8 and res.corner_error_px < 5.0, (angle, res)
+    rot = {"llfe + rotation search": ("llfe", masked)}
+    rows = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot)
+    assert set(rows["naip-rgb"]) == {"llfe", "llfe + rotation search"}
+    for suite in rows.values():
         assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]

@@ -140,9 +140,13 @@ def sift_extractor(max_keypoints: int) -> Extractor:
     return run
 
 
-def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
-    masked = onnx_masked_extractor(path, max_keypoints)
+def unmasked(masked: MaskedExtractor) -> Extractor:
+    """The extractor on whole images (no nodata mask)."""
     return lambda img01: masked(img01, None)
+
+
+def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
+    return unmasked(onnx_masked_extractor(path, max_keypoints))
 
 
 def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:

@@ -40,42 +40,40 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(handler=run)
 
 
-def _methods(args: argparse.Namespace, tmp: Path) -> dict[str, Extractor]:
+def _methods(args: argparse.Namespace, tmp: Path,
+             ) -> tuple[dict[str, Extractor], dict[str, tuple[str, MaskedExtractor]]]:
+    """The plain methods, and (with ``--rotation-search``) each trained model's rotation row,
+    sharing one loaded session per model."""
     import torch
 
     from models.network import CONFIGS, build
-    from training.evaluate import onnx_extractor, sift_extractor
+    from training.evaluate import (
+        onnx_extractor,
+        onnx_masked_extractor,
+        sift_extractor,
+        unmasked,
+    )
     from training.export import export_onnx
 
     methods: dict[str, Extractor] = {}
+    rotation: dict[str, tuple[str, MaskedExtractor]] = {}
     for name in args.models:
         spec = MODELS.get(name)
         path = spec.path if spec else Path(name)
         if not path.is_file():
             print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
-        methods[name] = onnx_extractor(path, args.max_keypoints)
+        masked = onnx_masked_extractor(path, args.max_keypoints)
+        methods[name] = unmasked(masked)
+        if args.rotation_search:
+            rotation[f"{name} + rotation search"] = (name, masked)
     for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
                            check_shapes=((64, 64),))
         methods[f"{net_name} (random init)"] = onnx_extractor(rand.path, args.max_keypoints)
     methods["sift"] = sift_extractor(args.max_keypoints)
-    return methods
-
-
-def _rotation_methods(args: argparse.Namespace, methods: dict[str, Extractor],
-                      ) -> dict[str, tuple[str, MaskedExtractor]]:
-    from training.evaluate import onnx_masked_extractor
-
-    out: dict[str, tuple[str, MaskedExtractor]] = {}
-    for name in args.models:
-        if name not in methods:
-            continue
-        spec = MODELS.get(name)
-        path = spec.path if spec else Path(name)
-        out[f"{name} + rotation search"] = (name, onnx_masked_extractor(path, args.max_keypoints))
-    return out
+    return methods, rotation
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,9 +94,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        methods = _methods(args, Path(tmp))
-        rot = _rotation_methods(args, methods) if args.rotation_search else None
-        results = evaluate(args.data, methods, args.pairs, rotation_methods=rot)
+        methods, rotation = _methods(args, Path(tmp))
+        results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation)
         sweep = {}
         if args.rotation_sweep > 0:
             plain = {m: fn for m, fn in methods.items() if "random" not in m}
