@@ -89,11 +89,9 @@ def read_naip(path: Path) -> NDArray[np.uint8]:
     return np.ascontiguousarray(np.transpose(data, (1, 2, 0)))
 
 
-def load_images(root: Path, holdout: bool = False) -> TrainingImages:
-    """Load the training sources below ``root`` (= ``../shared/data/train``).
-
-    ``holdout=True`` loads only the held-out NAIP cities and SRIF pairs (for evaluation).
-    """
+def naip_groups(root: Path, holdout: bool = False) -> list[list[Path]]:
+    """NAIP tile files below ``root`` grouped by ground (one file per year), in a fixed order;
+    only the held-out cities with ``holdout``, else all others."""
     groups: dict[tuple[str, str], list[Path]] = {}
     for path in sorted((root / "naip_ca").glob("*.tif")):
         m = NAIP_NAME.match(path.name)
@@ -102,7 +100,38 @@ def load_images(root: Path, holdout: bool = False) -> TrainingImages:
         if (m["city"] in HOLDOUT_CITIES) != holdout:
             continue
         groups.setdefault((m["city"], m["n"]), []).append(path)
-    naip = [[read_naip(p) for p in paths] for _, paths in sorted(groups.items())]
+    return [paths for _, paths in sorted(groups.items())]
+
+
+def srif_pairs(root: Path, holdout: bool = False,
+               ) -> list[tuple[int, Path, Path, NDArray[np.float64]]]:
+    """SRIF night-time pairs below ``root``: (n, visible file, thermal file, 3×3 visible →
+    thermal affine); only ``SRIF_HOLDOUT`` with ``holdout``, else all others."""
+    out = []
+    for gt_path in sorted((root / "srif_nighttime_vis_thermal").glob("gt_*.txt")):
+        n = int(gt_path.stem.split("_")[1])
+        if (n in SRIF_HOLDOUT) != holdout:
+            continue
+        vis, ir = gt_path.parent / f"pair{n}_1.jpg", gt_path.parent / f"pair{n}_2.jpg"
+        if vis.is_file() and ir.is_file():
+            affine = np.loadtxt(gt_path).reshape(2, 3)
+            out.append((n, vis, ir, np.vstack([affine, [0.0, 0.0, 1.0]]).astype(np.float64)))
+    return out
+
+
+def load_images(root: Path, holdout: bool = False) -> TrainingImages:
+    """Load the training sources below ``root`` (= ``../shared/data/train``), or from a
+    training pack file (``training.pack``; it holds no held-out data).
+
+    ``holdout=True`` loads only the held-out NAIP cities and SRIF pairs (for evaluation).
+    """
+    from training.pack import is_pack, load_pack
+
+    if is_pack(root):
+        if holdout:
+            raise ValueError(f"{root} is a training pack: it holds no held-out data")
+        return load_pack(root)
+    naip = [[read_naip(p) for p in paths] for paths in naip_groups(root, holdout)]
     thermal: list[NDArray[np.uint8]] = []
     if not holdout:
         for path in sorted((root / "hit_uav_thermal").glob("*.jpg")):
@@ -110,17 +139,11 @@ def load_images(root: Path, holdout: bool = False) -> TrainingImages:
             if img is not None:
                 thermal.append(np.asarray(img, np.uint8))
     srif = []
-    for gt_path in sorted((root / "srif_nighttime_vis_thermal").glob("gt_*.txt")):
-        n = int(gt_path.stem.split("_")[1])
-        if (n in SRIF_HOLDOUT) != holdout:
-            continue
-        vis = cv2.imread(str(gt_path.parent / f"pair{n}_1.jpg"), cv2.IMREAD_COLOR_RGB)
-        ir = cv2.imread(str(gt_path.parent / f"pair{n}_2.jpg"), cv2.IMREAD_GRAYSCALE)
-        if vis is None or ir is None:
-            continue
-        affine = np.loadtxt(gt_path).reshape(2, 3)
-        srif.append((np.asarray(vis, np.uint8), np.asarray(ir, np.uint8),
-                     np.vstack([affine, [0.0, 0.0, 1.0]]).astype(np.float64)))
+    for _, vis_path, ir_path, affine in srif_pairs(root, holdout):
+        vis = cv2.imread(str(vis_path), cv2.IMREAD_COLOR_RGB)
+        ir = cv2.imread(str(ir_path), cv2.IMREAD_GRAYSCALE)
+        if vis is not None and ir is not None:
+            srif.append((np.asarray(vis, np.uint8), np.asarray(ir, np.uint8), affine))
     log.info("loaded %d NAIP grounds, %d thermal frames, %d SRIF pairs",
              len(naip), len(thermal), len(srif))
     return TrainingImages(naip, thermal, srif)

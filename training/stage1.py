@@ -3,6 +3,8 @@
 Adam, lr 5e-4, ×0.95 every 20 epochs (paper §3.3.3); an epoch is ``epoch_pairs`` pairs.
 Deterministic: pair ``i`` depends only on (seed, i), so a resumed run sees the same stream.
 Checkpoints (atomic) every ``checkpoint_every`` steps and at the end; ``--resume`` continues.
+With ``workers`` > 0 the pairs are made in that many worker processes (a GPU would otherwise
+wait on the CPU, ≈10 ms a pair); the batches are the same either way.
 """
 
 from __future__ import annotations
@@ -11,16 +13,18 @@ import json
 import logging
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from models.losses import ap_descriptor_loss, detector_loss
 from models.network import CONFIGS, LLFENet
-from training.data import PairConfig, PairSampler, load_images
+from training.data import STAGE2_WEIGHTS, PairConfig, PairSampler, load_images
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +46,8 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 50
     max_minutes: float = 0.0  # 0 = no wall-time limit
+    workers: int = 0  # processes making pairs; 0 = in the training process
+    mix: str = "stage1"  # "stage1": Algorithm 1's sources; "stage2": plus pseudo-labelled pairs
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -50,13 +56,70 @@ def pick_device(name: str | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def batch_tensors(sampler: PairSampler, start: int, n: int, device: torch.device,
-                  ) -> tuple[torch.Tensor, ...]:
+Batch = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def batch_arrays(sampler: PairSampler, start: int, n: int) -> Batch:
+    """Pairs ``start`` … ``start + n − 1`` stacked: img1, img2 (n, S, S), corr (n, S, S, 2),
+    valid (n, S, S)."""
     pairs = [sampler.sample(start + i)[1] for i in range(n)]
-    img1, img2, corr, valid = (np.stack([getattr(p, k) for p in pairs])
-                               for k in ("img1", "img2", "corr", "valid"))
-    return (torch.from_numpy(img1)[:, None].to(device), torch.from_numpy(img2)[:, None].to(device),
-            torch.from_numpy(corr).to(device), torch.from_numpy(valid).to(device))
+    return tuple(np.stack([getattr(p, k) for p in pairs])  # type: ignore[return-value]
+                 for k in ("img1", "img2", "corr", "valid"))
+
+
+class _Batches(torch.utils.data.Dataset[Batch]):
+    """Batch k of a run = the batch of step ``first_step + k`` (for worker processes)."""
+
+    def __init__(self, sampler: PairSampler, first_step: int, steps: int, n: int) -> None:
+        self.sampler, self.first_step, self.steps, self.n = sampler, first_step, steps, n
+
+    def __len__(self) -> int:
+        return max(0, self.steps - self.first_step)
+
+    def __getitem__(self, k: int) -> Batch:
+        return batch_arrays(self.sampler, (self.first_step + k) * self.n, self.n)
+
+
+def _worker_init(_: int) -> None:
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def batch_stream(sampler: PairSampler, cfg: TrainConfig, first_step: int,
+                 device: torch.device) -> Iterator[tuple[torch.Tensor, ...]]:
+    """The batches of steps ``first_step`` … ``cfg.steps − 1`` as tensors on ``device``."""
+    if cfg.workers > 0:
+        loader = torch.utils.data.DataLoader(
+            _Batches(sampler, first_step, cfg.steps, cfg.batch_pairs), batch_size=None,
+            num_workers=cfg.workers, prefetch_factor=4, worker_init_fn=_worker_init,
+            pin_memory=device.type == "cuda",
+            # spawned, not forked: a fork after training steps can deadlock in the child
+            # (inherited OpenMP/autograd thread state); each worker gets a copy of the images
+            multiprocessing_context="spawn")
+        arrays: Iterator[Batch] = iter(loader)
+    else:
+        arrays = (batch_arrays(sampler, step * cfg.batch_pairs, cfg.batch_pairs)
+                  for step in range(first_step, cfg.steps))
+    for img1, img2, corr, valid in arrays:
+        yield (torch.as_tensor(img1)[:, None].to(device, non_blocking=True),
+               torch.as_tensor(img2)[:, None].to(device, non_blocking=True),
+               torch.as_tensor(corr).to(device, non_blocking=True),
+               torch.as_tensor(valid).to(device, non_blocking=True))
+
+
+def make_sampler(data_root: Path, cfg: TrainConfig) -> PairSampler:
+    """The pair stream of a run: Algorithm 1's sources, or (``mix="stage2"``) the stage-2 mix,
+    which needs pseudo-labelled pairs (a training pack that holds them)."""
+    images = load_images(data_root)
+    if cfg.mix == "stage1":
+        return PairSampler(images, PairConfig(size=cfg.crop_px), seed=cfg.seed)
+    if cfg.mix != "stage2":
+        raise ValueError(f"unknown mix {cfg.mix!r}: 'stage1' or 'stage2'")
+    if not images.pseudo:
+        raise ValueError(f"mix 'stage2' needs pseudo-labelled pairs; {data_root} has none "
+                         "(irfix train pack --pseudo-labels LABELS.json)")
+    return PairSampler(images, PairConfig(size=cfg.crop_px, weights=dict(STAGE2_WEIGHTS)),
+                       seed=cfg.seed)
 
 
 def save_atomic(obj: object, path: Path) -> None:
@@ -100,7 +163,7 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
                 group["lr"] = group["initial_lr"] = cfg.lr
         log.info("initialised from %s", init)
     if sampler is None:
-        sampler = PairSampler(load_images(data_root), PairConfig(size=cfg.crop_px), seed=cfg.seed)
+        sampler = make_sampler(data_root, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     log_file = (out_dir / "train_log.jsonl").open("a")
@@ -113,13 +176,11 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
                      "config": asdict(cfg), "elapsed_s": time.monotonic() - t0}, ckpt_path)
 
     net.train()
-    while step < cfg.steps:
+    for img1, img2, corr, valid in batch_stream(sampler, cfg, step, device):
         if cfg.max_minutes and time.monotonic() - t0 > 60 * cfg.max_minutes:
             log.info("wall-time limit reached at step %d", step)
             break
         gen.manual_seed(cfg.seed * 100_003 + step)
-        img1, img2, corr, valid = batch_tensors(sampler, step * cfg.batch_pairs,
-                                                cfg.batch_pairs, device)
         d, s = net(torch.cat([img1, img2]))
         n = img1.shape[0]
         l_det = detector_loss(s[:n], s[n:], corr, valid, mu=cfg.mu)

@@ -334,6 +334,19 @@ def _read_labels(path: Path) -> list[Label]:
     return [Label(**d) for d in json.loads(path.read_text())["labels"]]
 
 
+def pseudo_from_label_file(path: Path, data_root: Path) -> list[PseudoPair]:
+    """The accepted pairs of a saved labels file (``iterK/labels.json`` or a copy such as
+    ``training/checkpoints/stage2c/labels-iter3.json``), images from ``data_root/cross_modal``."""
+    try:
+        labels = _read_labels(path)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path} is not a stage-2 labels file: {exc}") from exc
+    pairs = pseudo_from_labels(labels, training_pairs(data_root))
+    if not pairs:
+        raise ValueError(f"{path}: no accepted pair found under {data_root / 'cross_modal'}")
+    return pairs
+
+
 def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
         progress: bool = True, images: TrainingImages | None = None) -> Path:
     """Run (or resume) K stage-2 iterations from the stage-1 checkpoint ``start``.
