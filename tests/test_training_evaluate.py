@@ -54,3 +54,4 @@ def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> N
     assert set(rows["naip-rgb"]) == {"llfe", "llfe + rotation search"}
     for suite in rows.values():
         assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]
+

@@ -87,6 +87,22 @@ def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
             yield EvalPair("geotiff-rgb", p.img1, p.img2, _corner_h(p.H))
 
 
+def local_stretch(H: NDArray[np.float64], x: float, y: float) -> float:
+    """Largest local scale change of ``H`` at (x, y), in any direction: max(σ1, 1/σ2) of its
+    Jacobian there (1 = no change; 2 = some direction doubled or halved)."""
+    p = H @ np.array([x, y, 1.0])
+    jac = (H[:2, :2] * p[2] - np.outer(p[:2], H[2, :2])) / p[2] ** 2
+    sv = np.linalg.svd(jac, compute_uv=False)
+    return float(max(sv[0], 1.0 / max(sv[1], 1e-12)))
+
+
+def stretch_suite(pair: EvalPair, threshold: float) -> str:
+    """``pair.suite`` qualified by its centre's ``local_stretch`` against ``threshold``."""
+    c = pair.img1.shape[0] / 2.0
+    side = "≤" if local_stretch(pair.H, c, c) <= threshold else ">"
+    return f"{pair.suite} (stretch {side} {threshold:g})"
+
+
 def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[np.float64],
                   size: int, hconfig: HomographyConfig) -> PairResult:
     """MMA of matched points p1 → p2 under the true ``H`` and the corner error of the
@@ -171,24 +187,33 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
 def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
              hconfig: HomographyConfig | None = None,
              rotation_methods: dict[str, tuple[str, MaskedExtractor]] | None = None,
+             stretch_threshold: float | None = None,
              ) -> dict[str, dict[str, dict[str, float]]]:
     """{suite: {method: metrics}} over the held-out pairs.
 
     ``rotation_methods`` maps a row name to (the plain method whose second-image features it
-    reuses, a masked extractor for the first image under ``ROTATIONS_45``).
+    reuses, a masked extractor for the first image under ``ROTATIONS_45``). With
+    ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
+    much their homography stretches the image centre (``local_stretch``).
     """
     hconfig = hconfig or HomographyConfig()
     per: dict[str, dict[str, list[PairResult]]] = {}
     for pair in eval_pairs(data_root, n_per_suite):
         size = pair.img1.shape[0]
+        suites = [pair.suite]
+        if stretch_threshold is not None and pair.suite.endswith("-rgb"):
+            suites.append(stretch_suite(pair, stretch_threshold))
         second: dict[str, Features] = {}
+        rows: dict[str, PairResult] = {}
         for name, extract in methods.items():
             f1, second[name] = extract(pair.img1), extract(pair.img2)
-            per.setdefault(pair.suite, {}).setdefault(name, []).append(
-                score_pair(f1, second[name], pair.H, size, hconfig))
+            rows[name] = score_pair(f1, second[name], pair.H, size, hconfig)
         for name, (base, masked) in (rotation_methods or {}).items():
-            per[pair.suite].setdefault(name, []).append(
-                score_rotation_search(masked, pair.img1, second[base], pair.H, size, hconfig))
+            rows[name] = score_rotation_search(masked, pair.img1, second[base], pair.H, size,
+                                               hconfig)
+        for suite in suites:
+            for name, result in rows.items():
+                per.setdefault(suite, {}).setdefault(name, []).append(result)
     return {s: {m: summarise(r) for m, r in d.items()} for s, d in per.items()}
 
 

@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rotation-sweep", type=int, default=0, metavar="TILES",
                    help="also measure MMA / H accuracy against pure in-plane rotation "
                         "0–180° on this many held-out tiles")
+    p.add_argument("--stretch-split", type=float, default=None, metavar="S",
+                   help="also score the RGB↔RGB pairs in two groups: those whose homography "
+                        "stretches the image centre by at most S in every direction, and the "
+                        "rest (e.g. 1.5)")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -90,12 +94,17 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f"irfix evaluate: error: needs the 'train' extra: {exc}", file=sys.stderr)
         return 2
+    if args.stretch_split is not None and not args.stretch_split >= 1.0:
+        print(f"irfix evaluate: error: --stretch-split must be >= 1, got {args.stretch_split}",
+              file=sys.stderr)
+        return 2
     if not (args.data / "train").is_dir():
         print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods, rotation = _methods(args, Path(tmp))
-        results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation)
+        results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
+                           stretch_threshold=args.stretch_split)
         sweep = {}
         if args.rotation_sweep > 0:
             plain = {m: fn for m, fn in methods.items() if "random" not in m}
