@@ -200,6 +200,9 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
         bar.update(1)
         if step % cfg.checkpoint_every == 0:
             checkpoint()
+            if not progress:  # no bar (e.g. a device run's log): a line now and then
+                log.info("step %d: ap %.3f det %.3f (%.0f s)", step, 1 - rec["ap_loss"],
+                         rec["det"], rec["elapsed_s"])
     checkpoint()
     bar.close()
     log_file.close()
