@@ -214,7 +214,9 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)
-    return {s: {m: summarise(r) for m, r in d.items()} for s, d in per.items()}
+    bases = list(dict.fromkeys(s.split(" (")[0] for s in per))
+    order = sorted(per, key=lambda s: (bases.index(s.split(" (")[0]), s))  # groups after base
+    return {s: {m: summarise(r) for m, r in per[s].items()} for s in order}
 
 
 def rotation_pairs(data_root: Path, n_tiles: int, angles_deg: Sequence[float],
