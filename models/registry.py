@@ -28,9 +28,9 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + eight stage-2 iterations (5, then 3 more; models/MODEL_CARD.md)
+        # default: stage 1 + ten stage-2 iterations (5, then 3, then 2 more; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "f2b3f8054cdc9143a92305ddf6132110952776456ba91fbb00c95d2ef9f2f16e",
+                  "ce1e0659f42f1abf8a7c890a7d6f6956a0fa45a50c1c3356775d6fe9fe793cde",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",

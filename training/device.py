@@ -5,7 +5,7 @@ no fastapi), so this entry point needs just torch, numpy, OpenCV, tqdm, onnx and
 and reads its data from a training pack (``irfix train pack``). On the dev machine::
 
     irfix train pack --data ../shared/data/train --out .device/pack.zip \\
-        --pseudo-labels training/checkpoints/stage2c/labels-iter3.json
+        --pseudo-labels training/checkpoints/stage2d/labels-iter3.json
     echo /.device/ >> .git/info/exclude
 
 then one device call (``carry: [".device"]``)::

@@ -336,7 +336,7 @@ def _read_labels(path: Path) -> list[Label]:
 
 def pseudo_from_label_file(path: Path, data_root: Path) -> list[PseudoPair]:
     """The accepted pairs of a saved labels file (``iterK/labels.json`` or a copy such as
-    ``training/checkpoints/stage2c/labels-iter3.json``), images from ``data_root/cross_modal``."""
+    ``training/checkpoints/stage2d/labels-iter3.json``), images from ``data_root/cross_modal``."""
     try:
         labels = _read_labels(path)
     except (OSError, ValueError, KeyError, TypeError) as exc:

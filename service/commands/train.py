@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     help="size budget; NAIP grounds and thermal frames beyond it are left out")
     pk.add_argument("--pseudo-labels", type=Path, default=None, metavar="LABELS_JSON",
                     help="also pack the accepted stage-2 pairs of this labels file "
-                         "(e.g. training/checkpoints/stage2c/labels-iter3.json)")
+                         "(e.g. training/checkpoints/stage2d/labels-iter3.json)")
     pk.add_argument("--cross-modal", type=Path, default=None, metavar="DATA_ROOT",
                     help="data root holding cross_modal/ for --pseudo-labels "
                          "(default: the parent of --data)")
