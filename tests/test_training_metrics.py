@@ -26,3 +26,11 @@ def test_local_stretch_is_the_largest_scale_change_in_any_direction() -> None:
         == "naip-rgb (stretch > 1.5)"
     assert stretch_suite(EvalPair("naip-rgb", img, img, np.eye(3)), 1.5) \
         == "naip-rgb (stretch ≤ 1.5)"
+
+
+def test_evaluate_rejects_a_stretch_split_below_one(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    from service.cli import main
+
+    assert main(["evaluate", "--stretch-split", "0.5"]) == 2
+    assert "--stretch-split" in capsys.readouterr().err
