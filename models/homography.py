@@ -9,6 +9,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def jacobian(matrix: NDArray[np.float64], x: float, y: float) -> NDArray[np.float64]:
+    """2×2 Jacobian of the homography ``matrix`` at point (x, y)."""
+    p = matrix @ np.array([x, y, 1.0])
+    jac: NDArray[np.float64] = (matrix[:2, :2] * p[2] - np.outer(p[:2], matrix[2, :2])) / p[2] ** 2
+    return jac
+
+
 @dataclass(frozen=True)
 class HomographyConfig:
     """RANSAC settings and the acceptance rule."""

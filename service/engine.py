@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import HomographyConfig, estimate_homography
+from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import MatchConfig, match_features
 from models.rotation import ROTATIONS_45, rotate_image
 from models.types import Features
@@ -301,10 +301,7 @@ def footprint_ok(matrix: Matrix, size: tuple[int, int]) -> bool:
 
 def local_scale(matrix: Matrix, x: float, y: float) -> float:
     """sqrt|det| of the homography's Jacobian at (x, y): map px per frame px."""
-    p = matrix @ np.array([x, y, 1.0])
-    w = p[2]
-    jac = (matrix[:2, :2] * w - np.outer(p[:2], matrix[2, :2])) / w ** 2
-    return math.sqrt(abs(float(np.linalg.det(jac))))
+    return math.sqrt(abs(float(np.linalg.det(jacobian(matrix, x, y)))))
 
 
 def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,

@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         import torch
 
         from training.export import export_onnx, load_checkpoint
-        from training.pack import PackError, describe, is_pack
+        from training.pack import describe, is_pack
         from training.stage1 import TrainConfig, pick_device, train
     except ImportError as exc:
         print(f"training.device: error: needs torch, onnx and onnxruntime: {exc}",
@@ -109,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         ckpt = train(args.pack, args.out, cfg, device=device, init=args.init,
                      progress=sys.stderr.isatty())
-    except (PackError, ValueError) as exc:
+    except ValueError as exc:  # a bad pack (PackError) or a mix the pack cannot give
         print(f"training.device: error: {exc}", file=sys.stderr)
         return 2
     wall = time.monotonic() - t0

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import HomographyConfig, estimate_homography
+from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import match_features
 from models.preprocess import normalize, to_grey
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
@@ -90,9 +90,7 @@ def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
 def local_stretch(H: NDArray[np.float64], x: float, y: float) -> float:
     """Largest local scale change of ``H`` at (x, y), in any direction: max(σ1, 1/σ2) of its
     Jacobian there (1 = no change; 2 = some direction doubled or halved)."""
-    p = H @ np.array([x, y, 1.0])
-    jac = (H[:2, :2] * p[2] - np.outer(p[:2], H[2, :2])) / p[2] ** 2
-    sv = np.linalg.svd(jac, compute_uv=False)
+    sv = np.linalg.svd(jacobian(H, x, y), compute_uv=False)
     return float(max(sv[0], 1.0 / max(sv[1], 1e-12)))
 
 
@@ -198,11 +196,14 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
     """
     hconfig = hconfig or HomographyConfig()
     per: dict[str, dict[str, list[PairResult]]] = {}
+    base_of: dict[str, str] = {}  # suite → the suite it is a group of (itself for a base)
     for pair in eval_pairs(data_root, n_per_suite):
         size = pair.img1.shape[0]
         suites = [pair.suite]
         if stretch_threshold is not None and pair.suite.endswith("-rgb"):
             suites.append(stretch_suite(pair, stretch_threshold))
+        for suite in suites:
+            base_of.setdefault(suite, pair.suite)
         second: dict[str, Features] = {}
         rows: dict[str, PairResult] = {}
         for name, extract in methods.items():
@@ -214,8 +215,8 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)
-    bases = list(dict.fromkeys(s.split(" (")[0] for s in per))
-    order = sorted(per, key=lambda s: (bases.index(s.split(" (")[0]), s))  # groups after base
+    bases = list(dict.fromkeys(base_of.values()))
+    order = sorted(per, key=lambda s: (bases.index(base_of[s]), s))  # groups after their base
     return {s: {m: summarise(r) for m, r in per[s].items()} for s in order}
 
 

@@ -121,6 +121,45 @@ def _evenly(n: int, k: int) -> list[int]:
     return sorted({int(i * n / k) for i in range(k)})
 
 
+def _srif_members(srif: list[tuple[int, Path, Path, NDArray[np.float64]]],
+                  ) -> tuple[list[dict[str, Any]], list[tuple[str, bytes]]]:
+    """SRIF pairs as they are on disk, and their manifest entries."""
+    index, files = [], []
+    for n, vis, ir, affine in srif:
+        names = (f"srif/pair{n}_1.jpg", f"srif/pair{n}_2.jpg")
+        files += [(names[0], vis.read_bytes()), (names[1], ir.read_bytes())]
+        index.append({"n": n, "vis": names[0], "ir": names[1], "affine": affine.tolist()})
+    return index, files
+
+
+def _thermal_within(paths: list[Path], cap: int) -> list[tuple[str, bytes]]:
+    """As many thermal frames as fit in ``cap`` bytes, evenly spaced over the sorted list."""
+    frames = [(f"thermal/{p.name}", p.read_bytes()) for p in paths]
+    keep = len(frames)
+    while keep and sum(len(frames[i][1]) for i in _evenly(len(frames), keep)) > cap:
+        keep = int(keep * 0.9)
+    return [frames[i] for i in _evenly(len(frames), keep)]
+
+
+def _naip_within(groups: list[list[Path]], room: int,
+                 progress: Callable[[int, int], None] | None,
+                 ) -> tuple[list[list[dict[str, str]]], list[tuple[str, bytes]]]:
+    """Whole grounds (every year), in a fixed random order, while they fit in ``room`` bytes."""
+    index: list[list[dict[str, str]]] = []
+    files: list[tuple[str, bytes]] = []
+    order = np.random.default_rng(0).permutation(len(groups))
+    for done, g in enumerate(order, 1):
+        members = _naip_members(groups[int(g)])
+        size = sum(len(a) + len(b) for _, _, a, b in members)
+        if size <= room:
+            room -= size
+            index.append([{"rgb": r, "nir": n} for r, n, _, _ in members])
+            files += [(r, a) for r, _, a, _ in members] + [(n, b) for _, n, _, b in members]
+        if progress:
+            progress(done, len(order))
+    return index, files
+
+
 def write_pack(root: Path, out: Path, max_mib: float = 40.0,
                pseudo: list[PseudoPair] | None = None,
                progress: Callable[[int, int], None] | None = None) -> PackReport:
@@ -138,40 +177,17 @@ def write_pack(root: Path, out: Path, max_mib: float = 40.0,
     if not groups and not thermal_paths and not srif:
         raise PackError(f"{root}: no training sources (naip_ca/, hit_uav_thermal/, "
                         "srif_nighttime_vis_thermal/)")
-    files: list[tuple[str, bytes]] = []
-    srif_index = []
-    for n, vis, ir, affine in srif:
-        names = (f"srif/pair{n}_1.jpg", f"srif/pair{n}_2.jpg")
-        files += [(names[0], vis.read_bytes()), (names[1], ir.read_bytes())]
-        srif_index.append({"n": n, "vis": names[0], "ir": names[1],
-                           "affine": affine.tolist()})
+    srif_index, files = _srif_members(srif)
     pseudo_index, pseudo_files = _pseudo_members(pseudo or [])
     files += pseudo_files
     used = sum(len(b) for _, b in files)
     if used > budget:
         raise PackError(f"the SRIF and pseudo-labelled pairs alone need {used / 2**20:.1f} MiB, "
                         f"over max_mib={max_mib}")
-    thermal = [(f"thermal/{p.name}", p.read_bytes()) for p in thermal_paths]
-    cap = max(0, min(budget - used, int(THERMAL_SHARE * budget)))
-    keep = len(thermal)
-    while keep and sum(len(b) for _, b in (thermal[i] for i in _evenly(len(thermal), keep))) > cap:
-        keep = int(keep * 0.9)
-    thermal = [thermal[i] for i in _evenly(len(thermal), keep)]
-    files += thermal
+    thermal = _thermal_within(thermal_paths, min(budget - used, int(THERMAL_SHARE * budget)))
     used += sum(len(b) for _, b in thermal)
-    naip_index: list[list[dict[str, str]]] = []
-    order = np.random.default_rng(0).permutation(len(groups))
-    tiles = 0
-    for done, g in enumerate(order, 1):
-        members = _naip_members(groups[int(g)])
-        size = sum(len(a) + len(b) for _, _, a, b in members)
-        if used + size <= budget:
-            used += size
-            tiles += len(members)
-            naip_index.append([{"rgb": r, "nir": n} for r, n, _, _ in members])
-            files += [(r, a) for r, _, a, _ in members] + [(n, b) for _, n, _, b in members]
-        if progress:
-            progress(done, len(order))
+    naip_index, naip_files = _naip_within(groups, budget - used, progress)
+    files += thermal + naip_files
     dropped = {"naip_grounds": len(groups) - len(naip_index),
                "thermal_frames": len(thermal_paths) - len(thermal)}
     manifest = {"format": FORMAT, "source": str(root), "naip_quality": NAIP_QUALITY,
@@ -184,8 +200,9 @@ def write_pack(root: Path, out: Path, max_mib: float = 40.0,
         for name, data in files:
             zf.writestr(name, data)
     tmp.replace(out)
-    report = PackReport(out, round(out.stat().st_size / 2**20, 2), len(naip_index), tiles,
-                        len(thermal), len(srif_index), len(pseudo_index), dropped)
+    report = PackReport(out, round(out.stat().st_size / 2**20, 2), len(naip_index),
+                        sum(len(g) for g in naip_index), len(thermal), len(srif_index),
+                        len(pseudo_index), dropped)
     log.info("packed %s", report)
     return report
 

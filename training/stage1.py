@@ -81,8 +81,7 @@ class _Batches(torch.utils.data.Dataset[Batch]):
 
 
 def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
+    cv2.setNumThreads(1)  # one process per core already (torch sets its own threads to 1)
 
 
 def batch_stream(sampler: PairSampler, cfg: TrainConfig, first_step: int,

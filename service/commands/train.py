@@ -96,7 +96,7 @@ def run_stage1(args: argparse.Namespace) -> int:
         print(f"irfix train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
               file=sys.stderr)
         return 2
-    from training.pack import PackError, is_pack
+    from training.pack import is_pack
 
     subdirs = () if is_pack(args.data) else ("naip_ca", "hit_uav_thermal",
                                              "srif_nighttime_vis_thermal")
@@ -114,7 +114,7 @@ def run_stage1(args: argparse.Namespace) -> int:
     try:
         path = train(args.data, args.out, cfg, resume=args.resume,
                      device=pick_device(args.device), init=args.init)
-    except (PackError, ValueError) as exc:
+    except ValueError as exc:  # a bad pack (PackError) or a mix the data cannot give
         print(f"irfix train: error: {exc}", file=sys.stderr)
         return 2
     print(path)
@@ -125,7 +125,7 @@ def run_pack(args: argparse.Namespace) -> int:
     """Write a training pack (see ``training.pack``)."""
     from tqdm import tqdm
 
-    from training.pack import PackError, describe, write_pack
+    from training.pack import describe, write_pack
 
     error = _input_error(args.data, (), args.out.parent)
     if error is None and args.pseudo_labels is not None and not args.pseudo_labels.is_file():
@@ -146,7 +146,7 @@ def run_pack(args: argparse.Namespace) -> int:
                 bar.update(done - bar.n)
 
             report = write_pack(args.data, args.out, args.max_mib, pseudo, progress)
-    except (PackError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # PackError is a ValueError
         print(f"irfix train pack: error: {exc}", file=sys.stderr)
         return 2
     print(describe(report.path))
