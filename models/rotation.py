@@ -1,11 +1,12 @@
-"""In-plane rotation hypotheses: rotate an image onto a larger canvas, and match under several
-rotations keeping the best-verified one.
+"""Rotation and scale hypotheses: turn (and resize) an image onto a canvas that holds all of
+it, and match under several hypotheses keeping the best-verified one.
 
-LLFE descriptors are not rotation invariant by construction (no orientation is estimated):
-the trained model tolerates roughly ±30–40° of in-plane rotation (``irfix evaluate``'s rotation
-sweep measures it). When the relative heading is unknown, matching is tried under a set of
-hypotheses spaced closer than twice that tolerance and the one with the most RANSAC inliers
-wins — the selection uses no ground truth.
+LLFE descriptors are neither rotation nor scale invariant by construction (no orientation or
+scale is estimated): the trained model tolerates roughly ±30–40° of in-plane rotation
+(``irfix evaluate``'s rotation sweep measures it) and about 1.5× of stretch (its stretch split).
+When the relative heading or scale is unknown, matching is tried under a set of hypotheses
+spaced closer than twice those tolerances (rotations 45° apart, scales √2 apart) and the one
+with the most RANSAC inliers wins — the selection uses no ground truth.
 
 Coordinates: origin at the top-left pixel corner, x = column, y = row (y down); a positive
 angle turns the image content clockwise on screen.
@@ -41,21 +42,37 @@ def rotation_hypotheses(step_deg: float) -> tuple[float, ...]:
 ROTATIONS_45: tuple[float, ...] = rotation_hypotheses(45.0)
 
 
+def scale_hypotheses(max_factor: float, step: float = math.sqrt(2.0)) -> tuple[float, ...]:
+    """Scale factors ``step``^k within [1/max_factor, max_factor], 1 first, then by distance
+    from 1 (shrink before grow at equal distance): e.g. (1, 1/√2, √2, 1/2, 2) for 2."""
+    if step <= 1.0 or max_factor < 1.0:
+        raise ValueError(f"scale step {step} must be > 1 and max factor {max_factor} ≥ 1")
+    k_max = math.floor(math.log(max_factor) / math.log(step) + 1e-9)
+    ks = sorted(range(-k_max, k_max + 1), key=lambda k: (abs(k), k))
+    return tuple(round(float(step ** k), 9) for k in ks)
+
+
+SCALES_SQRT2: tuple[float, ...] = scale_hypotheses(math.sqrt(2.0))
+"""(1, 1/√2, √2): enough to bring a 2× stretch within the model's tolerance."""
+
+
 @dataclass(frozen=True)
 class RotatedImage:
-    """An image turned clockwise by ``rotation_deg`` onto a canvas that holds all of it.
+    """An image resized by ``scale`` and turned clockwise by ``rotation_deg`` onto a canvas
+    that holds all of it.
 
     Attributes:
-        image: (H', W'[, C]) rotated pixels, 0 outside the original.
+        image: (H', W'[, C]) warped pixels, 0 outside the original.
         valid: (H', W') bool, True where the canvas holds original pixels; None when the
-            rotation is 0 (nothing was resampled).
-        from_original: 3×3 affine, original px → rotated px.
+            rotation is 0 (nothing outside the image).
+        from_original: 3×3 affine, original px → warped px.
     """
 
     image: NDArray[np.generic]
     valid: NDArray[np.bool_] | None
     from_original: Matrix
     rotation_deg: float
+    scale: float = 1.0
 
 
 def _corner_to_index(m: Matrix) -> Matrix:
@@ -80,42 +97,59 @@ def rotation_matrix(width: int, height: int, rotation_deg: float) -> tuple[Matri
     return shift @ rot @ centred, new_w, new_h
 
 
-def rotate_image(image: NDArray[np.generic], rotation_deg: float) -> RotatedImage:
-    """Turn ``image`` clockwise by ``rotation_deg`` (bilinear), growing the canvas."""
-    angle = rotation_deg % 360.0
-    if angle < 1e-6 or 360.0 - angle < 1e-6:
-        return RotatedImage(image, None, np.eye(3), 0.0)
+def _resize(image: NDArray[np.generic], scale: float) -> tuple[NDArray[np.generic], Matrix]:
+    """``image`` resized by ``scale`` (area-averaged when shrinking), and original px →
+    resized px (exact per axis: the sizes are rounded to whole pixels)."""
     height, width = image.shape[:2]
+    new_w, new_h = max(round(width * scale), 8), max(round(height * scale), 8)
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    out = cv2.resize(np.asarray(image), (new_w, new_h), interpolation=interp)
+    return out, np.diag([new_w / width, new_h / height, 1.0])
+
+
+def rotate_image(image: NDArray[np.generic], rotation_deg: float,
+                 scale: float = 1.0) -> RotatedImage:
+    """Resize ``image`` by ``scale`` and turn it clockwise by ``rotation_deg`` (bilinear),
+    growing the canvas."""
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale {scale} must be a positive number")
+    angle = rotation_deg % 360.0
+    sized, m_scale = (image, np.eye(3)) if abs(scale - 1.0) < 1e-9 else _resize(image, scale)
+    if angle < 1e-6 or 360.0 - angle < 1e-6:
+        return RotatedImage(sized, None, m_scale, 0.0, scale)
+    height, width = sized.shape[:2]
     m, new_w, new_h = rotation_matrix(width, height, angle)
     mi = _corner_to_index(m)[:2]
-    out = cv2.warpAffine(np.asarray(image), mi, (new_w, new_h), flags=cv2.INTER_LINEAR,
+    out = cv2.warpAffine(np.asarray(sized), mi, (new_w, new_h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     ones = np.ones((height, width), np.uint8)
     valid = cv2.warpAffine(ones, mi, (new_w, new_h), flags=cv2.INTER_NEAREST,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    return RotatedImage(out, valid, m, angle)
+    return RotatedImage(out, valid, m @ m_scale, angle, scale)
 
 
 @dataclass(frozen=True)
 class Hypothesis:
-    """What one rotation hypothesis gave."""
+    """What one hypothesis gave."""
 
     rotation_deg: float
     matches: int
     inliers: int
+    scale: float = 1.0
 
 
 @dataclass(frozen=True)
 class RotationMatch:
-    """The best hypothesis of a rotation search.
+    """The best hypothesis of a rotation (and scale) search.
 
     Attributes:
-        rotation_deg: the winning hypothesis (None when none verified).
+        rotation_deg: the winning rotation (None when none verified).
         features: the query's features under that hypothesis, keypoints mapped back to the
             *original* query image.
         matches: matches between ``features`` and the reference.
         homography: the estimate from those matches (query px → reference px).
         tried: every hypothesis, in the order tried.
+        scale: the winning scale factor (1 when none verified).
     """
 
     rotation_deg: float | None
@@ -123,6 +157,7 @@ class RotationMatch:
     matches: Matches
     homography: HomographyResult
     tried: tuple[Hypothesis, ...]
+    scale: float = 1.0
 
 
 def _to_original(features: Features, from_original: Matrix, size: tuple[int, int]) -> Features:
@@ -136,27 +171,32 @@ def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | 
                     rotations_deg: Sequence[float] = ROTATIONS_45,
                     match_config: MatchConfig | None = None,
                     homography_config: HomographyConfig | None = None,
-                    early_accept_inliers: int | None = None) -> RotationMatch:
-    """Match ``image`` against ``reference`` under each rotation; keep the most inliers.
+                    early_accept_inliers: int | None = None,
+                    scales: Sequence[float] = (1.0,)) -> RotationMatch:
+    """Match ``image`` against ``reference`` under each scale × rotation (scales outer, in the
+    order given); keep the most inliers.
 
     ``extract(image, valid)`` computes features (``valid`` None or the canvas mask). The search
     stops early once a hypothesis has ``early_accept_inliers`` inliers.
     """
-    if not rotations_deg:
-        raise ValueError("rotation_search needs at least one rotation")
+    if not rotations_deg or not scales:
+        raise ValueError("rotation_search needs at least one rotation and one scale")
     height, width = image.shape[:2]
     tried: list[Hypothesis] = []
     best: RotationMatch | None = None
-    for rotation in rotations_deg:
-        turned = rotate_image(image, rotation)
-        feats = _to_original(extract(turned.image, turned.valid), turned.from_original,
-                             (width, height))
-        m = match_features(feats, reference, match_config)
-        res = estimate_homography(feats.xy[m.index0], reference.xy[m.index1], homography_config)
-        tried.append(Hypothesis(turned.rotation_deg, len(m), res.n_inliers))
-        if best is None or res.n_inliers > best.homography.n_inliers:
-            best = RotationMatch(turned.rotation_deg if res.ok else None, feats, m, res, ())
-        if early_accept_inliers is not None and res.n_inliers >= early_accept_inliers:
-            break
+    for scale in scales:
+        for rotation in rotations_deg:
+            turned = rotate_image(image, rotation, scale)
+            feats = _to_original(extract(turned.image, turned.valid), turned.from_original,
+                                 (width, height))
+            m = match_features(feats, reference, match_config)
+            res = estimate_homography(feats.xy[m.index0], reference.xy[m.index1],
+                                      homography_config)
+            tried.append(Hypothesis(turned.rotation_deg, len(m), res.n_inliers, scale))
+            if best is None or res.n_inliers > best.homography.n_inliers:
+                best = RotationMatch(turned.rotation_deg if res.ok else None, feats, m, res, (),
+                                     scale if res.ok else 1.0)
+            if early_accept_inliers is not None and res.n_inliers >= early_accept_inliers:
+                return replace(best, tried=tuple(tried))
     assert best is not None  # at least one hypothesis ran
     return replace(best, tried=tuple(tried))

@@ -3,9 +3,10 @@
 Stages, each a pure function with frozen dataclasses between them:
 
 1. ``prepare_frame`` — rescale the frame to the reference GSD when altitude and field of view
-   are known, then rotate it north-up for a heading hypothesis (``heading_deg`` when given,
-   else every 45°, the 90° ones first: the model tolerates about ±30° of rotation, see
-   ``models.rotation``);
+   are known (else under scale hypotheses √2 apart within 2× of the reference GSD: the model
+   tolerates about 1.5× of scale change), then rotate it north-up for a heading hypothesis
+   (``heading_deg`` when given, else every 45°, the 90° ones first: the model tolerates about
+   ±30° of rotation, see ``models.rotation``);
 2. extraction — any ``tiles.extract.FeatureExtractor`` (LLFE on onnxruntime, or SIFT);
 3. ``candidate_tiles`` / ``gather_reference`` — the tiles of a reference cache around the prior
    (radius from ``prior_sigma_m``), merged into one feature set in working-frame pixels, each
@@ -37,7 +38,7 @@ from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import MatchConfig, match_features
-from models.rotation import ROTATIONS_45, rotate_image
+from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
@@ -93,6 +94,7 @@ class EngineConfig:
     confident_inlier_ratio: float = 0.08
     early_accept_inliers: int = 60
     rotations_deg: tuple[float, ...] = ROTATIONS_45
+    scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -199,13 +201,15 @@ def frame_gsd_m(width_px: int, altitude_m: float, hfov_deg: float) -> float:
 
 
 def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
-                  rotation_deg: float, max_side_px: int = 2048) -> PreparedFrame:
-    """Rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) and rotate the image
-    clockwise by ``rotation_deg`` (so a frame whose top faces that heading becomes north-up)."""
+                  rotation_deg: float, max_side_px: int = 2048,
+                  scale_factor: float = 1.0) -> PreparedFrame:
+    """Rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) times the hypothesis
+    ``scale_factor``, and rotate the image clockwise by ``rotation_deg`` (so a frame whose top
+    faces that heading becomes north-up)."""
     h, w = image.shape[:2]
-    scale = 1.0
+    scale = scale_factor
     if prior.altitude_m is not None and prior.hfov_deg is not None:
-        scale = frame_gsd_m(w, prior.altitude_m, prior.hfov_deg) / target_gsd_m
+        scale *= frame_gsd_m(w, prior.altitude_m, prior.hfov_deg) / target_gsd_m
     scale = min(scale, max_side_px / max(w, h))
     out = np.asarray(image)
     m = np.eye(3)
@@ -540,6 +544,8 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
                    diagnostics={"references": [r.name for r in references]}, timings_ms=timings)
     rotations = rotation_order(prior, config.rotations_deg)
     expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
+    scales = (1.0,) if expect_unit else (config.scales_without_altitude or (1.0,))
+    hypotheses = [(sc, rot) for sc in scales for rot in rotations]
     tried: list[dict[str, Any]] = []
     best: tuple[Estimate, PreparedFrame, Reference] | None = None
     diag: dict[str, Any] = {}
@@ -555,16 +561,17 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         diag.setdefault("search_radius_m", round(radius, 1))
         diag.setdefault("candidate_tiles", [str(k) for k in ref_feats.tiles])
         diag.setdefault("reference_keypoints", len(ref_feats.features))
-        for rotation in rotations:
+        for scale, rotation in hypotheses:
             t = time.perf_counter()
             prepared = prepare_frame(image, prior, ref.gsd_m, rotation,
-                                     config.max_prepared_side_px)
+                                     config.max_prepared_side_px, scale)
             t = lap("prepare", t)
             feats = extract_frame(extractor, prepared, config)
             t = lap("extract", t)
             est = estimate(prepared, feats, ref_feats, config, expect_unit, timings)
             t = time.perf_counter()
             tried.append({"reference": ref.name, "rotation_deg": rotation,
+                          "scale": round(prepared.scale, 4),
                           "frame_keypoints": est.frame_keypoints, "matches": est.matches,
                           "inliers": est.inliers, "reason": est.reason})
             if est.matrix is None:

@@ -52,6 +52,11 @@ class Settings(BaseSettings):
         description="frames without heading_deg are tried under rotations this far apart (the "
                     "90° multiples first, stopping at a clear match); the model tolerates about "
                     "±30° of residual rotation; must divide 360")
+    max_unknown_scale: float = Field(
+        default=2.0, ge=1.0, le=8.0,
+        description="frames without altitude_m and hfov_deg are tried at scales √2 apart "
+                    "within this factor of the reference GSD (1, 1/√2, √2, 1/2, 2 for 2; "
+                    "1: none); the model tolerates about 1.5× of scale change")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

@@ -89,6 +89,25 @@ def test_match_rotation_step_finds_a_frame_turned_upside_down(
     assert bad.returncode == 2 and "does not divide" in bad.stderr
 
 
+def test_match_max_scale_finds_a_frame_at_half_the_resolution(
+        weights: str, aerial_pair: tuple[Path, Path, np.ndarray], tmp_path: Path) -> None:
+    ref, frame, H = aerial_pair
+    half = tmp_path / "frame-half.png"  # the frame seen from twice the altitude
+    cv2.imwrite(str(half), cv2.resize(cv2.imread(str(frame), cv2.IMREAD_UNCHANGED), (256, 256),
+                                      interpolation=cv2.INTER_AREA))
+    grow = np.diag([2.0, 2.0, 1.0])  # half-size px → frame px
+    r = irfix("match", str(ref), str(half), "--json", "--max-scale", "2")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["scale"] in (2 ** 0.5, 2.0) and out["homography"] is not None, out
+    c = np.array([[[0, 0], [256, 0], [256, 256], [0, 256]]], np.float64)
+    err = np.linalg.norm(cv2.perspectiveTransform(c, np.array(out["homography"]))
+                         - cv2.perspectiveTransform(c, H @ grow), axis=2)
+    assert err.mean() < 6.0, (err, out)
+    bad = irfix("match", str(ref), str(half), "--max-scale", "0.5")
+    assert bad.returncode == 2 and "--max-scale" in bad.stderr
+
+
 def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n garbage")

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.rotation import ROTATIONS_45, rotate_image, rotation_hypotheses, rotation_search
+from models.rotation import (
+    ROTATIONS_45,
+    SCALES_SQRT2,
+    rotate_image,
+    rotation_hypotheses,
+    rotation_search,
+    scale_hypotheses,
+)
 from models.runtime import load_model
 from models.types import Features
 from tiles.synthetic import texture
@@ -67,3 +74,53 @@ def test_rotation_search_finds_the_turn_the_model_cannot_absorb() -> None:
     early = rotation_search(extract, turned.image, reference, early_accept_inliers=30)
     assert early.tried[-1].inliers >= 30 and len(early.tried) < len(ROTATIONS_45)
     assert all(h.inliers < 30 for h in early.tried[:-1])
+
+
+def test_scale_hypotheses_start_at_one_and_alternate_outwards() -> None:
+    r2 = 2 ** 0.5
+    assert scale_hypotheses(2.0) == pytest.approx((1.0, 1 / r2, r2, 0.5, 2.0))
+    assert scale_hypotheses(2 ** 0.5) == SCALES_SQRT2 == pytest.approx((1.0, 1 / r2, r2))
+    assert scale_hypotheses(1.0) == (1.0,)
+    with pytest.raises(ValueError):
+        scale_hypotheses(2.0, step=1.0)
+
+
+@pytest.mark.parametrize(("angle", "scale"), [(0.0, 0.5), (0.0, 1.7), (135.0, 0.7)])
+def test_rotate_image_with_scale_maps_a_pixel_where_the_matrix_says(angle: float,
+                                                                   scale: float) -> None:
+    img = np.zeros((80, 100), np.float32)
+    img[20:24, 70:74] = 1.0  # a 4-px block, centre (72, 22)
+    turned = rotate_image(img, angle, scale)
+    assert turned.scale == scale
+    x, y, w = turned.from_original @ np.array([72.0, 22.0, 1.0])
+    rows, cols = np.nonzero(turned.image > 0.5 * turned.image.max())
+    assert abs(cols.mean() + 0.5 - x / w) <= 1.0 and abs(rows.mean() + 0.5 - y / w) <= 1.0
+    assert abs(np.linalg.det(turned.from_original[:2, :2]) - scale ** 2) < 0.02 * scale ** 2
+    if angle == 0.0:
+        assert turned.valid is None
+        assert turned.image.shape == (round(80 * scale), round(100 * scale))
+
+
+def test_rotate_image_rejects_a_non_positive_scale() -> None:
+    with pytest.raises(ValueError, match="scale"):
+        rotate_image(np.zeros((8, 8), np.float32), 0.0, 0.0)
+
+
+def test_scale_search_finds_the_zoom_the_model_cannot_absorb() -> None:
+    model = load_model("llfe-fast")
+    grey = texture(240, 240, bands=1, seed=5)[0].astype(np.float32)
+    reference = model.extract(grey, max_keypoints=1024)
+    zoomed = rotate_image(grey, 0.0, 2.0).image  # the frame sees the ground at twice the GSD
+
+    def extract(image: np.ndarray, valid: np.ndarray | None) -> Features:
+        return model.extract(image, valid=valid, max_keypoints=1024)
+
+    plain = rotation_search(extract, zoomed, reference, (0.0,))
+    best = rotation_search(extract, zoomed, reference, (0.0,), scales=scale_hypotheses(2.0))
+    assert best.scale == 0.5 and best.rotation_deg == 0.0
+    assert [h.scale for h in best.tried] == pytest.approx(scale_hypotheses(2.0))
+    assert best.homography.n_inliers > 3 * max(plain.homography.n_inliers, 5)
+    h = best.homography.matrix
+    assert h is not None  # zoomed px → reference px: halves coordinates
+    got = h @ np.array([200.0, 120.0, 1.0])
+    assert np.allclose(got[:2] / got[2], [100.0, 60.0], atol=1.5)

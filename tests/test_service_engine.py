@@ -40,6 +40,7 @@ class UprightSift(SiftExtractor):
     """SIFT with every keypoint's orientation forced to 0: *not* rotation invariant, like LLFE."""
 
     name = "sift-upright"
+    fixed_size_px: float | None = None  # set: every keypoint's scale forced to it as well
 
     @property
     def sha256(self) -> str:
@@ -63,6 +64,8 @@ class UprightSift(SiftExtractor):
             if (round(k.pt[0], 1), round(k.pt[1], 1)) not in seen:
                 seen.add((round(k.pt[0], 1), round(k.pt[1], 1)))
                 k.angle = 0.0
+                if self.fixed_size_px is not None:
+                    k.size = self.fixed_size_px
                 upright.append(k)
         kps = upright
         kps, desc = sift.compute(grey, kps)
@@ -78,7 +81,14 @@ class UprightSift(SiftExtractor):
 
     @property
     def preprocessing(self) -> Mapping[str, object]:
-        return {**super().preprocessing, "upright": True}
+        return {**super().preprocessing, "upright": True, "fixed_size_px": self.fixed_size_px}
+
+
+class FixedScaleSift(UprightSift):
+    """Upright SIFT at one fixed keypoint size: neither rotation nor scale invariant, like LLFE."""
+
+    name = "sift-fixed-scale"
+    fixed_size_px = 12.0
 
 
 @pytest.fixture(scope="module")
@@ -208,6 +218,47 @@ def test_a_frame_turned_45_degrees_is_found_between_the_right_angles(
     assert tried[45.0] > 3 * max(tried[r] for r in (0.0, 90.0, 180.0, 270.0))
 
 
+@pytest.fixture(scope="module")
+def fixed_scale_world(tmp_path_factory: pytest.TempPathFactory,
+                      world: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """The same reference indexed with ``FixedScaleSift``."""
+    tmp = tmp_path_factory.mktemp("engine-fixed-scale")
+    tif = utm_geotiff(tmp / "ref.tif", height=900, width=1100, gsd_m=GSD, nodata_corner=False,
+                      seed=3)
+    extractor = FixedScaleSift()
+    build_index(tif, tmp / "cache", extractor, IndexSettings(tile_px=256, overlap_px=32))
+    with open_store(tmp / "cache") as store:
+        yield {"pixels": world["pixels"], "store": store, "extractor": extractor,
+               "ref": Reference("synthetic", store)}
+
+
+def test_a_frame_at_twice_the_gsd_is_found_under_the_scale_hypotheses(
+        fixed_scale_world: dict[str, Any]) -> None:
+    w = fixed_scale_world
+    col, row = 560, 440
+    crop = w["pixels"][row - 220:row + 220, col - 220:col + 220]
+    frame = cv2.resize(crop, (220, 220), interpolation=cv2.INTER_AREA)  # 1 m/px, no altitude
+    lat, lon = truth(w["store"], col, row)
+    prior = Prior(lat, lon, 40.0, heading_deg=0.0)
+    fix = localize(frame, prior, [w["ref"]], w["extractor"])
+    assert fix.status == "ok", fix.reason
+    # ×√2 already leaves a change this extractor bridges (and stops the search), or ×2
+    assert fix.diagnostics["rescale"] in (pytest.approx(2 ** 0.5, abs=1e-3), 2.0)
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(lat, lon, fix.lat, fix.lon) < 1.5
+    assert fix.frame_gsd_m == pytest.approx(1.0, rel=0.05)
+    tried = [(d["scale"], d["inliers"]) for d in fix.diagnostics["hypotheses"]]
+    assert tried[0][0] == 1.0 and tried[-1][1] > 3 * max(tried[0][1], 4), tried
+    # without the hypotheses the fixed-scale extractor cannot bridge the 2× change
+    unit = localize(frame, prior, [w["ref"]], w["extractor"],
+                    EngineConfig(scales_without_altitude=(1.0,)))
+    assert unit.status != "ok"
+    # altitude and FOV given: the frame is rescaled once, no scale hypotheses
+    told = localize(frame, Prior(lat, lon, 40.0, heading_deg=0.0, altitude_m=110.0,
+                                 hfov_deg=90.0), [w["ref"]], w["extractor"])
+    assert told.status == "ok" and len(told.diagnostics["hypotheses"]) == 1
+
+
 def test_a_heading_hint_is_tried_first_and_only_ordered_the_search(
         world: dict[str, Any]) -> None:
     hint = Prior(0.0, 0.0, heading_hint_deg=100.0)
@@ -271,6 +322,19 @@ def test_validate_prior_names_the_problem() -> None:
 
 def test_engine_config_defaults_try_every_45_degrees_right_angles_first() -> None:
     assert EngineConfig().rotations_deg == (0.0, 90.0, 180.0, 270.0, 45.0, 135.0, 225.0, 315.0)
+
+
+def test_settings_set_the_scale_hypotheses_and_reject_a_factor_below_one() -> None:
+    from pydantic import ValidationError
+
+    from service.api.context import engine_config
+    from service.settings import Settings
+
+    assert engine_config(Settings()).scales_without_altitude == pytest.approx(
+        (1.0, 2 ** -0.5, 2 ** 0.5, 0.5, 2.0))
+    assert engine_config(Settings(max_unknown_scale=1.0)).scales_without_altitude == (1.0,)
+    with pytest.raises(ValidationError, match="max_unknown_scale"):
+        Settings(max_unknown_scale=0.5)
 
 
 def test_reference_gsd(world: dict[str, Any]) -> None:

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from models.homography import HomographyConfig
+from models.rotation import SCALES_SQRT2
 from training.evaluate import (
+    SearchRow,
     evaluate,
     onnx_extractor,
     onnx_masked_extractor,
@@ -49,9 +51,11 @@ def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> N
         f2 = plain["llfe"](pair.img2)
         res = score_rotation_search(masked, pair.img1, f2, pair.H, 180, HomographyConfig())
         assert res.mma[1] > 0.8 and res.corner_error_px < 5.0, (angle, res)
-    rot = {"llfe + rotation search": ("llfe", masked)}
+    rot = {"llfe + rotation search": SearchRow("llfe", masked),
+           "llfe + scale search": SearchRow("llfe", masked, (0.0,), SCALES_SQRT2)}
     rows = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot)
-    assert set(rows["naip-rgb"]) == {"llfe", "llfe + rotation search"}
+    assert set(rows["naip-rgb"]) == {"llfe", "llfe + rotation search", "llfe + scale search"}
     for suite in rows.values():
         assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]
+        assert suite["llfe + scale search"]["pairs"] == suite["llfe"]["pairs"]
 

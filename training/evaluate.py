@@ -45,6 +45,17 @@ class PairResult:
 
 
 @dataclass(frozen=True)
+class SearchRow:
+    """A hypothesis-search row: the plain method whose second-image features it reuses, a
+    masked extractor for the first image, and the hypotheses (scales × rotations)."""
+
+    base: str
+    extract: MaskedExtractor
+    rotations_deg: tuple[float, ...] = ROTATIONS_45
+    scales: tuple[float, ...] = (1.0,)
+
+
+@dataclass(frozen=True)
 class EvalPair:
     suite: str
     img1: NDArray[np.float32]
@@ -128,10 +139,13 @@ def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
 
 def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
                           H: NDArray[np.float64], size: int, hconfig: HomographyConfig,
-                          rotations_deg: tuple[float, ...] = ROTATIONS_45) -> PairResult:
-    """``score_pair`` with the first image matched under every rotation hypothesis; the one
-    with the most RANSAC inliers is scored (no ground truth used in the choice)."""
-    best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig)
+                          rotations_deg: tuple[float, ...] = ROTATIONS_45,
+                          scales: tuple[float, ...] = (1.0,)) -> PairResult:
+    """``score_pair`` with the first image matched under every hypothesis (scales ×
+    rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
+    choice)."""
+    best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
+                           scales=scales)
     m = best.matches
     return score_matches(best.features.xy[m.index0].astype(np.float64),
                          f2.xy[m.index1].astype(np.float64), H, size, hconfig)
@@ -184,13 +198,12 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
 
 def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
              hconfig: HomographyConfig | None = None,
-             rotation_methods: dict[str, tuple[str, MaskedExtractor]] | None = None,
+             rotation_methods: dict[str, SearchRow] | None = None,
              stretch_threshold: float | None = None,
              ) -> dict[str, dict[str, dict[str, float]]]:
     """{suite: {method: metrics}} over the held-out pairs.
 
-    ``rotation_methods`` maps a row name to (the plain method whose second-image features it
-    reuses, a masked extractor for the first image under ``ROTATIONS_45``). With
+    ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
     ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
     much their homography stretches the image centre (``local_stretch``).
     """
@@ -209,9 +222,9 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
         for name, extract in methods.items():
             f1, second[name] = extract(pair.img1), extract(pair.img2)
             rows[name] = score_pair(f1, second[name], pair.H, size, hconfig)
-        for name, (base, masked) in (rotation_methods or {}).items():
-            rows[name] = score_rotation_search(masked, pair.img1, second[base], pair.H, size,
-                                               hconfig)
+        for name, row in (rotation_methods or {}).items():
+            rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,
+                                               size, hconfig, row.rotations_deg, row.scales)
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)

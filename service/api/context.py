@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from models.rotation import rotation_hypotheses
+from models.rotation import rotation_hypotheses, scale_hypotheses
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
 from service.errors import ConfigurationError, NotReadyError
 from service.imageio import decode_image
@@ -33,7 +33,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         frame_max_keypoints=settings.frame_max_keypoints,
         ransac_threshold_px=settings.ransac_threshold_px, min_inliers=settings.min_inliers,
         confident_inliers=settings.confident_inliers,
-        rotations_deg=rotation_hypotheses(settings.rotation_step_deg))
+        rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
+        scales_without_altitude=scale_hypotheses(settings.max_unknown_scale))
 
 
 def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:

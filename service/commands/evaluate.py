@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from models.registry import MODELS
 
 if TYPE_CHECKING:
-    from training.evaluate import Extractor, MaskedExtractor
+    from training.evaluate import Extractor, SearchRow
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model under the 8 rotation hypotheses 45° apart "
                         "(models.rotation), the way the service matches a frame of unknown "
                         "heading")
+    p.add_argument("--scale-search", action="store_true",
+                   help="also score each trained model under scales 1, 1/√2, √2 × the 8 "
+                        "rotations (models.rotation), the way the service matches a frame of "
+                        "unknown heading and altitude")
     p.add_argument("--rotation-sweep", type=int, default=0, metavar="TILES",
                    help="also measure MMA / H accuracy against pure in-plane rotation "
                         "0–180° on this many held-out tiles")
@@ -45,13 +49,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _methods(args: argparse.Namespace, tmp: Path,
-             ) -> tuple[dict[str, Extractor], dict[str, tuple[str, MaskedExtractor]]]:
-    """The plain methods, and (with ``--rotation-search``) each trained model's rotation row,
-    sharing one loaded session per model."""
+             ) -> tuple[dict[str, Extractor], dict[str, SearchRow]]:
+    """The plain methods, and (with ``--rotation-search`` / ``--scale-search``) each trained
+    model's hypothesis-search rows, sharing one loaded session per model."""
     import torch
 
     from models.network import CONFIGS, build
+    from models.rotation import SCALES_SQRT2
     from training.evaluate import (
+        SearchRow,
         onnx_extractor,
         onnx_masked_extractor,
         sift_extractor,
@@ -60,7 +66,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
     from training.export import export_onnx
 
     methods: dict[str, Extractor] = {}
-    rotation: dict[str, tuple[str, MaskedExtractor]] = {}
+    rotation: dict[str, SearchRow] = {}
     for name in args.models:
         spec = MODELS.get(name)
         path = spec.path if spec else Path(name)
@@ -70,7 +76,10 @@ def _methods(args: argparse.Namespace, tmp: Path,
         masked = onnx_masked_extractor(path, args.max_keypoints)
         methods[name] = unmasked(masked)
         if args.rotation_search:
-            rotation[f"{name} + rotation search"] = (name, masked)
+            rotation[f"{name} + rotation search"] = SearchRow(name, masked)
+        if args.scale_search:
+            rotation[f"{name} + rotation/scale search"] = SearchRow(name, masked,
+                                                                    scales=SCALES_SQRT2)
     for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",

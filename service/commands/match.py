@@ -27,11 +27,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="frame heading unknown: also try the frame turned by multiples of DEG "
                         "(e.g. 45; must divide 360) and keep the hypothesis with the most "
                         "inliers; the homography still maps the frame as given")
+    p.add_argument("--max-scale", type=float, default=1.0, metavar="F",
+                   help="frame scale unknown: also try the frame resized by powers of √2 "
+                        "within [1/F, F] (e.g. 2), with every rotation")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from models.rotation import rotation_hypotheses, rotation_search
+    from models.rotation import rotation_hypotheses, rotation_search, scale_hypotheses
     from models.runtime import load_model
 
     try:
@@ -39,6 +42,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"irfix match: error: --rotation-step: {exc}", file=sys.stderr)
         return 2
+    if not 1.0 <= args.max_scale <= 16.0:
+        print(f"irfix match: error: --max-scale must be in [1, 16], got {args.max_scale}",
+              file=sys.stderr)
+        return 2
+    scales = scale_hypotheses(args.max_scale)
     try:
         reference = read_image(args.reference)
         frame = read_image(args.frame)
@@ -51,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     hconfig = HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers)
     best = rotation_search(
         lambda img, valid: model.extract(img, valid=valid, max_keypoints=args.max_keypoints),
-        frame, f_ref, rotations, homography_config=hconfig)
+        frame, f_ref, rotations, homography_config=hconfig, scales=scales)
     result = best.homography
     elapsed = (time.perf_counter() - t0) * 1000
     out: dict[str, object] = {
@@ -62,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.rotation_step:
         out["rotation_deg"] = best.rotation_deg
+    if len(scales) > 1:
+        out["scale"] = best.scale
     if result.reason:
         out["reason"] = result.reason
     print(json.dumps(out))
