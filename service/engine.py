@@ -12,6 +12,9 @@ Stages, each a pure function with frozen dataclasses between them:
    (radius from ``prior_sigma_m``), merged into one feature set in working-frame pixels, each
    point kept once (by the tile whose centre is nearest), so frames spanning tile borders match;
 4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
+   then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
+   with that homography and matched again (``models.refine``), kept when it verifies at
+   least as many inliers;
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -36,8 +39,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import HomographyConfig, estimate_homography, jacobian
+from models.homography import (
+    HomographyConfig,
+    HomographyResult,
+    estimate_homography,
+    jacobian,
+)
 from models.match import MatchConfig, match_features
+from models.refine import refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
@@ -95,6 +104,7 @@ class EngineConfig:
     early_accept_inliers: int = 60
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
+    refine: bool = True
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -308,6 +318,20 @@ def local_scale(matrix: Matrix, x: float, y: float) -> float:
     return math.sqrt(abs(float(np.linalg.det(jacobian(matrix, x, y)))))
 
 
+def plausibility(matrix: Matrix, size: tuple[int, int], config: EngineConfig,
+                 expect_unit_scale: bool) -> str:
+    """Why the homography (prepared px → working px) of a frame of ``size`` is implausible,
+    or "" when it is not."""
+    w, h = size
+    if not footprint_ok(matrix, (w, h)):
+        return "implausible homography (the frame outline folds over)"
+    s = local_scale(matrix, w / 2, h / 2)
+    limit = config.max_scale_error if expect_unit_scale else 8.0
+    if not 1.0 / limit <= s <= limit:
+        return f"implausible scale {s:.2f} (reference px per frame px)"
+    return ""
+
+
 def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
              config: EngineConfig, expect_unit_scale: bool,
              timings: dict[str, float] | None = None) -> Estimate:
@@ -333,19 +357,44 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
                         len(feats), res.reason)
     h, w = frame.image.shape[:2]
     matrix = np.asarray(res.matrix, np.float64)
-    reason = ""
-    if not footprint_ok(matrix, (w, h)):
-        reason = "implausible homography (the frame outline folds over)"
-    else:
-        s = local_scale(matrix, w / 2, h / 2)
-        limit = config.max_scale_error if expect_unit_scale else 8.0
-        if not 1.0 / limit <= s <= limit:
-            reason = f"implausible scale {s:.2f} (reference px per frame px)"
+    reason = plausibility(matrix, (w, h), config, expect_unit_scale)
     if reason:
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
                         len(feats), reason)
     return Estimate(ref.reference, frame.rotation_deg, matrix, src[res.inliers],
                     dst[res.inliers], len(m), len(feats))
+
+
+def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Estimate,
+                    ref: ReferenceFeatures, config: EngineConfig, expect_unit_scale: bool,
+                    ) -> tuple[Estimate, dict[str, Any]]:
+    """``first`` after the warp-and-rematch pass when that verifies at least as many inliers
+    and passes the same plausibility checks; else ``first``. Also a diagnostics entry."""
+    assert first.matrix is not None  # only accepted estimates are refined
+
+    def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
+        return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
+                             config)
+
+    hconfig = HomographyConfig(threshold_px=config.ransac_threshold_px,
+                               min_inliers=config.min_inliers)
+    seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
+    out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
+                            valid=frame.valid)
+    diag: dict[str, Any] = {"inliers_before": first.inliers,
+                            "inliers_after": out.homography.n_inliers}
+    reason = out.reason
+    if out.accepted and out.homography.matrix is not None:
+        h, w = frame.image.shape[:2]
+        reason = plausibility(out.homography.matrix, (w, h), config, expect_unit_scale)
+    diag["accepted"] = not reason
+    if reason:
+        diag["reason"] = reason
+        return first, diag
+    inl = out.homography.inliers
+    matrix = np.asarray(out.homography.matrix, np.float64)
+    return Estimate(first.reference, first.rotation_deg, matrix, out.points0[inl],
+                    out.points1[inl], len(out.points0), first.frame_keypoints), diag
 
 
 # ---------------------------------------------------------------------------------------------
@@ -547,7 +596,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     scales = (1.0,) if expect_unit else (config.scales_without_altitude or (1.0,))
     hypotheses = [(sc, rot) for sc in scales for rot in rotations]
     tried: list[dict[str, Any]] = []
-    best: tuple[Estimate, PreparedFrame, Reference] | None = None
+    best: tuple[Estimate, PreparedFrame, Reference, ReferenceFeatures] | None = None
     diag: dict[str, Any] = {}
     last_reason = ""
     for ref, radius, keys in near:
@@ -577,7 +626,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
             if est.matrix is None:
                 last_reason = est.reason
             elif best is None or est.inliers > best[0].inliers:
-                best = (est, prepared, ref)
+                best = (est, prepared, ref, ref_feats)
             if best is not None and best[0].inliers >= config.early_accept_inliers:
                 break
         if best is not None and best[0].inliers >= config.early_accept_inliers:
@@ -588,7 +637,12 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
         return Fix("no_match", last_reason or "no hypothesis verified", diagnostics=diag,
                    matches=max((d["matches"] for d in tried), default=0), timings_ms=timings)
-    est, prepared, ref = best
+    est, prepared, ref, ref_feats = best
+    if config.refine:
+        t = time.perf_counter()
+        est, diag["refinement"] = refine_estimate(extractor, prepared, est, ref_feats, config,
+                                                  expect_unit)
+        t = lap("refine", t)
     t = time.perf_counter()
     diag["rotation_deg"] = prepared.rotation_deg
     diag["rescale"] = round(prepared.scale, 4)

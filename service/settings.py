@@ -57,6 +57,10 @@ class Settings(BaseSettings):
         description="frames without altitude_m and hfov_deg are tried at scales √2 apart "
                     "within this factor of the reference GSD (1, 1/√2, √2, 1/2, 2 for 2; "
                     "1: none); the model tolerates about 1.5× of scale change")
+    refine: bool = Field(
+        default=True,
+        description="warp the winning hypothesis' frame onto the reference grid and match it "
+                    "again (models.refine), kept when it verifies at least as many inliers")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

@@ -259,6 +259,30 @@ def test_a_frame_at_twice_the_gsd_is_found_under_the_scale_hypotheses(
     assert told.status == "ok" and len(told.diagnostics["hypotheses"]) == 1
 
 
+def test_refinement_undoes_what_a_tilted_view_costs_a_non_covariant_extractor(
+        fixed_scale_world: dict[str, Any]) -> None:
+    w = fixed_scale_world
+    col, row, side = 560, 440, 300
+    tilt = np.array([[1.2, 0.2, 0], [-0.1, 0.8, 0], [8e-4, 1.2e-3, 1.0]])
+    centre = np.array([[1, 0, -side / 2], [0, 1, -side / 2], [0, 0, 1.0]])
+    to_ref = np.array([[1, 0, col], [0, 1, row], [0, 0, 1.0]]) @ tilt @ centre  # index px
+    frame = cv2.warpPerspective(w["pixels"], to_ref, (side, side),
+                                flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+    c = to_ref @ np.array([side / 2 - 0.5, side / 2 - 0.5, 1.0])
+    lat, lon = truth(w["store"], c[0] / c[2] + 0.5, c[1] / c[2] + 0.5)
+    prior = Prior(lat, lon, 30.0, heading_deg=0.0)
+    errors = {}
+    for refine in (False, True):
+        fix = localize(frame, prior, [w["ref"]], w["extractor"], EngineConfig(refine=refine))
+        assert fix.status == "ok" and fix.lat is not None and fix.lon is not None, fix.reason
+        errors[refine] = haversine_m(lat, lon, fix.lat, fix.lon)
+        assert ("refinement" in fix.diagnostics) == refine
+        if refine:
+            assert fix.diagnostics["refinement"]["accepted"], fix.diagnostics["refinement"]
+            assert fix.inliers == fix.diagnostics["refinement"]["inliers_after"]
+    assert errors[True] < 0.1 and errors[True] < 0.5 * errors[False], errors
+
+
 def test_a_heading_hint_is_tried_first_and_only_ordered_the_search(
         world: dict[str, Any]) -> None:
     hint = Prior(0.0, 0.0, heading_hint_deg=100.0)

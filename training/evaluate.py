@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import match_features
 from models.preprocess import normalize, to_grey
+from models.refine import refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
 from models.types import Features
 from training.data import PairConfig, TrainingImages, load_images, make_pair, read_naip
@@ -47,12 +48,14 @@ class PairResult:
 @dataclass(frozen=True)
 class SearchRow:
     """A hypothesis-search row: the plain method whose second-image features it reuses, a
-    masked extractor for the first image, and the hypotheses (scales × rotations)."""
+    masked extractor for the first image, the hypotheses (scales × rotations), and whether
+    the winner goes through the warp-and-rematch refinement (``models.refine``)."""
 
     base: str
     extract: MaskedExtractor
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales: tuple[float, ...] = (1.0,)
+    refine: bool = False
 
 
 @dataclass(frozen=True)
@@ -140,23 +143,38 @@ def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
 def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
                           H: NDArray[np.float64], size: int, hconfig: HomographyConfig,
                           rotations_deg: tuple[float, ...] = ROTATIONS_45,
-                          scales: tuple[float, ...] = (1.0,)) -> PairResult:
+                          scales: tuple[float, ...] = (1.0,), refine: bool = False,
+                          ) -> PairResult:
     """``score_pair`` with the first image matched under every hypothesis (scales ×
     rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
-    choice)."""
+    choice), after the refinement pass when ``refine`` and it is accepted."""
     best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
                            scales=scales)
     m = best.matches
-    return score_matches(best.features.xy[m.index0].astype(np.float64),
-                         f2.xy[m.index1].astype(np.float64), H, size, hconfig)
+    p1 = best.features.xy[m.index0].astype(np.float64)
+    p2 = f2.xy[m.index1].astype(np.float64)
+    if refine and best.homography.ok:
+        second = refine_homography(extract, img1, f2, best.homography,
+                                   homography_config=hconfig)
+        if second.accepted:
+            p1, p2 = second.points0, second.points1
+    return score_matches(p1, p2, H, size, hconfig)
 
 
 def sift_extractor(max_keypoints: int) -> Extractor:
+    return unmasked(sift_masked_extractor(max_keypoints))
+
+
+def sift_masked_extractor(max_keypoints: int) -> MaskedExtractor:
+    """OpenCV SIFT; the mask (eroded by 4 px) keeps keypoints off a warped canvas' border."""
     sift = cv2.SIFT_create(nfeatures=max_keypoints)  # type: ignore[attr-defined]
 
-    def run(img01: NDArray[np.float32]) -> Features:
-        u8 = (img01 * 255).astype(np.uint8)
-        kps, desc = sift.detectAndCompute(u8, None)
+    def run(img01: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        u8 = (np.clip(np.asarray(img01, np.float32), 0, 1) * 255).astype(np.uint8)
+        mask = None
+        if valid is not None:
+            mask = cv2.erode(valid.astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+        kps, desc = sift.detectAndCompute(u8, mask)
         h, w = u8.shape
         if desc is None or not kps:
             return Features.empty(128, (w, h))
@@ -224,7 +242,8 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
             rows[name] = score_pair(f1, second[name], pair.H, size, hconfig)
         for name, row in (rotation_methods or {}).items():
             rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,
-                                               size, hconfig, row.rotations_deg, row.scales)
+                                               size, hconfig, row.rotations_deg, row.scales,
+                                               row.refine)
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)

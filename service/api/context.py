@@ -34,7 +34,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         ransac_threshold_px=settings.ransac_threshold_px, min_inliers=settings.min_inliers,
         confident_inliers=settings.confident_inliers,
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
-        scales_without_altitude=scale_hypotheses(settings.max_unknown_scale))
+        scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
+        refine=settings.refine)
 
 
 def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:

@@ -8,6 +8,7 @@ onnxruntime). Prints markdown tables; ``--json`` writes the numbers.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -37,6 +38,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model under scales 1, 1/√2, √2 × the 8 "
                         "rotations (models.rotation), the way the service matches a frame of "
                         "unknown heading and altitude")
+    p.add_argument("--refine", action="store_true",
+                   help="also score each row's winner after the warp-and-rematch refinement "
+                        "(models.refine), for the trained models and SIFT alike")
     p.add_argument("--rotation-sweep", type=int, default=0, metavar="TILES",
                    help="also measure MMA / H accuracy against pure in-plane rotation "
                         "0–180° on this many held-out tiles")
@@ -61,6 +65,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
         onnx_extractor,
         onnx_masked_extractor,
         sift_extractor,
+        sift_masked_extractor,
         unmasked,
     )
     from training.export import export_onnx
@@ -75,18 +80,33 @@ def _methods(args: argparse.Namespace, tmp: Path,
             continue
         masked = onnx_masked_extractor(path, args.max_keypoints)
         methods[name] = unmasked(masked)
+        rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
-            rotation[f"{name} + rotation search"] = SearchRow(name, masked)
+            rows[" + rotation search"] = SearchRow(name, masked)
         if args.scale_search:
-            rotation[f"{name} + rotation/scale search"] = SearchRow(name, masked,
-                                                                    scales=SCALES_SQRT2)
+            rows[" + rotation/scale search"] = SearchRow(name, masked, scales=SCALES_SQRT2)
+        rotation.update(_with_refinement(name, rows, args.refine))
     for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
                            check_shapes=((64, 64),))
         methods[f"{net_name} (random init)"] = onnx_extractor(rand.path, args.max_keypoints)
     methods["sift"] = sift_extractor(args.max_keypoints)
+    if args.refine:
+        rotation["sift + refinement"] = SearchRow(
+            "sift", sift_masked_extractor(args.max_keypoints), (0.0,), refine=True)
     return methods, rotation
+
+
+def _with_refinement(name: str, rows: dict[str, SearchRow], refine: bool,
+                     ) -> dict[str, SearchRow]:
+    """The search rows of model ``name`` (keyed by suffix; "" is the plain model, scored by
+    ``evaluate`` itself) and, with ``refine``, each of them refined."""
+    out = {f"{name}{suffix}": row for suffix, row in rows.items() if suffix}
+    if refine:
+        out.update({f"{name}{suffix} + refinement": dataclasses.replace(row, refine=True)
+                    for suffix, row in rows.items()})
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
