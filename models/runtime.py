@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 MIN_SIDE_PX = 16
 WINDOW_PX = 768  # larger images are processed in windows (bounded memory)
 MARGIN_PX = 48  # ≥ half the receptive field: window cores see full context
+PAD_MULTIPLE = 2  # the strided configuration's stem: inputs are padded to even sides
 
 
 def file_sha256(path: Path) -> str:
@@ -58,7 +59,7 @@ class LLFEModel:
     def preprocessing(self) -> dict[str, object]:
         """Settings that change the features: part of any feature-cache key."""
         return {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
-                "detector": asdict(self.detector)}
+                "detector": asdict(self.detector), "pad_multiple": PAD_MULTIPLE}
 
     def dense(self, image01: NDArray[np.float32]) -> tuple[NDArray[np.float32],
                                                            NDArray[np.float32]]:
@@ -86,9 +87,24 @@ class LLFEModel:
         image01 = normalize(arr, valid)
         height, width = image01.shape
         if max(height, width) <= WINDOW_PX + 2 * MARGIN_PX:
-            desc, heat = self.dense(image01)
-            return detect(desc, heat, config, valid)
+            return self._detect(image01, valid, config)
         return self._extract_windows(image01, valid, config)
+
+    def _detect(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
+                config: DetectorConfig) -> Features:
+        """Dense outputs and keypoints of one (H, W) piece, padded to sides that are a
+        multiple of ``PAD_MULTIPLE``: with a stride-2 stem an odd side makes the network's
+        upsampling stretch the output by (⌈W/2⌉·2)/W, misplacing keypoints by up to ½ px
+        across the image. The padding (edge replicated) is masked out of detection."""
+        height, width = image01.shape
+        pad_y, pad_x = (-height) % PAD_MULTIPLE, (-width) % PAD_MULTIPLE
+        if pad_y or pad_x:
+            image01 = np.pad(image01, ((0, pad_y), (0, pad_x)), mode="edge")
+            inside = np.ones((height, width), bool) if valid is None else valid
+            valid = np.pad(inside, ((0, pad_y), (0, pad_x)), constant_values=False)
+        desc, heat = self.dense(image01)
+        f = detect(desc, heat, config, valid)
+        return Features(f.xy, f.scores, f.descriptors, (width, height))
 
     def _extract_windows(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
                          config: DetectorConfig) -> Features:
@@ -103,8 +119,7 @@ class LLFEModel:
                 if min(yb - ya, xb - xa) < MIN_SIDE_PX:
                     continue
                 win_valid = None if valid is None else valid[ya:yb, xa:xb]
-                desc, heat = self.dense(image01[ya:yb, xa:xb])
-                f = detect(desc, heat, config, win_valid)
+                f = self._detect(image01[ya:yb, xa:xb], win_valid, config)
                 xy = f.xy + np.array([xa, ya], np.float32)
                 core = ((xy[:, 0] >= x0) & (xy[:, 0] < x0 + WINDOW_PX)
                         & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + WINDOW_PX))

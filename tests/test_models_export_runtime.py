@@ -72,3 +72,22 @@ def test_shipped_weights_match_registry(name: str) -> None:
     valid[:, :32] = True
     f = model.extract(img, valid=valid)
     assert len(f) > 0 and f.xy[:, 0].max() < 32
+
+
+@pytest.mark.parametrize("crop", [(0, 1), (1, 0), (1, 1)])
+def test_odd_sides_do_not_shift_keypoints(crop: tuple[int, int]) -> None:
+    """The stride-2 model on an odd-sided image: the same keypoints, at the same places, as on
+    the even-sided image it was cut from (the padding keeps the 2× upsampling exact)."""
+    from tiles.synthetic import texture
+
+    model = load_model("llfe-fast")
+    img = texture(160, 224, bands=1, seed=4)[0]
+    dy, dx = crop
+    cut = img[: 160 - dy, : 224 - dx]
+    a = model.extract(img, max_keypoints=400)
+    b = model.extract(cut, max_keypoints=400)
+    assert b.image_size == (224 - dx, 160 - dy)
+    inner = (a.xy[:, 0] < 180) & (a.xy[:, 1] < 130)  # away from the cut edge
+    d = np.linalg.norm(a.xy[inner][:, None] - b.xy[None], axis=2)
+    nearest = d.min(axis=1)
+    assert (nearest < 0.02).mean() > 0.95, np.percentile(nearest, [50, 90])
