@@ -19,6 +19,7 @@ from training.evaluate import (
     rotation_sweep,
     score_rotation_search,
     sift_extractor,
+    sift_masked_extractor,
 )
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -58,4 +59,19 @@ def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> N
     for suite in rows.values():
         assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]
         assert suite["llfe + scale search"]["pairs"] == suite["llfe"]["pairs"]
+
+
+def test_refinement_row_localises_matches_better_than_the_first_pass() -> None:
+    """The warp-and-rematch row on held-out RGB pairs: at least as many matches within 1 px
+    as the plain model, by a clear margin over the suite (the detector is not covariant)."""
+    masked = onnx_masked_extractor(WEIGHTS, 512)
+    plain = onnx_extractor(WEIGHTS, 512)
+    rot = {"llfe + refinement": SearchRow("llfe", masked, (0.0,), refine=True),
+           "sift + refinement": SearchRow("sift", sift_masked_extractor(512), (0.0,),
+                                          refine=True)}
+    rows = evaluate(DATA, {"llfe": plain, "sift": sift_extractor(512)}, 3,
+                    rotation_methods=rot)["naip-rgb"]
+    assert rows["llfe + refinement"]["mma@1"] > rows["llfe"]["mma@1"] + 0.1, rows
+    assert rows["llfe + refinement"]["hacc@5"] >= rows["llfe"]["hacc@5"]
+    assert rows["sift + refinement"]["mma@3"] >= rows["sift"]["mma@3"] - 0.02
 
