@@ -9,6 +9,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def corner_to_index(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A map in pixel-corner coordinates (origin at the top-left pixel's corner) → the same map
+    in OpenCV's pixel-centre indices, as ``cv2.warpAffine`` / ``warpPerspective`` take it."""
+    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)
+    out: NDArray[np.float64] = np.linalg.inv(t) @ matrix @ t
+    return out
+
+
 def jacobian(matrix: NDArray[np.float64], x: float, y: float) -> NDArray[np.float64]:
     """2×2 Jacobian of the homography ``matrix`` at point (x, y)."""
     p = matrix @ np.array([x, y, 1.0])

@@ -28,7 +28,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import HomographyConfig, HomographyResult, estimate_homography, jacobian
+from models.homography import (
+    HomographyConfig,
+    HomographyResult,
+    corner_to_index,
+    estimate_homography,
+    jacobian,
+)
 from models.match import MatchConfig, match_features
 from models.types import Features
 
@@ -81,12 +87,6 @@ class Refinement:
     reason: str = ""
 
 
-def _corner_to_index(m: Matrix) -> Matrix:
-    """A map in corner-origin coordinates → the same map in OpenCV's pixel-centre indices."""
-    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)
-    return np.linalg.inv(t) @ m @ t
-
-
 def footprint_box(matrix: Matrix, size: tuple[int, int],
                   margin_px: int) -> tuple[int, int, int, int] | None:
     """Integer (x0, y0, x1, y1) reference-px box holding the image outline under ``matrix``
@@ -109,7 +109,7 @@ def warp_to_reference(image: NDArray[np.generic], matrix: Matrix,
     x0, y0, x1, y1 = box
     shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     to_canvas = shift @ matrix
-    mi = _corner_to_index(to_canvas)
+    mi = corner_to_index(to_canvas)
     size = (x1 - x0, y1 - y0)
     h, w = image.shape[:2]
     src = np.asarray(image)

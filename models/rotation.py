@@ -22,7 +22,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import HomographyConfig, HomographyResult, estimate_homography
+from models.homography import (
+    HomographyConfig,
+    HomographyResult,
+    corner_to_index,
+    estimate_homography,
+)
 from models.match import MatchConfig, Matches, match_features
 from models.types import Features
 
@@ -75,12 +80,6 @@ class RotatedImage:
     scale: float = 1.0
 
 
-def _corner_to_index(m: Matrix) -> Matrix:
-    """An affine in corner-origin coordinates → the same map in OpenCV's pixel-centre indices."""
-    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)
-    return np.linalg.inv(t) @ m @ t
-
-
 def rotation_matrix(width: int, height: int, rotation_deg: float) -> tuple[Matrix, int, int]:
     """Affine (original px → canvas px) of a clockwise turn about the image centre, and the
     (width, height) of the smallest canvas that holds the turned image."""
@@ -119,7 +118,7 @@ def rotate_image(image: NDArray[np.generic], rotation_deg: float,
         return RotatedImage(sized, None, m_scale, 0.0, scale)
     height, width = sized.shape[:2]
     m, new_w, new_h = rotation_matrix(width, height, angle)
-    mi = _corner_to_index(m)[:2]
+    mi = corner_to_index(m)[:2]
     out = cv2.warpAffine(np.asarray(sized), mi, (new_w, new_h), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     ones = np.ones((height, width), np.uint8)

@@ -58,7 +58,7 @@ def test_match_recovers_known_homography(weights: str,
     r = irfix("match", str(ref), str(frame), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) >= {"homography", "inliers", "matches", "time_ms"}
+    assert set(out) >= {"homography", "inliers", "matches", "time_ms", "refined"}
     assert out["homography"] is not None, out
     est = np.array(out["homography"])
     # OpenCV warps use pixel centres; both conventions agree to < 1 px here

@@ -8,9 +8,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+from numpy.typing import NDArray
+
 from models.errors import ModelError
 from models.homography import HomographyConfig
 from models.registry import DEFAULT_MODEL
+from models.types import Features
 from service.imageio import ImageReadError, read_image
 
 
@@ -30,10 +34,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--max-scale", type=float, default=1.0, metavar="F",
                    help="frame scale unknown: also try the frame resized by powers of √2 "
                         "within [1/F, F] (e.g. 2), with every rotation")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="skip the second matching pass on the frame warped onto the reference "
+                        "(models.refine; on by default, as in the service)")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from models.refine import refine_homography
     from models.rotation import rotation_hypotheses, rotation_search, scale_hypotheses
     from models.runtime import load_model
 
@@ -57,17 +65,26 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     f_ref = model.extract(reference, max_keypoints=args.max_keypoints)
     hconfig = HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers)
-    best = rotation_search(
-        lambda img, valid: model.extract(img, valid=valid, max_keypoints=args.max_keypoints),
-        frame, f_ref, rotations, homography_config=hconfig, scales=scales)
-    result = best.homography
+    def extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        return model.extract(img, valid=valid, max_keypoints=args.max_keypoints)
+
+    best = rotation_search(extract, frame, f_ref, rotations, homography_config=hconfig,
+                           scales=scales)
+    result, n_matches = best.homography, len(best.matches)
+    refined = False
+    if args.refine and result.ok:
+        second = refine_homography(extract, frame, f_ref, result, homography_config=hconfig)
+        if second.accepted:
+            result, n_matches, refined = second.homography, len(second.points0), True
     elapsed = (time.perf_counter() - t0) * 1000
     out: dict[str, object] = {
         "homography": None if result.matrix is None else result.matrix.tolist(),
         "inliers": result.n_inliers,
-        "matches": len(best.matches),
+        "matches": n_matches,
         "time_ms": round(elapsed, 1),
     }
+    if result.ok:
+        out["refined"] = refined
     if args.rotation_step:
         out["rotation_deg"] = best.rotation_deg
     if len(scales) > 1:
