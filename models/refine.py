@@ -12,14 +12,16 @@ so even a least-squares fit on the true inliers is off by 1–3 px at the corner
 3. map the canvas keypoints back through ``H0⁻¹`` into the original image and fit the final
    homography from these correspondences directly (original px → reference px).
 
-The refined estimate replaces the first only when it has at least as many RANSAC inliers —
-the decision uses no ground truth, and a refinement can never turn a rejection into a match.
+A pass replaces the estimate before it when it keeps at least half as many RANSAC inliers
+(``RefineConfig``: a second pass then starts from the first) — the decision uses no ground
+truth, and a refinement can never turn a rejection into a match.
 
 Coordinates: origin at the top-left pixel corner, x = column, y = row.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,12 +51,21 @@ class RefineConfig:
     Attributes:
         margin_px: reference pixels added around the warped footprint's bounding box.
         max_canvas_px: largest side of the warp canvas (a footprint beyond it is not refined).
-        min_gain: accept the refined estimate when its inliers ≥ ``min_gain`` × the first's.
+        min_gain: accept a pass when its inliers ≥ ``min_gain`` × the previous estimate's.
+        passes: at most this many passes, each warping with the previous accepted one.
+
+    The defaults were chosen on validation pairs from the *training* NAIP cities (not the
+    held-out ones ``irfix evaluate`` reports): min_gain 1.0 / 1 pass gave homography accuracy
+    @3 px 0.87 RGB↔RGB and 0.79 RGB↔NIR, 0.5 / 2 passes 1.00 and 0.90. The second pass has
+    fewer inliers than a first pass over the whole image although it is more accurate (a
+    tighter footprint, and no near-misses counted inside the 3 px threshold), hence 0.5; a
+    wrong first homography still finds almost nothing to match.
     """
 
     margin_px: int = 8
     max_canvas_px: int = 4096
-    min_gain: float = 1.0
+    min_gain: float = 0.5
+    passes: int = 2
 
 
 @dataclass(frozen=True)
@@ -77,7 +88,8 @@ class Refinement:
         points0: (M, 2) second-pass matches in original image px.
         points1: (M, 2) the matched reference points, reference px.
         accepted: True when the refined estimate should replace the first.
-        reason: why not (empty when accepted).
+        reason: why not (empty when accepted; a later pass' refusal is not reported).
+        passes: how many passes were accepted.
     """
 
     homography: HomographyResult
@@ -85,6 +97,7 @@ class Refinement:
     points1: NDArray[np.float64]
     accepted: bool
     reason: str = ""
+    passes: int = 0
 
 
 def footprint_box(matrix: Matrix, size: tuple[int, int],
@@ -138,10 +151,28 @@ def refine_homography(extract: MaskedExtract, image: NDArray[np.generic], refere
                       homography_config: HomographyConfig | None = None,
                       config: RefineConfig | None = None,
                       valid: NDArray[np.bool_] | None = None) -> Refinement:
-    """Second matching pass of ``image`` (``valid``: its mask, or None) against ``reference``
-    under the accepted ``first`` homography (image px → reference px); see the module
-    docstring."""
+    """Up to ``config.passes`` matching passes of ``image`` (``valid``: its mask, or None)
+    against ``reference``, each under the previous accepted homography (image px → reference
+    px), starting from ``first``; see the module docstring. The result is the last accepted
+    pass (``passes`` says how many were), or the first pass' refusal."""
     config = config or RefineConfig()
+    out = _refine_once(extract, image, reference, first, match_config, homography_config,
+                       config, valid)
+    done = 1 if out.accepted else 0
+    while out.accepted and done < config.passes:
+        more = _refine_once(extract, image, reference, out.homography, match_config,
+                            homography_config, config, valid)
+        if not more.accepted:
+            break
+        out, done = more, done + 1
+    return dataclasses.replace(out, passes=done)
+
+
+def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: Features,
+                 first: HomographyResult, match_config: MatchConfig | None,
+                 homography_config: HomographyConfig | None, config: RefineConfig,
+                 valid: NDArray[np.bool_] | None) -> Refinement:
+    """One warp-and-rematch pass under ``first``."""
     empty = np.zeros((0, 2))
 
     def refused(reason: str) -> Refinement:

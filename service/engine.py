@@ -13,8 +13,8 @@ Stages, each a pure function with frozen dataclasses between them:
    point kept once (by the tile whose centre is nearest), so frames spanning tile borders match;
 4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
-   with that homography and matched again (``models.refine``), kept when it verifies at
-   least as many inliers;
+   with that homography and matched again, twice (``models.refine``), each pass kept when it
+   verifies at least half as many inliers as the estimate before it;
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -368,8 +368,8 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
 def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Estimate,
                     ref: ReferenceFeatures, config: EngineConfig, expect_unit_scale: bool,
                     ) -> tuple[Estimate, dict[str, Any]]:
-    """``first`` after the warp-and-rematch pass when that verifies at least as many inliers
-    and passes the same plausibility checks; else ``first``. Also a diagnostics entry."""
+    """``first`` after the warp-and-rematch passes (``models.refine.RefineConfig``) when they
+    verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
     assert first.matrix is not None  # only accepted estimates are refined
 
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
@@ -382,7 +382,7 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
                             valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
-                            "inliers_after": out.homography.n_inliers}
+                            "inliers_after": out.homography.n_inliers, "passes": out.passes}
     reason = out.reason
     if out.accepted and out.homography.matrix is not None:
         h, w = frame.image.shape[:2]

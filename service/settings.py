@@ -60,7 +60,8 @@ class Settings(BaseSettings):
     refine: bool = Field(
         default=True,
         description="warp the winning hypothesis' frame onto the reference grid and match it "
-                    "again (models.refine), kept when it verifies at least as many inliers")
+                    "again, twice (models.refine), each pass kept when it verifies at least "
+                    "half as many inliers as the estimate before it")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

@@ -98,7 +98,8 @@ def test_refinement_keeps_a_good_first_pass_good(scene: dict[str, object]) -> No
     assert out.accepted, out.reason
     assert out.homography.matrix is not None
     assert corner_error(out.homography.matrix, truth, SIZE) < 1.5
-    assert out.homography.n_inliers >= first.n_inliers
+    assert 1 <= out.passes <= RefineConfig().passes
+    assert out.homography.n_inliers >= RefineConfig().min_gain * first.n_inliers
     # the second-pass points are correspondences in original frame px
     inl = out.homography.inliers
     proj = cv2.perspectiveTransform(out.points0[inl][None], truth)[0]
