@@ -13,8 +13,8 @@ Stages, each a pure function with frozen dataclasses between them:
    point kept once (by the tile whose centre is nearest), so frames spanning tile borders match;
 4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
-   with that homography and matched again, twice (``models.refine``), each pass kept when it
-   verifies at least half as many inliers as the estimate before it;
+   with that homography and matched again (``refine_passes`` times, ``models.refine``), each
+   pass kept when it verifies at least half as many inliers as the estimate before it;
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -46,7 +46,7 @@ from models.homography import (
     jacobian,
 )
 from models.match import MatchConfig, match_features
-from models.refine import refine_homography
+from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
@@ -104,7 +104,7 @@ class EngineConfig:
     early_accept_inliers: int = 60
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
-    refine: bool = True
+    refine_passes: int = 1
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -380,7 +380,7 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
                                min_inliers=config.min_inliers)
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
     out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
-                            valid=frame.valid)
+                            RefineConfig(passes=config.refine_passes), valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
                             "inliers_after": out.homography.n_inliers, "passes": out.passes}
     reason = out.reason
@@ -638,7 +638,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         return Fix("no_match", last_reason or "no hypothesis verified", diagnostics=diag,
                    matches=max((d["matches"] for d in tried), default=0), timings_ms=timings)
     est, prepared, ref, ref_feats = best
-    if config.refine:
+    if config.refine_passes > 0:
         t = time.perf_counter()
         est, diag["refinement"] = refine_estimate(extractor, prepared, est, ref_feats, config,
                                                   expect_unit)

@@ -57,11 +57,12 @@ class Settings(BaseSettings):
         description="frames without altitude_m and hfov_deg are tried at scales √2 apart "
                     "within this factor of the reference GSD (1, 1/√2, √2, 1/2, 2 for 2; "
                     "1: none); the model tolerates about 1.5× of scale change")
-    refine: bool = Field(
-        default=True,
-        description="warp the winning hypothesis' frame onto the reference grid and match it "
-                    "again, twice (models.refine), each pass kept when it verifies at least "
-                    "half as many inliers as the estimate before it")
+    refine_passes: int = Field(
+        default=1, ge=0, le=4,
+        description="times the winning hypothesis' frame is warped onto the reference grid and "
+                    "matched again (models.refine), each pass kept when it verifies at least "
+                    "half as many inliers as the estimate before it; 0: off; each pass costs "
+                    "about one more extraction and match")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

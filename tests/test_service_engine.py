@@ -273,7 +273,8 @@ def test_refinement_undoes_what_a_tilted_view_costs_a_non_covariant_extractor(
     prior = Prior(lat, lon, 30.0, heading_deg=0.0)
     errors = {}
     for refine in (False, True):
-        fix = localize(frame, prior, [w["ref"]], w["extractor"], EngineConfig(refine=refine))
+        fix = localize(frame, prior, [w["ref"]], w["extractor"],
+                       EngineConfig(refine_passes=2 if refine else 0))
         assert fix.status == "ok" and fix.lat is not None and fix.lon is not None, fix.reason
         errors[refine] = haversine_m(lat, lon, fix.lat, fix.lon)
         assert ("refinement" in fix.diagnostics) == refine

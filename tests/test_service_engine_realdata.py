@@ -66,7 +66,7 @@ def test_refinement_sharpens_a_tilted_flight_with_exact_truth(
         for frame, lat, lon in frames:
             for refine in (False, True):
                 fix = localize(frame, Prior(lat, lon, 40.0, heading_deg=0.0), [ref], extractor,
-                               EngineConfig(refine=refine))
+                               EngineConfig(refine_passes=1 if refine else 0))
                 assert fix.status == "ok" and fix.lat is not None and fix.lon is not None, \
                     (model, refine, fix.reason)
                 errors[refine].append(haversine_m(lat, lon, fix.lat, fix.lon))
