@@ -30,6 +30,26 @@ def test_custom_pairs_writes_tables_json_and_plots(tmp_path: Path, capsys) -> No
     assert (out / "corner_error_cdf.png").stat().st_size > 1000
 
 
+def test_refine_passes_refine_accepted_estimates(tmp_path: Path, capsys) -> None:
+    folder = write_pairs(tmp_path / "pairs", n_scenes=2, invert=False)
+    docs = {}
+    for passes in ("0", "1"):
+        out = tmp_path / f"out{passes}"
+        assert main(["bench", "custom", "--pairs", str(folder), "--methods", "sift",
+                     "--keypoints", "512", "--viewpoints", "0", "--out", str(out),
+                     "--no-progress", "--refine-passes", passes]) == 0
+        docs[passes] = json.loads((out / "matching.json").read_text())
+    assert docs["1"]["config"]["refine_passes"] == 1
+    pos = {k: [r for r in d["records"] if r["kind"] == "positive"] for k, d in docs.items()}
+    assert all(r["accepted"] for r in pos["1"]) and len(pos["1"]) == len(pos["0"]) == 2
+    # the refined homographies are at least as close to the truth at the corners
+    for plain, refined in zip(pos["0"], pos["1"], strict=True):
+        assert refined["corner_error_px"] <= plain["corner_error_px"] + 0.5
+    assert main(["bench", "custom", "--pairs", str(folder), "--methods", "sift",
+                 "--refine-passes", "-1"]) == 2
+    assert "--refine-passes" in capsys.readouterr().err
+
+
 def test_bad_input_exits_2_with_a_message(tmp_path: Path, capsys) -> None:
     folder = write_pairs(tmp_path / "pairs", n_scenes=1)
     (folder / "pairs.json").write_text('{"format": "irfix-bench-pairs/1", "pairs": [{}]}')

@@ -30,8 +30,9 @@ def texture(height: int, width: int, seed: int) -> NDArray[np.uint8]:
 
 
 def write_pairs(folder: Path, n_scenes: int = 2, ref_side: int = 320, frame_side: int = 200,
-                ) -> Path:
-    """A bring-your-own folder: frames are crops of the references (H = translation)."""
+                invert: bool = True) -> Path:
+    """A bring-your-own folder: frames are crops of the references (H = translation),
+    inverted (a modality gap) unless ``invert`` is False."""
     folder.mkdir(parents=True, exist_ok=True)
     items = []
     for k in range(n_scenes):
@@ -39,7 +40,7 @@ def write_pairs(folder: Path, n_scenes: int = 2, ref_side: int = 320, frame_side
         x0, y0 = 40 + 10 * k, 60
         frame = ref[y0:y0 + frame_side, x0:x0 + frame_side]
         cv2.imwrite(str(folder / f"ref{k}.png"), ref)
-        cv2.imwrite(str(folder / f"frame{k}.png"), 255 - frame)  # inverted: a modality gap
+        cv2.imwrite(str(folder / f"frame{k}.png"), 255 - frame if invert else frame)
         items.append({"id": f"s{k}", "frame": f"frame{k}.png", "reference": f"ref{k}.png",
                       "H_frame_to_reference": [[1, 0, x0], [0, 1, y0], [0, 0, 1]]})
     (folder / "pairs.json").write_text(json.dumps(

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography
+from models.refine import RefineConfig, refine_homography
 from models.types import Features
 from service.bench import geometry as geo
 from service.bench.datasets import LoadedPair, PairSpec
@@ -48,6 +49,7 @@ class MatchingConfig:
     fov_deg: float = 60.0
     negatives: bool = True
     homography: HomographyConfig = field(default_factory=HomographyConfig)
+    refine_passes: int = 0  # warp-and-rematch passes on each accepted estimate (models.refine)
 
 
 @dataclass(frozen=True)
@@ -136,12 +138,23 @@ def negative_partners(pairs: Sequence[PairSpec]) -> dict[str, str]:
     return out
 
 
-def _estimate(method: Method, frame: Features, ref: Features, config: HomographyConfig,
-              seed: int) -> tuple[int, int, geo.Matrix | None, str, float]:
+def _estimate(method: Method, frame: Features, ref: Features, config: MatchingConfig,
+              sample: Sample, budget: int) -> tuple[int, int, geo.Matrix | None, str, float]:
+    """(matches, inliers, homography or None, reason, seconds); with ``refine_passes`` an
+    accepted homography goes through ``models.refine`` (its second-pass matching is the
+    shared mutual-NN matcher, whatever the method's own matcher)."""
     t0 = time.perf_counter()
     matches = method.match(frame, ref)
-    cv2.setRNGSeed(seed)
-    result = estimate_homography(frame.xy[matches.index0], ref.xy[matches.index1], config)
+    cv2.setRNGSeed(config.seed)
+    result = estimate_homography(frame.xy[matches.index0], ref.xy[matches.index1],
+                                 config.homography)
+    if config.refine_passes > 0 and result.ok:
+        second = refine_homography(
+            lambda img, valid: method.extract(img, valid, budget), sample.image, ref, result,
+            homography_config=config.homography,
+            config=RefineConfig(passes=config.refine_passes), valid=sample.valid)
+        if second.accepted:
+            result = second.homography
     return len(matches), result.n_inliers, result.matrix, result.reason, \
         time.perf_counter() - t0
 
@@ -210,8 +223,8 @@ def run_matching(pairs: Sequence[LoadedPair], methods: Sequence[Method],
                 ref = ref_features(s.pair_id)
                 partner = partners.get(s.pair_id)
                 for method in group:
-                    nm, ni, h_est, reason, t_m = _estimate(method, frame, ref,
-                                                           config.homography, config.seed)
+                    nm, ni, h_est, reason, t_m = _estimate(method, frame, ref, config, s,
+                                                           budget)
                     value, outcome, ce, co = evaluate_positive(s, h_est)
                     records.append(MatchRecord(
                         method.name, budget, s.pair_id, s.dataset, s.viewpoint, s.axis_deg,
@@ -219,8 +232,8 @@ def run_matching(pairs: Sequence[LoadedPair], methods: Sequence[Method],
                         h_est is not None, reason, value, outcome.value, ce, co, t_ext, t_m))
                     if partner is not None:
                         nref = ref_features(partner)
-                        nm, ni, h_est, reason, t_m = _estimate(method, frame, nref,
-                                                               config.homography, config.seed)
+                        nm, ni, h_est, reason, t_m = _estimate(method, frame, nref, config,
+                                                               s, budget)
                         value, outcome = evaluate_negative(s, h_est, by_id[partner].ref_size)
                         records.append(MatchRecord(
                             method.name, budget, s.pair_id, s.dataset, s.viewpoint,

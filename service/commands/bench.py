@@ -58,6 +58,9 @@ def _matching_flags(p: argparse.ArgumentParser) -> None:
                    help="diagonal field of view of the synthetic tilt camera (default 60)")
     p.add_argument("--no-negatives", action="store_true",
                    help="skip the negative pairs (precision is then 1 or 0)")
+    p.add_argument("--refine-passes", type=int, default=0, metavar="N",
+                   help="warp-and-rematch passes on every accepted homography (models.refine; "
+                        "the service runs 1); default 0, the paper's protocol")
 
 
 def _data_flags(p: argparse.ArgumentParser) -> None:
@@ -212,6 +215,8 @@ def _run_matching(args: argparse.Namespace, methods: list[Any], skipped: list[An
     from service.bench.datasets import load_pair
     from service.bench.matching import MatchingConfig, run_matching, summarize
 
+    if args.refine_passes < 0:
+        return _err(f"--refine-passes must be >= 0, got {args.refine_passes}")
     specs = _limit_pairs(pairset.pairs, args.limit)
     if not specs:
         return _err("no pairs to benchmark" + (": missing " + "; ".join(pairset.missing)
@@ -219,7 +224,8 @@ def _run_matching(args: argparse.Namespace, methods: list[Any], skipped: list[An
     pairs = [load_pair(s) for s in specs]
     config = MatchingConfig(viewpoints=tuple(args.viewpoints), budgets=tuple(args.keypoints),
                             seed=args.seed, fov_deg=args.fov,
-                            negatives=not args.no_negatives, homography=_homography(args))
+                            negatives=not args.no_negatives, homography=_homography(args),
+                            refine_passes=args.refine_passes)
     total = len(methods) * len(config.budgets) * len(pairs) * len(config.viewpoints)
     step, close = _progress(total, args.no_progress)
     try:
