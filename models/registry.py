@@ -28,9 +28,9 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + ten stage-2 iterations (5, then 3, then 2 more; models/MODEL_CARD.md)
+        # default: stage 1 + fourteen stage-2 iterations (5, then 3, 3, 3; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "ce1e0659f42f1abf8a7c890a7d6f6956a0fa45a50c1c3356775d6fe9fe793cde",
+                  "2a7eb1516c2ec02d219c57217c49bb3fa4f3c20c17d2fab2df41214fe6f47339",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",
