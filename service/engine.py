@@ -162,10 +162,19 @@ class Estimate:
     matches: int
     frame_keypoints: int
     reason: str = ""
+    verified: tuple[int, int] | None = None  # (inliers, matches) of the pass that verified it
 
     @property
     def inliers(self) -> int:
         return int(self.src.shape[0])
+
+    def support(self) -> tuple[int, float]:
+        """The strongest verification behind this estimate: (inliers, inlier ratio) of this
+        pass or of the hypothesis pass it refines, whichever has more inliers."""
+        ratio = self.inliers / max(self.matches, 1)
+        if self.verified is not None and self.verified[0] > self.inliers:
+            return self.verified[0], self.verified[0] / max(self.verified[1], 1)
+        return self.inliers, ratio
 
 
 @dataclass(frozen=True)
@@ -394,7 +403,8 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     inl = out.homography.inliers
     matrix = np.asarray(out.homography.matrix, np.float64)
     return Estimate(first.reference, first.rotation_deg, matrix, out.points0[inl],
-                    out.points1[inl], len(out.points0), first.frame_keypoints), diag
+                    out.points1[inl], len(out.points0), first.frame_keypoints,
+                    verified=(first.inliers, first.matches)), diag
 
 
 # ---------------------------------------------------------------------------------------------
@@ -491,12 +501,12 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
     g2 = f.gsd_m ** 2
     cov_en = np.array([[cov_px[0, 0], -cov_px[0, 1]], [-cov_px[1, 0], cov_px[1, 1]]]) * g2
     sigma = math.sqrt(max(float(np.linalg.eigvalsh(cov_en).max()), 0.0))
-    ratio = best.inliers / max(best.matches, 1)
+    support, ratio = best.support()  # a refinement keeps the hypothesis pass' evidence
     distance = haversine_m(prior.lat, prior.lon, lat, lon)
     radius = diagnostics.get("search_radius_m", float("inf"))
     reasons = []
-    if best.inliers < config.confident_inliers:
-        reasons.append(f"{best.inliers} inliers (< {config.confident_inliers})")
+    if support < config.confident_inliers:
+        reasons.append(f"{support} inliers (< {config.confident_inliers})")
     if ratio < config.confident_inlier_ratio:
         reasons.append(f"inlier ratio {ratio:.2f} (< {config.confident_inlier_ratio})")
     if distance > radius:
@@ -508,7 +518,8 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
         homography_px=_tuple2(h_px), footprint=tuple(zip(map(float, flon), map(float, flat),
                                                          strict=True)),
         heading_deg=round(heading, 3), frame_gsd_m=scale_px * f.gsd_m, inliers=best.inliers,
-        matches=best.matches, inlier_ratio=round(ratio, 4), rmse_px=round(rmse_px, 3),
+        matches=best.matches, inlier_ratio=round(best.inliers / max(best.matches, 1), 4),
+        rmse_px=round(rmse_px, 3),
         rmse_m=round(rmse_px * f.gsd_m, 3),
         covariance_m=((float(cov_en[0, 0]), float(cov_en[0, 1])),
                       (float(cov_en[1, 0]), float(cov_en[1, 1]))),
