@@ -9,7 +9,10 @@ so even a least-squares fit on the true inliers is off by 1–3 px at the corner
    bounding box of its footprint, as a canvas with a validity mask);
 2. extract and match again: the two sides now differ by a small residual warp, which the
    model handles best;
-3. map the canvas keypoints back through ``H0⁻¹`` into the original image and fit the final
+3. when the extractor kept its dense descriptor map (``Features.dense``), move each matched
+   canvas keypoint to the peak of its correlation with the reference descriptor
+   (``models.subpixel``): on one grid the descriptors place a point better than the detector;
+4. map the canvas keypoints back through ``H0⁻¹`` into the original image and fit the final
    homography from these correspondences directly (original px → reference px).
 
 A pass replaces the estimate before it when it keeps at least half as many RANSAC inliers
@@ -24,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -38,6 +41,7 @@ from models.homography import (
     jacobian,
 )
 from models.match import MatchConfig, match_features
+from models.subpixel import SubpixelConfig, refine_points
 from models.types import Features
 
 Matrix = NDArray[np.float64]
@@ -53,6 +57,8 @@ class RefineConfig:
         max_canvas_px: largest side of the warp canvas (a footprint beyond it is not refined).
         min_gain: accept a pass when its inliers ≥ ``min_gain`` × the previous estimate's.
         passes: at most this many passes, each warping with the previous accepted one.
+        subpixel: descriptor-correlation refinement of the matched canvas keypoints (used
+            when the extractor returns ``Features.dense``); None turns it off.
 
     The defaults were chosen on validation pairs from the *training* NAIP cities (not the
     held-out ones ``irfix evaluate`` reports): min_gain 1.0 / 1 pass gave homography accuracy
@@ -66,6 +72,7 @@ class RefineConfig:
     max_canvas_px: int = 4096
     min_gain: float = 0.5
     passes: int = 2
+    subpixel: SubpixelConfig | None = field(default_factory=SubpixelConfig)
 
 
 @dataclass(frozen=True)
@@ -193,9 +200,11 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
     if len(feats) == 0 or len(ref) == 0:
         return refused("no keypoints to refine with")
     m = match_features(feats, ref, match_config)
+    canvas = feats.xy[m.index0].astype(np.float64)
+    if config.subpixel is not None and feats.dense is not None and len(m):
+        canvas = refine_points(feats.dense, canvas, ref.descriptors[m.index1], config.subpixel)
     back = np.linalg.inv(warped.to_canvas)
-    p0 = (cv2.perspectiveTransform(feats.xy[m.index0].astype(np.float64)[None], back)[0]
-          if len(m) else empty)
+    p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
     p1 = ref.xy[m.index1].astype(np.float64)
     res = estimate_homography(p0, p1, homography_config)
     if not res.ok:

@@ -24,13 +24,14 @@ from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundErr
 from models.keypoints import DetectorConfig, detect
 from models.preprocess import DEFAULT_PERCENTILES, normalize
 from models.registry import MODELS
-from models.types import Features
+from models.types import DenseDescriptors, Features
 
 log = logging.getLogger(__name__)
 MIN_SIDE_PX = 16
 WINDOW_PX = 768  # larger images are processed in windows (bounded memory)
 MARGIN_PX = 48  # ≥ half the receptive field: window cores see full context
 PAD_MULTIPLE = 2  # the strided configuration's stem: inputs are padded to even sides
+MAX_DENSE_BYTES = 256 << 20  # a kept dense map (float16) larger than this is not kept
 
 
 def file_sha256(path: Path) -> str:
@@ -54,6 +55,7 @@ class LLFEModel:
         self._input = session.get_inputs()[0].name
         desc, _ = self.dense(np.zeros((MIN_SIDE_PX, MIN_SIDE_PX), np.float32))
         self.descriptor_dim = int(desc.shape[0])
+        self._probe_side = int(desc.shape[2])
 
     @property
     def preprocessing(self) -> dict[str, object]:
@@ -70,10 +72,12 @@ class LLFEModel:
 
     def extract(self, image: NDArray[np.generic], *, valid: NDArray[np.bool_] | None = None,
                 max_keypoints: int | None = None,
-                score_threshold: float | None = None) -> Features:
+                score_threshold: float | None = None, keep_dense: bool = False) -> Features:
         """Keypoints and descriptors of a raw image (H, W) or (H, W, C), any numeric dtype.
 
         ``valid`` (H, W) marks pixels with data: no keypoint is placed on or next to nodata.
+        ``keep_dense`` attaches the dense descriptor map (float16) as ``Features.dense``, for
+        ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``.
         """
         arr = np.asarray(image)
         if arr.ndim not in (2, 3) or min(arr.shape[:2]) < MIN_SIDE_PX:
@@ -86,12 +90,29 @@ class LLFEModel:
             config = replace(config, score_threshold=float(score_threshold))
         image01 = normalize(arr, valid)
         height, width = image01.shape
+        keep = keep_dense and self._dense_bytes(height, width) <= MAX_DENSE_BYTES
         if max(height, width) <= WINDOW_PX + 2 * MARGIN_PX:
-            return self._detect(image01, valid, config)
-        return self._extract_windows(image01, valid, config)
+            return self._detect(image01, valid, config, keep)
+        return self._extract_windows(image01, valid, config, keep)
+
+    def extract_dense(self, image: NDArray[np.generic], *,
+                      valid: NDArray[np.bool_] | None = None,
+                      max_keypoints: int | None = None) -> Features:
+        """``extract`` with ``keep_dense=True`` (``tiles.extract.DenseFeatureExtractor``)."""
+        return self.extract(image, valid=valid, max_keypoints=max_keypoints, keep_dense=True)
+
+    def _dense_bytes(self, height: int, width: int) -> int:
+        """Size of the float16 dense map of an (H, W) image (upper bound: full resolution)."""
+        return 2 * self.descriptor_dim * (height + PAD_MULTIPLE) * (width + PAD_MULTIPLE) \
+            // (self._stride * self._stride)
+
+    @property
+    def _stride(self) -> int:
+        """Input pixels per descriptor-map pixel (1 or 2), measured on a 16² input."""
+        return MIN_SIDE_PX // self._probe_side
 
     def _detect(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
-                config: DetectorConfig) -> Features:
+                config: DetectorConfig, keep_dense: bool = False) -> Features:
         """Dense outputs and keypoints of one (H, W) piece, padded to sides that are a
         multiple of ``PAD_MULTIPLE``: with a stride-2 stem an odd side makes the network's
         upsampling stretch the output by (⌈W/2⌉·2)/W, misplacing keypoints by up to ½ px
@@ -104,12 +125,22 @@ class LLFEModel:
             valid = np.pad(inside, ((0, pad_y), (0, pad_x)), constant_values=False)
         desc, heat = self.dense(image01)
         f = detect(desc, heat, config, valid)
-        return Features(f.xy, f.scores, f.descriptors, (width, height))
+        dense = None
+        if keep_dense:  # the map of the padded image: its own size keeps the scale exact
+            dense = DenseDescriptors(desc.astype(np.float16), image01.shape[::-1])
+        return Features(f.xy, f.scores, f.descriptors, (width, height), dense)
 
     def _extract_windows(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
-                         config: DetectorConfig) -> Features:
-        """Windowed extraction: each window's core keeps its keypoints; global top-k."""
+                         config: DetectorConfig, keep_dense: bool = False) -> Features:
+        """Windowed extraction: each window's core keeps its keypoints; global top-k. With
+        ``keep_dense`` the cores' dense maps are stitched (window origins are multiples of
+        the stride, so the map pixels line up exactly)."""
         height, width = image01.shape
+        st = self._stride
+        stitched = None
+        if keep_dense:
+            stitched = np.zeros((self.descriptor_dim, -(-height // st), -(-width // st)),
+                                np.float16)
         parts: list[Features] = []
         for y0 in range(0, height, WINDOW_PX):
             for x0 in range(0, width, WINDOW_PX):
@@ -119,18 +150,28 @@ class LLFEModel:
                 if min(yb - ya, xb - xa) < MIN_SIDE_PX:
                     continue
                 win_valid = None if valid is None else valid[ya:yb, xa:xb]
-                f = self._detect(image01[ya:yb, xa:xb], win_valid, config)
+                f = self._detect(image01[ya:yb, xa:xb], win_valid, config, keep_dense)
+                if stitched is not None and f.dense is not None:
+                    r0, c0 = y0 // st, x0 // st
+                    r1 = min(stitched.shape[1], -(-(y0 + WINDOW_PX) // st))
+                    c1 = min(stitched.shape[2], -(-(x0 + WINDOW_PX) // st))
+                    stitched[:, r0:r1, c0:c1] = f.dense.values[
+                        :, r0 - ya // st:r1 - ya // st, c0 - xa // st:c1 - xa // st]
                 xy = f.xy + np.array([xa, ya], np.float32)
                 core = ((xy[:, 0] >= x0) & (xy[:, 0] < x0 + WINDOW_PX)
                         & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + WINDOW_PX))
                 parts.append(Features(xy[core], f.scores[core], f.descriptors[core],
                                       (width, height)))
+        dense = None
+        if stitched is not None:
+            dense = DenseDescriptors(stitched, (stitched.shape[2] * st, stitched.shape[1] * st))
         if not parts:
             return Features.empty(self.descriptor_dim, (width, height))
         scores = np.concatenate([p.scores for p in parts])
         order = np.argsort(-scores, kind="stable")[: config.max_keypoints]
         return Features(np.concatenate([p.xy for p in parts])[order], scores[order],
-                        np.concatenate([p.descriptors for p in parts])[order], (width, height))
+                        np.concatenate([p.descriptors for p in parts])[order], (width, height),
+                        dense)
 
 
 def _session(path: Path, threads: int | None) -> ort.InferenceSession:

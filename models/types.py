@@ -2,10 +2,31 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class DenseDescriptors:
+    """A dense descriptor map kept beside sparse features (for ``models.subpixel``).
+
+    Attributes:
+        values: (D, h, w) descriptors (float16 or float32), possibly coarser than the image:
+            image pixel-corner coordinate x maps to map coordinate x·w/W − 0.5 (the
+            convention of bilinear upsampling with align_corners=False).
+        image_size: (W, H) of the image the map describes.
+    """
+
+    values: NDArray[np.floating]
+    image_size: tuple[int, int]
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        """(w / W, h / H): map pixels per image pixel."""
+        return (self.values.shape[2] / self.image_size[0],
+                self.values.shape[1] / self.image_size[1])
 
 
 @dataclass(frozen=True)
@@ -18,12 +39,15 @@ class Features:
         scores: (N,) float32 detector scores in [0, 1], sorted in decreasing order.
         descriptors: (N, D) float32 L2-normalised descriptors.
         image_size: (width, height) of the image the features come from.
+        dense: the dense descriptor map they were sampled from, when the extractor was asked
+            to keep it (never cached or serialised; None otherwise).
     """
 
     xy: NDArray[np.float32]
     scores: NDArray[np.float32]
     descriptors: NDArray[np.float32]
     image_size: tuple[int, int]
+    dense: DenseDescriptors | None = field(default=None, compare=False, repr=False)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -31,7 +55,7 @@ class Features:
     def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> Features:
         """Features selected by an index array or boolean mask."""
         return Features(self.xy[index], self.scores[index], self.descriptors[index],
-                        self.image_size)
+                        self.image_size, self.dense)
 
     def transformed(self, matrix: NDArray[np.float64]) -> NDArray[np.float64]:
         """Keypoints mapped through a 3×3 homography, shape (N, 2)."""

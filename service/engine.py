@@ -14,7 +14,9 @@ Stages, each a pure function with frozen dataclasses between them:
 4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
    with that homography and matched again (``refine_passes`` times, ``models.refine``), each
-   pass kept when it verifies at least half as many inliers as the estimate before it;
+   pass kept when it verifies at least half as many inliers as the estimate before it, its
+   matched frame points moved to their descriptor-correlation peaks (``models.subpixel``,
+   ``subpixel``; LLFE only: it needs the dense descriptor map);
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -49,7 +51,7 @@ from models.match import MatchConfig, match_features
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
 from models.types import Features
-from tiles.extract import FeatureExtractor, erode_mask, keep_valid
+from tiles.extract import DenseFeatureExtractor, FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
     haversine_m,
     lonlat_to_map,
@@ -105,6 +107,7 @@ class EngineConfig:
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
     refine_passes: int = 1
+    subpixel: bool = True
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -243,12 +246,18 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
 
 
 def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,
-                  config: EngineConfig) -> Features:
-    """Features of a prepared frame, none on (or next to) the rotated canvas' empty corners."""
+                  config: EngineConfig, keep_dense: bool = False) -> Features:
+    """Features of a prepared frame, none on (or next to) the rotated canvas' empty corners;
+    with ``keep_dense`` and an extractor that can, with the dense map (``Features.dense``)."""
     valid = frame.valid
     if valid is not None:
         valid = erode_mask(valid, config.mask_erosion_px)
-    feats = extractor.extract(frame.image, valid=valid, max_keypoints=config.frame_max_keypoints)
+    if keep_dense and isinstance(extractor, DenseFeatureExtractor):
+        feats = extractor.extract_dense(frame.image, valid=valid,
+                                        max_keypoints=config.frame_max_keypoints)
+    else:
+        feats = extractor.extract(frame.image, valid=valid,
+                                  max_keypoints=config.frame_max_keypoints)
     return feats if valid is None else keep_valid(feats, valid)
 
 
@@ -381,9 +390,11 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
     assert first.matrix is not None  # only accepted estimates are refined
 
+    dense = config.subpixel and isinstance(extractor, DenseFeatureExtractor)
+
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
         return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
-                             config)
+                             config, keep_dense=dense)
 
     hconfig = HomographyConfig(threshold_px=config.ransac_threshold_px,
                                min_inliers=config.min_inliers)
@@ -391,7 +402,8 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
                             RefineConfig(passes=config.refine_passes), valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
-                            "inliers_after": out.homography.n_inliers, "passes": out.passes}
+                            "inliers_after": out.homography.n_inliers, "passes": out.passes,
+                            "subpixel": dense}
     reason = out.reason
     if out.accepted and out.homography.matrix is not None:
         h, w = frame.image.shape[:2]

@@ -63,6 +63,11 @@ class Settings(BaseSettings):
                     "matched again (models.refine), each pass kept when it verifies at least "
                     "half as many inliers as the estimate before it; 0: off; each pass costs "
                     "about one more extraction and match")
+    subpixel: bool = Field(
+        default=True,
+        description="in each refinement pass, move the matched frame keypoints to the peak of "
+                    "their dense descriptor correlation with the reference (models.subpixel; "
+                    "LLFE models only)")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

@@ -66,6 +66,10 @@ def test_match_recovers_known_homography(weights: str,
     err = np.linalg.norm(cv2.perspectiveTransform(c, est) - cv2.perspectiveTransform(c, H),
                          axis=2)
     assert err.mean() < 4.0, (err, out)
+    # --no-subpixel keeps the detector's positions in the refinement pass: still a fix
+    r = irfix("match", str(ref), str(frame), "--json", "--no-subpixel")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["homography"] is not None
 
 
 def test_match_rotation_step_finds_a_frame_turned_upside_down(

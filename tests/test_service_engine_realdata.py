@@ -60,18 +60,27 @@ def test_refinement_sharpens_a_tilted_flight_with_exact_truth(
     extractor = load_extractor(model)
     build_index(tif, tmp_path / "cache", extractor, IndexSettings(tile_px=256, overlap_px=32))
     frames = tilted_frames(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
-    errors: dict[bool, list[float]] = {False: [], True: []}
+    modes = {"off": EngineConfig(refine_passes=0),
+             "refined": EngineConfig(refine_passes=1, subpixel=False)}
+    if model != "sift":  # the subpixel step needs a dense descriptor map: LLFE only
+        modes["subpixel"] = EngineConfig(refine_passes=1, subpixel=True)
+    errors: dict[str, list[float]] = {mode: [] for mode in modes}
     with open_store(tmp_path / "cache") as store:
         ref = Reference("desert", store)
         for frame, lat, lon in frames:
-            for refine in (False, True):
+            for mode, config in modes.items():
                 fix = localize(frame, Prior(lat, lon, 40.0, heading_deg=0.0), [ref], extractor,
-                               EngineConfig(refine_passes=1 if refine else 0))
+                               config)
                 assert fix.status == "ok" and fix.lat is not None and fix.lon is not None, \
-                    (model, refine, fix.reason)
-                errors[refine].append(haversine_m(lat, lon, fix.lat, fix.lon))
-    off, on = statistics.median(errors[False]), statistics.median(errors[True])
-    print(f"\n{model}: fix error median {off:.3f} m (max {max(errors[False]):.3f}) without "
-          f"refinement, {on:.3f} m (max {max(errors[True]):.3f}) with")
-    assert on < 0.15 and max(errors[True]) < 0.4, errors
-    assert on <= off + 0.01, errors
+                    (model, mode, fix.reason)
+                if mode != "off":
+                    assert fix.diagnostics["refinement"]["subpixel"] == (mode == "subpixel")
+                errors[mode].append(haversine_m(lat, lon, fix.lat, fix.lon))
+    med = {mode: statistics.median(e) for mode, e in errors.items()}
+    print(f"\n{model}: fix error median / max (m): " + ", ".join(
+        f"{mode} {med[mode]:.3f} / {max(errors[mode]):.3f}" for mode in modes))
+    assert med["refined"] < 0.15 and max(errors["refined"]) < 0.4, errors
+    assert med["refined"] <= med["off"] + 0.01, errors
+    if "subpixel" in med:
+        assert med["subpixel"] < 0.1 and max(errors["subpixel"]) < 0.3, errors
+        assert med["subpixel"] <= med["refined"] + 0.01, errors

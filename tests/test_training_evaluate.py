@@ -12,14 +12,17 @@ from models.homography import HomographyConfig
 from models.rotation import SCALES_SQRT2
 from training.evaluate import (
     SearchRow,
+    eval_pairs,
     evaluate,
     onnx_extractor,
     onnx_masked_extractor,
+    onnx_masked_extractors,
     rotation_pairs,
     rotation_sweep,
     score_rotation_search,
     sift_extractor,
     sift_masked_extractor,
+    validation_pairs,
 )
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -75,3 +78,30 @@ def test_refinement_row_localises_matches_better_than_the_first_pass() -> None:
     assert rows["llfe + refinement"]["hacc@5"] >= rows["llfe"]["hacc@5"]
     assert rows["sift + refinement"]["mma@3"] >= rows["sift"]["mma@3"] - 0.02
 
+
+
+def test_subpixel_row_places_matches_better_than_the_refinement_alone() -> None:
+    """The descriptor-correlation step inside the refinement (``Features.dense`` kept by the
+    extractor) on held-out RGB pairs: clearly more matches within 1 px (1,024 keypoints, as
+    ``irfix evaluate``)."""
+    masked, dense = onnx_masked_extractors(WEIGHTS, 1024)
+    rot = {"llfe + refinement": SearchRow("llfe", masked, (0.0,), refine=True),
+           "llfe + refinement + subpixel": SearchRow("llfe", masked, (0.0,), refine=True,
+                                                     refine_extract=dense)}
+    rows = evaluate(DATA, {"llfe": onnx_extractor(WEIGHTS, 1024)}, 3,
+                    rotation_methods=rot)["naip-rgb"]
+    assert rows["llfe + refinement + subpixel"]["mma@1"] > \
+        rows["llfe + refinement"]["mma@1"] + 0.08, rows
+    assert rows["llfe + refinement + subpixel"]["mma@3"] >= \
+        rows["llfe + refinement"]["mma@3"] - 0.02, rows
+
+
+def test_validation_split_is_drawn_from_the_training_cities() -> None:
+    pairs = list(validation_pairs(DATA, 3))
+    assert [p.suite for p in pairs] == ["naip-rgb", "naip-rgb-nir"] * 3
+    held = list(eval_pairs(DATA, 3))
+    held_rgb = [p.img1 for p in held if p.suite == "naip-rgb"]
+    for p in pairs:  # no validation crop is a held-out crop
+        assert all(p.img1.shape != h.shape or not np.allclose(p.img1, h) for h in held_rgb)
+    with pytest.raises(ValueError, match="split"):
+        evaluate(DATA, {}, 1, split="test")

@@ -40,6 +40,15 @@ class FeatureExtractor(Protocol):
                 max_keypoints: int = 2048, score_threshold: float = 0.0) -> Features: ...
 
 
+@runtime_checkable
+class DenseFeatureExtractor(FeatureExtractor, Protocol):
+    """An extractor that can also keep its dense descriptor map (``Features.dense``), for
+    the subpixel step of the refinement pass (``models.subpixel``)."""
+
+    def extract_dense(self, image: NDArray[Any], *, valid: NDArray[np.bool_] | None = None,
+                      max_keypoints: int = 2048) -> Features: ...
+
+
 @dataclass(frozen=True)
 class ExtractionSettings:
     """Per-tile extraction parameters (part of the cache key)."""

@@ -23,10 +23,17 @@ from numpy.typing import NDArray
 from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import match_features
 from models.preprocess import normalize, to_grey
-from models.refine import refine_homography
+from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
 from models.types import Features
-from training.data import PairConfig, TrainingImages, load_images, make_pair, read_naip
+from training.data import (
+    PairConfig,
+    TrainingImages,
+    load_images,
+    make_pair,
+    naip_groups,
+    read_naip,
+)
 
 log = logging.getLogger(__name__)
 Extractor = Callable[[NDArray[np.float32]], Features]
@@ -49,13 +56,17 @@ class PairResult:
 class SearchRow:
     """A hypothesis-search row: the plain method whose second-image features it reuses, a
     masked extractor for the first image, the hypotheses (scales × rotations), and whether
-    the winner goes through the warp-and-rematch refinement (``models.refine``)."""
+    the winner goes through the warp-and-rematch refinement (``models.refine``), with
+    ``refine_extract`` (default: ``extract``; one that keeps ``Features.dense`` turns on the
+    subpixel step) and ``refine_config``."""
 
     base: str
     extract: MaskedExtractor
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales: tuple[float, ...] = (1.0,)
     refine: bool = False
+    refine_extract: MaskedExtractor | None = None
+    refine_config: RefineConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -70,6 +81,22 @@ def _corner_h(H_centre: NDArray[np.float64]) -> NDArray[np.float64]:
     """Homography in pixel-centre convention → pixel-corner convention."""
     t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
     return t @ H_centre @ np.linalg.inv(t)
+
+
+def validation_pairs(data_root: Path, n_per_suite: int, size: int = 256,
+                     seed: int = 4321) -> Iterator[EvalPair]:
+    """Deterministic pairs from the *training* NAIP cities (RGB↔RGB, RGB↔NIR), for choosing
+    settings without looking at the held-out pairs; grounds evenly spread over the cities."""
+    cfg = PairConfig(size=size)
+    groups = naip_groups(data_root / "train", holdout=False)
+    picks = np.linspace(0, len(groups) - 1, num=min(n_per_suite, len(groups))).astype(int)
+    for i in picks:
+        tile = read_naip(groups[int(i)][0])
+        a = normalize(tile[:, :, :3])
+        for k, (suite, b) in enumerate((("naip-rgb", a),
+                                        ("naip-rgb-nir", normalize(tile[:, :, 3])))):
+            p = make_pair(a, b, np.eye(3), np.random.default_rng([seed, int(i), k]), cfg)
+            yield EvalPair(suite, p.img1, p.img2, _corner_h(p.H))
 
 
 def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
@@ -144,7 +171,8 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
                           H: NDArray[np.float64], size: int, hconfig: HomographyConfig,
                           rotations_deg: tuple[float, ...] = ROTATIONS_45,
                           scales: tuple[float, ...] = (1.0,), refine: bool = False,
-                          ) -> PairResult:
+                          refine_extract: MaskedExtractor | None = None,
+                          refine_config: RefineConfig | None = None) -> PairResult:
     """``score_pair`` with the first image matched under every hypothesis (scales ×
     rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
     choice), after the refinement pass when ``refine`` and it is accepted."""
@@ -154,8 +182,8 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
     p1 = best.features.xy[m.index0].astype(np.float64)
     p2 = f2.xy[m.index1].astype(np.float64)
     if refine and best.homography.ok:
-        second = refine_homography(extract, img1, f2, best.homography,
-                                   homography_config=hconfig)
+        second = refine_homography(refine_extract or extract, img1, f2, best.homography,
+                                   homography_config=hconfig, config=refine_config)
         if second.accepted:
             p1, p2 = second.points0, second.points1
     return score_matches(p1, p2, H, size, hconfig)
@@ -197,10 +225,24 @@ def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
 
 def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
     """LLFE on onnxruntime; the mask keeps keypoints off a rotated canvas' empty corners."""
+    return onnx_masked_extractors(path, max_keypoints)[0]
+
+
+def onnx_masked_extractors(path: Path, max_keypoints: int,
+                           ) -> tuple[MaskedExtractor, MaskedExtractor]:
+    """``onnx_masked_extractor`` and the same model keeping its dense map
+    (``Features.dense``, for the subpixel step of the refinement), sharing one session."""
     from models.runtime import load_model
 
     model = load_model(str(path))
-    return lambda img, valid: model.extract(img, valid=valid, max_keypoints=max_keypoints)
+
+    def plain(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        return model.extract(img, valid=valid, max_keypoints=max_keypoints)
+
+    def dense(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        return model.extract(img, valid=valid, max_keypoints=max_keypoints, keep_dense=True)
+
+    return plain, dense
 
 
 def summarise(results: list[PairResult]) -> dict[str, float]:
@@ -217,9 +259,10 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
 def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
              hconfig: HomographyConfig | None = None,
              rotation_methods: dict[str, SearchRow] | None = None,
-             stretch_threshold: float | None = None,
+             stretch_threshold: float | None = None, split: str = "holdout",
              ) -> dict[str, dict[str, dict[str, float]]]:
-    """{suite: {method: metrics}} over the held-out pairs.
+    """{suite: {method: metrics}} over the held-out pairs (``split`` "holdout"), or over
+    ``validation_pairs`` from the training cities (``split`` "validation").
 
     ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
     ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
@@ -228,7 +271,10 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
     hconfig = hconfig or HomographyConfig()
     per: dict[str, dict[str, list[PairResult]]] = {}
     base_of: dict[str, str] = {}  # suite → the suite it is a group of (itself for a base)
-    for pair in eval_pairs(data_root, n_per_suite):
+    if split not in ("holdout", "validation"):
+        raise ValueError(f"split must be 'holdout' or 'validation', got {split!r}")
+    pairs = eval_pairs if split == "holdout" else validation_pairs
+    for pair in pairs(data_root, n_per_suite):
         size = pair.img1.shape[0]
         suites = [pair.suite]
         if stretch_threshold is not None and pair.suite.endswith("-rgb"):
@@ -243,7 +289,8 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
         for name, row in (rotation_methods or {}).items():
             rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,
                                                size, hconfig, row.rotations_deg, row.scales,
-                                               row.refine)
+                                               row.refine, row.refine_extract,
+                                               row.refine_config)
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)

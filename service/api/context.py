@@ -35,7 +35,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         confident_inliers=settings.confident_inliers,
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
         scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
-        refine_passes=settings.refine_passes)
+        refine_passes=settings.refine_passes, subpixel=settings.subpixel)
 
 
 def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:

@@ -50,6 +50,7 @@ class MatchingConfig:
     negatives: bool = True
     homography: HomographyConfig = field(default_factory=HomographyConfig)
     refine_passes: int = 0  # warp-and-rematch passes on each accepted estimate (models.refine)
+    subpixel: bool = True  # with refine_passes: LLFE descriptor-correlation step (subpixel)
 
 
 @dataclass(frozen=True)
@@ -149,8 +150,10 @@ def _estimate(method: Method, frame: Features, ref: Features, config: MatchingCo
     result = estimate_homography(frame.xy[matches.index0], ref.xy[matches.index1],
                                  config.homography)
     if config.refine_passes > 0 and result.ok:
+        extract = getattr(method, "extract_dense", None) if config.subpixel else None
         second = refine_homography(
-            lambda img, valid: method.extract(img, valid, budget), sample.image, ref, result,
+            lambda img, valid: (extract or method.extract)(img, valid, budget), sample.image,
+            ref, result,
             homography_config=config.homography,
             config=RefineConfig(passes=config.refine_passes), valid=sample.valid)
         if second.accepted:

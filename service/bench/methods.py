@@ -181,6 +181,12 @@ class LLFEMethod(SharedMatcher):
                 max_keypoints: int) -> Features:
         return self.model.extract(image, valid=valid, max_keypoints=max_keypoints)
 
+    def extract_dense(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
+                      max_keypoints: int) -> Features:
+        """``extract`` keeping the dense map, for the refinement's subpixel step."""
+        return self.model.extract(image, valid=valid, max_keypoints=max_keypoints,
+                                  keep_dense=True)
+
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
                  threads: int | None = None) -> tuple[list[Method], list[Skipped]]:

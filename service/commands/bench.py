@@ -61,6 +61,9 @@ def _matching_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine-passes", type=int, default=0, metavar="N",
                    help="warp-and-rematch passes on every accepted homography (models.refine; "
                         "the service runs 1); default 0, the paper's protocol")
+    p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
+                   help="with --refine-passes: no descriptor-correlation subpixel step for the "
+                        "LLFE methods (models.subpixel; on by default, as in the service)")
 
 
 def _data_flags(p: argparse.ArgumentParser) -> None:
@@ -225,7 +228,7 @@ def _run_matching(args: argparse.Namespace, methods: list[Any], skipped: list[An
     config = MatchingConfig(viewpoints=tuple(args.viewpoints), budgets=tuple(args.keypoints),
                             seed=args.seed, fov_deg=args.fov,
                             negatives=not args.no_negatives, homography=_homography(args),
-                            refine_passes=args.refine_passes)
+                            refine_passes=args.refine_passes, subpixel=args.subpixel)
     total = len(methods) * len(config.budgets) * len(pairs) * len(config.viewpoints)
     step, close = _progress(total, args.no_progress)
     try:

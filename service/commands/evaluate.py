@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 from models.registry import MODELS
 
 if TYPE_CHECKING:
-    from training.evaluate import Extractor, SearchRow
+    from training.evaluate import Extractor, MaskedExtractor, SearchRow
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -41,6 +41,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--refine", action="store_true",
                    help="also score each row's winner after the warp-and-rematch refinement "
                         "(models.refine), for the trained models and SIFT alike")
+    p.add_argument("--subpixel", action="store_true",
+                   help="with --refine, also score each trained model's refinement rows with "
+                        "the subpixel step (models.subpixel: matched points moved to their "
+                        "dense descriptor correlation peak)")
+    p.add_argument("--subpixel-sweep", action="store_true",
+                   help="with --refine, also score the plain refinement row under a grid of "
+                        "subpixel settings (radius, temperature), for choosing them on "
+                        "--split validation")
+    p.add_argument("--split", choices=("holdout", "validation"), default="holdout",
+                   help="holdout: the held-out cities, SRIF pairs and GeoTIFFs (default); "
+                        "validation: pairs from the training NAIP cities, for choosing "
+                        "settings without looking at the held-out pairs")
     p.add_argument("--rotation-sweep", type=int, default=0, metavar="TILES",
                    help="also measure MMA / H accuracy against pure in-plane rotation "
                         "0–180° on this many held-out tiles")
@@ -63,7 +75,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
     from training.evaluate import (
         SearchRow,
         onnx_extractor,
-        onnx_masked_extractor,
+        onnx_masked_extractors,
         sift_extractor,
         sift_masked_extractor,
         unmasked,
@@ -78,7 +90,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
         if not path.is_file():
             print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
-        masked = onnx_masked_extractor(path, args.max_keypoints)
+        masked, dense = onnx_masked_extractors(path, args.max_keypoints)
         methods[name] = unmasked(masked)
         rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
@@ -86,6 +98,11 @@ def _methods(args: argparse.Namespace, tmp: Path,
         if args.scale_search:
             rows[" + rotation/scale search"] = SearchRow(name, masked, scales=SCALES_SQRT2)
         rotation.update(_with_refinement(name, rows, args.refine))
+        if args.refine and args.subpixel:
+            rotation.update({f"{name}{suffix} + refinement + subpixel": dataclasses.replace(
+                row, refine=True, refine_extract=dense) for suffix, row in rows.items()})
+        if args.refine and args.subpixel_sweep:
+            rotation.update(_subpixel_grid(name, rows[""], dense))
     for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
@@ -96,6 +113,21 @@ def _methods(args: argparse.Namespace, tmp: Path,
         rotation["sift + refinement"] = SearchRow(
             "sift", sift_masked_extractor(args.max_keypoints), (0.0,), refine=True)
     return methods, rotation
+
+
+def _subpixel_grid(name: str, row: SearchRow, dense: MaskedExtractor) -> dict[str, SearchRow]:
+    """Refinement rows of ``row`` under a grid of subpixel settings (``--subpixel-sweep``)."""
+    from models.refine import RefineConfig
+    from models.subpixel import SubpixelConfig
+
+    out = {}
+    for radius in (1.5, 2.0, 3.0):
+        for temperature in (0.01, 0.02, 0.05):
+            cfg = RefineConfig(subpixel=SubpixelConfig(radius_px=radius,
+                                                       temperature=temperature))
+            out[f"{name} + refinement + subpixel r{radius:g} t{temperature:g}"] = \
+                dataclasses.replace(row, refine=True, refine_extract=dense, refine_config=cfg)
+    return out
 
 
 def _with_refinement(name: str, rows: dict[str, SearchRow], refine: bool,
@@ -133,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         methods, rotation = _methods(args, Path(tmp))
         results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
-                           stretch_threshold=args.stretch_split)
+                           stretch_threshold=args.stretch_split, split=args.split)
         sweep = {}
         if args.rotation_sweep > 0:
             plain = {m: fn for m, fn in methods.items() if "random" not in m}

@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="skip the second matching pass on the frame warped onto the reference "
                         "(models.refine; on by default, as in the service)")
+    p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
+                   help="in the refinement pass, keep the detector's keypoint positions instead "
+                        "of moving them to their descriptor-correlation peak (models.subpixel)")
     p.set_defaults(handler=run)
 
 
@@ -72,8 +75,13 @@ def run(args: argparse.Namespace) -> int:
                            scales=scales)
     result, n_matches = best.homography, len(best.matches)
     refined = False
+    def extract_dense(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        return model.extract(img, valid=valid, max_keypoints=args.max_keypoints,
+                             keep_dense=args.subpixel)
+
     if args.refine and result.ok:
-        second = refine_homography(extract, frame, f_ref, result, homography_config=hconfig)
+        second = refine_homography(extract_dense, frame, f_ref, result,
+                                   homography_config=hconfig)
         if second.accepted:
             result, n_matches, refined = second.homography, len(second.points0), True
     elapsed = (time.perf_counter() - t0) * 1000
