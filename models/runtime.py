@@ -31,7 +31,7 @@ MIN_SIDE_PX = 16
 WINDOW_PX = 768  # larger images are processed in windows (bounded memory)
 MARGIN_PX = 48  # ≥ half the receptive field: window cores see full context
 PAD_MULTIPLE = 2  # the strided configuration's stem: inputs are padded to even sides
-MAX_DENSE_BYTES = 256 << 20  # a kept dense map (float16) larger than this is not kept
+MAX_DENSE_BYTES = 256 << 20  # a kept dense map (float32) larger than this is not kept
 
 
 def file_sha256(path: Path) -> str:
@@ -76,7 +76,7 @@ class LLFEModel:
         """Keypoints and descriptors of a raw image (H, W) or (H, W, C), any numeric dtype.
 
         ``valid`` (H, W) marks pixels with data: no keypoint is placed on or next to nodata.
-        ``keep_dense`` attaches the dense descriptor map (float16) as ``Features.dense``, for
+        ``keep_dense`` attaches the dense descriptor map (float32) as ``Features.dense``, for
         ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``.
         """
         arr = np.asarray(image)
@@ -102,8 +102,8 @@ class LLFEModel:
         return self.extract(image, valid=valid, max_keypoints=max_keypoints, keep_dense=True)
 
     def _dense_bytes(self, height: int, width: int) -> int:
-        """Size of the float16 dense map of an (H, W) image (upper bound: full resolution)."""
-        return 2 * self.descriptor_dim * (height + PAD_MULTIPLE) * (width + PAD_MULTIPLE) \
+        """Size of the float32 dense map of an (H, W) image, padded to even sides."""
+        return 4 * self.descriptor_dim * (height + PAD_MULTIPLE) * (width + PAD_MULTIPLE) \
             // (self._stride * self._stride)
 
     @property
@@ -127,7 +127,7 @@ class LLFEModel:
         f = detect(desc, heat, config, valid)
         dense = None
         if keep_dense:  # the map of the padded image: its own size keeps the scale exact
-            dense = DenseDescriptors(desc.astype(np.float16), image01.shape[::-1])
+            dense = DenseDescriptors(desc, image01.shape[::-1])
         return Features(f.xy, f.scores, f.descriptors, (width, height), dense)
 
     def _extract_windows(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
@@ -140,7 +140,7 @@ class LLFEModel:
         stitched = None
         if keep_dense:
             stitched = np.zeros((self.descriptor_dim, -(-height // st), -(-width // st)),
-                                np.float16)
+                                np.float32)
         parts: list[Features] = []
         for y0 in range(0, height, WINDOW_PX):
             for x0 in range(0, width, WINDOW_PX):

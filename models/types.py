@@ -13,7 +13,7 @@ class DenseDescriptors:
     """A dense descriptor map kept beside sparse features (for ``models.subpixel``).
 
     Attributes:
-        values: (D, h, w) descriptors (float16 or float32), possibly coarser than the image:
+        values: (D, h, w) float32 descriptors, possibly coarser than the image:
             image pixel-corner coordinate x maps to map coordinate x·w/W − 0.5 (the
             convention of bilinear upsampling with align_corners=False).
         image_size: (W, H) of the image the map describes.
