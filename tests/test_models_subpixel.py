@@ -77,7 +77,7 @@ def test_runtime_keeps_the_dense_map_only_when_asked(model) -> None:  # type: ig
     assert model.extract(image).dense is None
     feats = model.extract_dense(image, max_keypoints=256)
     assert feats.dense is not None
-    assert feats.dense.values.dtype == np.float16
+    assert feats.dense.values.dtype == np.float32
     assert feats.dense.values.shape[0] == model.descriptor_dim
     # the sparse descriptors are samples of the kept map (a smaller max_keypoints is a prefix)
     again = sample_descriptors(feats.dense.values.astype(np.float32), feats.xy,

@@ -1,0 +1,150 @@
+"""Probe: can dense descriptor correlation place real night thermal frames on satellite imagery?
+
+    python -m service.bench.dense_probe [--data ../shared/data] [--model llfe-fast]
+
+The frames are the STGL flight of ``tests/test_service_e2e.py`` (eight 256×208 crops of the
+FLIR Boson night-thermal map, heading and scale known, prior 20 px off): each is correlated
+(``models.dense_align.correlate``) over a ±140 px window around its prior ("true" rows), and
+over a window of the same size that does not contain it ("wrong" rows), with gradient-magnitude
+NCC as a model-free baseline. The numbers are the offset error against the source's own
+registration (``GT.json``, itself ±8 px) and the peak-to-sidelobe ratio: a usable method needs
+right offsets on the true rows *and* PSRs that separate them from the wrong rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models.dense_align import correlate
+from models.errors import ModelError
+from models.preprocess import normalize, to_grey
+from models.runtime import LLFEModel, load_model
+from models.types import DenseDescriptors
+
+log = logging.getLogger(__name__)
+FRAME_W, FRAME_H = 256, 208
+SEARCH_PX = 140  # ± around the prior (σ 40 m at 1 m/px → 3.5σ)
+CONTEXT_PX = 48  # extra reference pixels around the window, cropped from its dense map
+PRIOR_OFFSET = (-20, 20)  # prior − truth, px (as in the e2e flight)
+
+
+@dataclass(frozen=True)
+class ProbeRow:
+    frame: int
+    kind: str  # "true" (window holds the frame) or "wrong"
+    error_px: tuple[float, float]  # LLFE offset − truth (true rows only)
+    llfe_psr: float
+    gradient_error_px: tuple[float, float]
+    gradient_psr: float
+
+
+def stgl_frames(thermal: NDArray[np.uint8]) -> list[tuple[NDArray[np.uint8], int, int]]:
+    """(frame, x, y of its top-left corner in satellite px) of the e2e STGL flight."""
+    out = []
+    for i in range(8):
+        tx, ty = 130 + 36 * i, 110 + 40 * i
+        x0, y0 = tx - FRAME_W // 2, ty - FRAME_H // 2
+        out.append((thermal[y0:y0 + FRAME_H, x0:x0 + FRAME_W], x0 + 512, y0 + 512))
+    return out
+
+
+def dense_map(model: LLFEModel, image: NDArray[np.generic], crop_px: int = 0) -> DenseDescriptors:
+    """The model's dense map of ``image`` (cut to even sides, for the stride-2 stem), with
+    ``crop_px`` image px cut off every side."""
+    image01 = normalize(image)
+    image01 = image01[: image01.shape[0] // 2 * 2, : image01.shape[1] // 2 * 2]
+    desc, _ = model.dense(image01)
+    stride = round(image01.shape[1] / desc.shape[2])
+    c = crop_px // stride
+    values = desc[:, c:desc.shape[1] - c, c:desc.shape[2] - c] if c else desc
+    return DenseDescriptors(values, (values.shape[2] * stride, values.shape[1] * stride))
+
+
+def gradient_ncc(frame: NDArray[np.generic], window: NDArray[np.generic],
+                 ) -> tuple[float, float, float]:
+    """(x, y, psr) of the best gradient-magnitude NCC of ``frame`` in ``window``."""
+    def grad(img: NDArray[np.generic]) -> NDArray[np.float32]:
+        g = normalize(img)
+        mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+        return ((mag - mag.mean()) / max(float(mag.std()), 1e-6)).astype(np.float32)
+
+    res = cv2.matchTemplate(grad(window), grad(frame), cv2.TM_CCOEFF_NORMED)
+    iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
+    rest = np.ones(res.shape, bool)
+    rest[max(0, iy - 10):iy + 11, max(0, ix - 10):ix + 11] = False
+    psr = float((res[iy, ix] - res[rest].mean()) / max(float(res[rest].std()), 1e-12))
+    return float(ix), float(iy), psr
+
+
+def probe(model: LLFEModel, satellite: NDArray[np.uint8], thermal: NDArray[np.uint8],
+          ) -> list[ProbeRow]:
+    rows = []
+    side = satellite.shape[0]
+    pad = SEARCH_PX + CONTEXT_PX
+    for i, (frame, gx, gy) in enumerate(stgl_frames(thermal)):
+        f_map = dense_map(model, frame)
+        for kind in ("true", "wrong"):
+            px, py = gx + PRIOR_OFFSET[0], gy + PRIOR_OFFSET[1]
+            if kind == "wrong":  # a window of the same size, far from the frame
+                px = (px + 420) % (side - 2 * pad - FRAME_W) + pad
+                py = (py + 620) % (side - 2 * pad - FRAME_H) + pad
+                if abs(px - gx) < 2 * SEARCH_PX + FRAME_W or abs(py - gy) < SEARCH_PX:
+                    px = (px + side // 2) % (side - 2 * pad - FRAME_W) + pad
+            x0, y0 = px - SEARCH_PX, py - SEARCH_PX
+            window = satellite[y0 - CONTEXT_PX:y0 + FRAME_H + 2 * SEARCH_PX + CONTEXT_PX,
+                               x0 - CONTEXT_PX:x0 + FRAME_W + 2 * SEARCH_PX + CONTEXT_PX]
+            found = correlate(f_map, dense_map(model, window, CONTEXT_PX))
+            core = window[CONTEXT_PX:-CONTEXT_PX, CONTEXT_PX:-CONTEXT_PX]
+            gx_ncc, gy_ncc, g_psr = gradient_ncc(to_grey(frame), to_grey(core))
+            truth = (gx - x0, gy - y0)
+            err = (found.dx_px - truth[0], found.dy_px - truth[1]) if kind == "true" \
+                else (float("nan"), float("nan"))
+            g_err = (gx_ncc - truth[0], gy_ncc - truth[1]) if kind == "true" \
+                else (float("nan"), float("nan"))
+            rows.append(ProbeRow(i, kind, err, found.psr, g_err, g_psr))
+    return rows
+
+
+def markdown(rows: list[ProbeRow]) -> str:
+    def fmt(e: tuple[float, float]) -> str:
+        return "—" if np.isnan(e[0]) else f"{e[0]:+.0f}, {e[1]:+.0f}"
+
+    out = ["| frame | window | LLFE offset error px | LLFE PSR | gradient NCC error px | "
+           "gradient PSR |", "|---|---|---|---|---|---|"]
+    out += [f"| {r.frame} | {r.kind} | {fmt(r.error_px)} | {r.llfe_psr:.1f} | "
+            f"{fmt(r.gradient_error_px)} | {r.gradient_psr:.1f} |" for r in rows]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=Path("../shared/data"))
+    parser.add_argument("--model", default="llfe-fast")
+    args = parser.parse_args(argv)
+    base = args.data / "cross_modal" / "stgl_boson"
+    sat_img = cv2.imread(str(base / "satellite_1536.png"))
+    th_img = cv2.imread(str(base / "thermal_512.png"), cv2.IMREAD_GRAYSCALE)
+    if sat_img is None or th_img is None:
+        print(f"dense_probe: error: STGL pair not found under {base}", file=sys.stderr)
+        return 2
+    try:
+        model = load_model(args.model)
+    except ModelError as exc:
+        print(f"dense_probe: error: {exc}", file=sys.stderr)
+        return 2
+    rows = probe(model, np.asarray(cv2.cvtColor(sat_img, cv2.COLOR_BGR2RGB), np.uint8),
+                 np.asarray(th_img, np.uint8))
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
