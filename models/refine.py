@@ -97,6 +97,7 @@ class Refinement:
         accepted: True when the refined estimate should replace the first.
         reason: why not (empty when accepted; a later pass' refusal is not reported).
         passes: how many passes were accepted.
+        subpixel: whether the reported pass moved its points by descriptor correlation.
     """
 
     homography: HomographyResult
@@ -105,6 +106,7 @@ class Refinement:
     accepted: bool
     reason: str = ""
     passes: int = 0
+    subpixel: bool = False
 
 
 def footprint_box(matrix: Matrix, size: tuple[int, int],
@@ -201,16 +203,18 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
         return refused("no keypoints to refine with")
     m = match_features(feats, ref, match_config)
     canvas = feats.xy[m.index0].astype(np.float64)
-    if config.subpixel is not None and feats.dense is not None and len(m):
+    subpixel = config.subpixel is not None and feats.dense is not None and len(m) > 0
+    if subpixel and feats.dense is not None and config.subpixel is not None:
         canvas = refine_points(feats.dense, canvas, ref.descriptors[m.index1], config.subpixel)
     back = np.linalg.inv(warped.to_canvas)
     p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
     p1 = ref.xy[m.index1].astype(np.float64)
     res = estimate_homography(p0, p1, homography_config)
     if not res.ok:
-        return Refinement(res, p0, p1, False, res.reason)
+        return Refinement(res, p0, p1, False, res.reason, subpixel=subpixel)
     need = math.ceil(config.min_gain * first.n_inliers)
     if res.n_inliers < need:
         return Refinement(res, p0, p1, False,
-                          f"{res.n_inliers} inliers after refinement (< {need})")
-    return Refinement(res, p0, p1, True)
+                          f"{res.n_inliers} inliers after refinement (< {need})",
+                          subpixel=subpixel)
+    return Refinement(res, p0, p1, True, subpixel=subpixel)

@@ -403,7 +403,7 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
                             RefineConfig(passes=config.refine_passes), valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
                             "inliers_after": out.homography.n_inliers, "passes": out.passes,
-                            "subpixel": dense}
+                            "subpixel": out.subpixel}
     reason = out.reason
     if out.accepted and out.homography.matrix is not None:
         h, w = frame.image.shape[:2]

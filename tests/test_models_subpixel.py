@@ -121,6 +121,7 @@ def test_subpixel_step_sharpens_the_refinement_of_a_tilted_view() -> None:
         out = refine_homography(extract, scene["frame"], scene["reference"],  # type: ignore[arg-type]
                                 first, config=RefineConfig(passes=1))  # type: ignore[arg-type]
         assert out.accepted and out.homography.matrix is not None, out.reason
+        assert out.subpixel == (name == "subpixel")
         inl = out.homography.inliers
         proj = cv2.perspectiveTransform(out.points0[inl][None], truth)[0]
         errors[name] = float(np.median(np.linalg.norm(proj - out.points1[inl], axis=1)))
@@ -133,3 +134,4 @@ def test_subpixel_step_sharpens_the_refinement_of_a_tilted_view() -> None:
     plain = refine_homography(scene["extract"], scene["frame"], scene["reference"],  # type: ignore[arg-type]
                               first, config=RefineConfig(passes=1))  # type: ignore[arg-type]
     np.testing.assert_array_equal(off.points0, plain.points0)
+    assert not off.subpixel
