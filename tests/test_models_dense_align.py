@@ -68,9 +68,14 @@ def test_stgl_frames_align_by_dense_correlation_where_sparse_matching_fails() ->
     rows = dense_probe.probe(load_model("llfe-fast"), sat, thermal)
     true = [r for r in rows if r.kind == "true"]
     wrong = [r for r in rows if r.kind == "wrong"]
-    assert len(true) == len(wrong) == 8
+    drifted = [r for r in rows if r.kind == "drifted"]
+    assert len(true) == len(wrong) == len(drifted) == 8
     placed = [r for r in true if max(abs(r.error_px[0]), abs(r.error_px[1])) <= 10.0]
     assert len(placed) >= 7, [r.error_px for r in true]
     # distinct on average, not yet separable frame by frame (docs/BENCHMARKS.md)
     assert np.mean([r.llfe_psr for r in true]) > np.mean([r.llfe_psr for r in wrong]) + 0.5
+    # consecutive true placements move as the flight does (the ±8 px registration bias is
+    # common to all frames and cancels)
+    steps = dense_probe.step_errors(rows, "true")
+    assert len(steps) == 7 and max(max(abs(a), abs(b)) for a, b in steps) <= 6.0, steps
     assert "| frame | window |" in dense_probe.markdown(rows)

@@ -4,16 +4,20 @@
 
 The frames are the STGL flight of ``tests/test_service_e2e.py`` (eight 256×208 crops of the
 FLIR Boson night-thermal map, heading and scale known, prior 20 px off): each is correlated
-(``models.dense_align.correlate``) over a ±140 px window around its prior ("true" rows), and
-over a window of the same size that does not contain it ("wrong" rows), with gradient-magnitude
-NCC as a model-free baseline. The numbers are the offset error against the source's own
-registration (``GT.json``, itself ±8 px) and the peak-to-sidelobe ratio: a usable method needs
-right offsets on the true rows *and* PSRs that separate them from the wrong rows.
+(``models.dense_align.correlate``) over a ±140 px window around its prior ("true" rows),
+over a window of the same size that does not contain it ("wrong" rows: a different place per
+frame), and around a prior that is off by the same ``DRIFT_PX`` for the whole flight ("drifted"
+rows: a drifted INS), with gradient-magnitude NCC as a model-free baseline. The numbers are
+the offset error against the source's own registration (``GT.json``, itself ±8 px), the
+peak-to-sidelobe ratio, and how far each placement's step from the previous frame's is from
+the flight's true step (a check a trajectory filter could make). A usable method needs right
+offsets on the true rows *and* something that separates them from the others.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 from dataclasses import dataclass
@@ -34,16 +38,20 @@ FRAME_W, FRAME_H = 256, 208
 SEARCH_PX = 140  # ± around the prior (σ 40 m at 1 m/px → 3.5σ)
 CONTEXT_PX = 48  # extra reference pixels around the window, cropped from its dense map
 PRIOR_OFFSET = (-20, 20)  # prior − truth, px (as in the e2e flight)
+DRIFT_PX = (300, -250)  # the "drifted" rows' prior error, the same for every frame
+KINDS = ("true", "wrong", "drifted")
 
 
 @dataclass(frozen=True)
 class ProbeRow:
     frame: int
-    kind: str  # "true" (window holds the frame) or "wrong"
-    error_px: tuple[float, float]  # LLFE offset − truth (true rows only)
+    kind: str  # one of KINDS
+    error_px: tuple[float, float]  # LLFE offset − truth (true rows only, else NaN)
     llfe_psr: float
     gradient_error_px: tuple[float, float]
     gradient_psr: float
+    placed_px: tuple[float, float]  # LLFE: the frame's top-left in satellite px
+    truth_px: tuple[float, float]
 
 
 def stgl_frames(thermal: NDArray[np.uint8]) -> list[tuple[NDArray[np.uint8], int, int]]:
@@ -84,33 +92,53 @@ def gradient_ncc(frame: NDArray[np.generic], window: NDArray[np.generic],
     return float(ix), float(iy), psr
 
 
+def search_prior(kind: str, gx: int, gy: int, side: int) -> tuple[int, int]:
+    """The prior (frame top-left, satellite px) a row of ``kind`` searches around."""
+    px, py = gx + PRIOR_OFFSET[0], gy + PRIOR_OFFSET[1]
+    pad = SEARCH_PX + CONTEXT_PX
+    if kind == "drifted":
+        return px + DRIFT_PX[0], py + DRIFT_PX[1]
+    if kind == "wrong":  # a window of the same size, far from the frame
+        px = (px + 420) % (side - 2 * pad - FRAME_W) + pad
+        py = (py + 620) % (side - 2 * pad - FRAME_H) + pad
+        if abs(px - gx) < 2 * SEARCH_PX + FRAME_W or abs(py - gy) < SEARCH_PX:
+            px = (px + side // 2) % (side - 2 * pad - FRAME_W) + pad
+    return px, py
+
+
 def probe(model: LLFEModel, satellite: NDArray[np.uint8], thermal: NDArray[np.uint8],
           ) -> list[ProbeRow]:
     rows = []
-    side = satellite.shape[0]
-    pad = SEARCH_PX + CONTEXT_PX
+    nan = (float("nan"), float("nan"))
     for i, (frame, gx, gy) in enumerate(stgl_frames(thermal)):
         f_map = dense_map(model, frame)
-        for kind in ("true", "wrong"):
-            px, py = gx + PRIOR_OFFSET[0], gy + PRIOR_OFFSET[1]
-            if kind == "wrong":  # a window of the same size, far from the frame
-                px = (px + 420) % (side - 2 * pad - FRAME_W) + pad
-                py = (py + 620) % (side - 2 * pad - FRAME_H) + pad
-                if abs(px - gx) < 2 * SEARCH_PX + FRAME_W or abs(py - gy) < SEARCH_PX:
-                    px = (px + side // 2) % (side - 2 * pad - FRAME_W) + pad
+        for kind in KINDS:
+            px, py = search_prior(kind, gx, gy, satellite.shape[0])
             x0, y0 = px - SEARCH_PX, py - SEARCH_PX
+            if min(x0, y0) < CONTEXT_PX or \
+                    max(x0 + FRAME_W, y0 + FRAME_H) + 2 * SEARCH_PX + CONTEXT_PX > \
+                    min(satellite.shape[:2]):
+                raise ValueError(f"{kind} window of frame {i} leaves the satellite image")
             window = satellite[y0 - CONTEXT_PX:y0 + FRAME_H + 2 * SEARCH_PX + CONTEXT_PX,
                                x0 - CONTEXT_PX:x0 + FRAME_W + 2 * SEARCH_PX + CONTEXT_PX]
             found = correlate(f_map, dense_map(model, window, CONTEXT_PX))
             core = window[CONTEXT_PX:-CONTEXT_PX, CONTEXT_PX:-CONTEXT_PX]
             gx_ncc, gy_ncc, g_psr = gradient_ncc(to_grey(frame), to_grey(core))
             truth = (gx - x0, gy - y0)
-            err = (found.dx_px - truth[0], found.dy_px - truth[1]) if kind == "true" \
-                else (float("nan"), float("nan"))
-            g_err = (gx_ncc - truth[0], gy_ncc - truth[1]) if kind == "true" \
-                else (float("nan"), float("nan"))
-            rows.append(ProbeRow(i, kind, err, found.psr, g_err, g_psr))
+            true = kind == "true"
+            err = (found.dx_px - truth[0], found.dy_px - truth[1]) if true else nan
+            g_err = (gx_ncc - truth[0], gy_ncc - truth[1]) if true else nan
+            rows.append(ProbeRow(i, kind, err, found.psr, g_err, g_psr,
+                                 (x0 + found.dx_px, y0 + found.dy_px), (float(gx), float(gy))))
     return rows
+
+
+def step_errors(rows: list[ProbeRow], kind: str) -> list[tuple[float, float]]:
+    """Per consecutive pair of frames: (placement step) − (true step), px."""
+    mine = sorted((r for r in rows if r.kind == kind), key=lambda r: r.frame)
+    return [(b.placed_px[0] - a.placed_px[0] - (b.truth_px[0] - a.truth_px[0]),
+             b.placed_px[1] - a.placed_px[1] - (b.truth_px[1] - a.truth_px[1]))
+            for a, b in itertools.pairwise(mine)]
 
 
 def markdown(rows: list[ProbeRow]) -> str:
@@ -121,6 +149,12 @@ def markdown(rows: list[ProbeRow]) -> str:
            "gradient PSR |", "|---|---|---|---|---|---|"]
     out += [f"| {r.frame} | {r.kind} | {fmt(r.error_px)} | {r.llfe_psr:.1f} | "
             f"{fmt(r.gradient_error_px)} | {r.gradient_psr:.1f} |" for r in rows]
+    out += ["", "| window | LLFE PSR range | step errors px (placement step − true step) |",
+            "|---|---|---|"]
+    for kind in KINDS:
+        psr = [r.llfe_psr for r in rows if r.kind == kind]
+        steps = "; ".join(fmt(e) for e in step_errors(rows, kind))
+        out.append(f"| {kind} | {min(psr):.1f}–{max(psr):.1f} | {steps} |")
     return "\n".join(out)
 
 
