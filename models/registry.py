@@ -28,9 +28,9 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + fourteen stage-2 iterations (5, then 3, 3, 3; models/MODEL_CARD.md)
+        # default: stage 1 + seventeen stage-2 iterations (5, then 3, 3, 3, 3; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "2a7eb1516c2ec02d219c57217c49bb3fa4f3c20c17d2fab2df41214fe6f47339",
+                  "b36827354223eca8ddd015218428fc82f9aac370077dfa911439e84fe0a8a4fc",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",
