@@ -63,10 +63,16 @@ def correlate(frame: DenseDescriptors, search: DenseDescriptors,
     surface = (surface / (h * w)).astype(np.float32)
     iy, ix = np.unravel_index(int(np.argmax(surface)), surface.shape)
     sx, sy = frame.scale
-    r = max(1, round(exclude_px * sx))
-    rest = np.ones(surface.shape, bool)
-    rest[max(0, iy - r):iy + r + 1, max(0, ix - r):ix + r + 1] = False
-    others = surface[rest]
-    psr = float((surface[iy, ix] - others.mean()) / max(float(others.std()), 1e-12)) \
-        if others.size > 1 else 0.0
+    psr = peak_to_sidelobe(surface, int(iy), int(ix), max(1, round(exclude_px * sx)))
     return DenseAlignment(ix / sx, iy / sy, float(surface[iy, ix]), psr, surface)
+
+
+def peak_to_sidelobe(surface: NDArray[np.floating], iy: int, ix: int, radius: int) -> float:
+    """(surface[iy, ix] − mean) / std of ``surface`` outside ``radius`` cells of (iy, ix);
+    0 when nothing is left outside."""
+    rest = np.ones(surface.shape, bool)
+    rest[max(0, iy - radius):iy + radius + 1, max(0, ix - radius):ix + radius + 1] = False
+    others = surface[rest]
+    if others.size < 2:
+        return 0.0
+    return float((surface[iy, ix] - others.mean()) / max(float(others.std()), 1e-12))

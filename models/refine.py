@@ -203,9 +203,10 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
         return refused("no keypoints to refine with")
     m = match_features(feats, ref, match_config)
     canvas = feats.xy[m.index0].astype(np.float64)
-    subpixel = config.subpixel is not None and feats.dense is not None and len(m) > 0
-    if subpixel and feats.dense is not None and config.subpixel is not None:
+    subpixel = False
+    if config.subpixel is not None and feats.dense is not None and len(m):
         canvas = refine_points(feats.dense, canvas, ref.descriptors[m.index1], config.subpixel)
+        subpixel = True
     back = np.linalg.inv(warped.to_canvas)
     p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
     p1 = ref.xy[m.index1].astype(np.float64)

@@ -252,12 +252,9 @@ def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,
     valid = frame.valid
     if valid is not None:
         valid = erode_mask(valid, config.mask_erosion_px)
-    if keep_dense and isinstance(extractor, DenseFeatureExtractor):
-        feats = extractor.extract_dense(frame.image, valid=valid,
-                                        max_keypoints=config.frame_max_keypoints)
-    else:
-        feats = extractor.extract(frame.image, valid=valid,
-                                  max_keypoints=config.frame_max_keypoints)
+    run = extractor.extract_dense if keep_dense and isinstance(
+        extractor, DenseFeatureExtractor) else extractor.extract
+    feats = run(frame.image, valid=valid, max_keypoints=config.frame_max_keypoints)
     return feats if valid is None else keep_valid(feats, valid)
 
 
@@ -390,11 +387,9 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
     assert first.matrix is not None  # only accepted estimates are refined
 
-    dense = config.subpixel and isinstance(extractor, DenseFeatureExtractor)
-
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
         return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
-                             config, keep_dense=dense)
+                             config, keep_dense=config.subpixel)
 
     hconfig = HomographyConfig(threshold_px=config.ransac_threshold_px,
                                min_inliers=config.min_inliers)

@@ -91,12 +91,18 @@ def validation_pairs(data_root: Path, n_per_suite: int, size: int = 256,
     groups = naip_groups(data_root / "train", holdout=False)
     picks = np.linspace(0, len(groups) - 1, num=min(n_per_suite, len(groups))).astype(int)
     for i in picks:
-        tile = read_naip(groups[int(i)][0])
-        a = normalize(tile[:, :, :3])
-        for k, (suite, b) in enumerate((("naip-rgb", a),
-                                        ("naip-rgb-nir", normalize(tile[:, :, 3])))):
-            p = make_pair(a, b, np.eye(3), np.random.default_rng([seed, int(i), k]), cfg)
-            yield EvalPair(suite, p.img1, p.img2, _corner_h(p.H))
+        yield from _naip_pairs(read_naip(groups[int(i)][0]), seed, int(i), cfg)
+
+
+def _naip_pairs(tile: NDArray[np.generic], seed: int, index: int,
+                cfg: PairConfig) -> Iterator[EvalPair]:
+    """The RGB↔RGB and RGB↔NIR pairs of one NAIP tile (R, G, B, NIR), seeded by
+    (``seed``, ``index``)."""
+    a = normalize(tile[:, :, :3])
+    for k, (suite, b) in enumerate((("naip-rgb", a),
+                                    ("naip-rgb-nir", normalize(tile[:, :, 3])))):
+        p = make_pair(a, b, np.eye(3), np.random.default_rng([seed, index, k]), cfg)
+        yield EvalPair(suite, p.img1, p.img2, _corner_h(p.H))
 
 
 def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
@@ -105,12 +111,7 @@ def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
     cfg = PairConfig(size=size)
     held: TrainingImages = load_images(data_root / "train", holdout=True)
     for i, group in enumerate(held.naip[:n_per_suite]):
-        tile = group[0]
-        a = normalize(tile[:, :, :3])
-        for k, (suite, b) in enumerate((("naip-rgb", a),
-                                        ("naip-rgb-nir", normalize(tile[:, :, 3])))):
-            p = make_pair(a, b, np.eye(3), np.random.default_rng([seed, i, k]), cfg)
-            yield EvalPair(suite, p.img1, p.img2, _corner_h(p.H))
+        yield from _naip_pairs(group[0], seed, i, cfg)
     small = PairConfig(size=min(size, 256))
     for j, (vis, ir, affine) in enumerate(held.srif[:n_per_suite]):
         p = make_pair(normalize(to_grey(vis)), normalize(ir), affine,

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.dense_align import correlate
+from models.dense_align import correlate, peak_to_sidelobe
 from models.errors import ModelError
 from models.preprocess import normalize, to_grey
 from models.runtime import LLFEModel, load_model
@@ -84,12 +84,10 @@ def gradient_ncc(frame: NDArray[np.generic], window: NDArray[np.generic],
         mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
         return ((mag - mag.mean()) / max(float(mag.std()), 1e-6)).astype(np.float32)
 
-    res = cv2.matchTemplate(grad(window), grad(frame), cv2.TM_CCOEFF_NORMED)
+    res = np.asarray(cv2.matchTemplate(grad(window), grad(frame), cv2.TM_CCOEFF_NORMED),
+                     np.float32)
     iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
-    rest = np.ones(res.shape, bool)
-    rest[max(0, iy - 10):iy + 11, max(0, ix - 10):ix + 11] = False
-    psr = float((res[iy, ix] - res[rest].mean()) / max(float(res[rest].std()), 1e-12))
-    return float(ix), float(iy), psr
+    return float(ix), float(iy), peak_to_sidelobe(res, int(iy), int(ix), 10)
 
 
 def search_prior(kind: str, gx: int, gy: int, side: int) -> tuple[int, int]:

@@ -75,12 +75,14 @@ def run(args: argparse.Namespace) -> int:
                            scales=scales)
     result, n_matches = best.homography, len(best.matches)
     refined = False
-    def extract_dense(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+
+    def refine_extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+        """The refinement pass' extractor: keeps the dense map for the subpixel step."""
         return model.extract(img, valid=valid, max_keypoints=args.max_keypoints,
                              keep_dense=args.subpixel)
 
     if args.refine and result.ok:
-        second = refine_homography(extract_dense, frame, f_ref, result,
+        second = refine_homography(refine_extract, frame, f_ref, result,
                                    homography_config=hconfig)
         if second.accepted:
             result, n_matches, refined = second.homography, len(second.points0), True
