@@ -23,6 +23,13 @@ What we implemented, and why (the paper's equations are loose in places):
   (distractors, at most ``max_distractors``). Similarities are ranked with a differentiable
   histogram (triangular bins on [−1, 1], as in Revaud et al., ICCV 2019) and the loss is
   1 − AP (eq. 9), averaged over queries.
+* ``reprojection_loss`` (not in the paper; added in session 7, off unless a weight is given):
+  eq. 3 compares heatmap *patches*, which a peak 1–2 px off still satisfies, so nothing in
+  eq. 3–9 asks for keypoints that land on the same ground point to the pixel. This term
+  mirrors inference (``models.keypoints``): NMS peaks of S (no gradient through the choice),
+  the eq. 2 softargmax over the same window, their true position in I' (bilinear in
+  ``corr``), the softargmax of S' over the window at that position; the loss is the mean
+  distance between the two, in px. Gradients reach both heatmaps through the softargmax.
 """
 
 from __future__ import annotations
@@ -159,3 +166,54 @@ def ap_descriptor_loss(d1: torch.Tensor, d2: torch.Tensor, corr: torch.Tensor,
     if not losses:
         return d1.sum() * 0.0
     return torch.cat(losses).mean()
+
+
+def _window_softargmax(s: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+                       radius: int, temperature: float) -> torch.Tensor:
+    """Eq. 2 on (H, W) ``s`` around integer (N,) peaks (≥ ``radius`` from the border) →
+    (N, 2) subpixel (x, y), pixel centres at integers."""
+    offs = torch.arange(-radius, radius + 1, device=s.device)
+    dy, dx = torch.meshgrid(offs, offs, indexing="ij")
+    win = s[rows[:, None, None] + dy, cols[:, None, None] + dx].reshape(rows.shape[0], -1)
+    w = torch.softmax(win / temperature, dim=1)
+    ox = (w * dx.reshape(1, -1).to(s.dtype)).sum(dim=1)
+    oy = (w * dy.reshape(1, -1).to(s.dtype)).sum(dim=1)
+    return torch.stack([cols.to(s.dtype) + ox, rows.to(s.dtype) + oy], dim=1)
+
+
+def reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
+                      valid: torch.Tensor, radius: int = 2, temperature: float = 0.15,
+                      max_points: int = 128, border: int = 4) -> torch.Tensor:
+    """Mean distance (px) between a keypoint of I carried to I' and the softargmax of S'
+    there (see module docstring). s1, s2 (B, 1, H, W); corr (B, H, W, 2); valid (B, H, W)."""
+    batch, _, height, width = s1.shape
+    size = 2 * radius + 1
+    with torch.no_grad():
+        peak = s1 == F.max_pool2d(s1, size, stride=1, padding=radius)
+        ok = F.max_pool2d((~valid[:, None]).float(), size, stride=1, padding=radius) == 0
+        cand = (peak & ok)[:, 0]
+        b = max(border, radius)
+        cand[:, :b], cand[:, -b:], cand[:, :, :b], cand[:, :, -b:] = False, False, False, False
+    errors = []
+    lo, hi_x, hi_y = radius, width - 1 - radius, height - 1 - radius
+    for k in range(batch):
+        rows, cols = torch.nonzero(cand[k], as_tuple=True)
+        if rows.numel() == 0:
+            continue
+        top = torch.argsort(s1[k, 0, rows, cols].detach(), descending=True)[:max_points]
+        p1 = _window_softargmax(s1[k, 0], rows[top], cols[top], radius, temperature)
+        grid = to_grid(p1, height, width)[None, None]
+        q = F.grid_sample(corr[k].permute(2, 0, 1)[None], grid, mode="bilinear",
+                          align_corners=True)[0, :, 0].T  # (N, 2) position in I'
+        centre = q.detach().round().long()
+        inside = ((centre[:, 0] >= lo) & (centre[:, 0] <= hi_x)
+                  & (centre[:, 1] >= lo) & (centre[:, 1] <= hi_y))
+        if not bool(inside.any()):
+            continue
+        p2 = _window_softargmax(s2[k, 0], centre[inside, 1], centre[inside, 0], radius,
+                                temperature)
+        # Charbonnier distance: smooth at 0, where the plain norm's gradient is undefined
+        errors.append(torch.sqrt(((p2 - q[inside]) ** 2).sum(dim=1) + 1e-4))
+    if not errors:
+        return s1.sum() * 0.0
+    return torch.cat(errors).mean()

@@ -76,7 +76,38 @@ def test_losses_backpropagate_through_network() -> None:
     d, s = net(x)
     corr, valid = identity(2, 48, 48), torch.ones(2, 48, 48, dtype=torch.bool)
     loss = (losses.detector_loss(s[:2], s[2:], corr, valid)
-            + losses.ap_descriptor_loss(d[:2], d[2:], corr, valid))
+            + losses.ap_descriptor_loss(d[:2], d[2:], corr, valid)
+            + losses.reprojection_loss(s[:2], s[2:], corr, valid))
     loss.backward()
     grads = [p.grad for p in net.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def _blobs(shift_x: float, size: int = 48) -> torch.Tensor:
+    """(1, 1, size, size) heatmap: four Gaussian peaks (σ 1 px) moved ``shift_x`` px."""
+    yy, xx = torch.meshgrid(torch.arange(size).float(), torch.arange(size).float(),
+                            indexing="ij")
+    s = sum(torch.exp(-((yy - cy) ** 2 + (xx - cx - shift_x) ** 2) / 2)
+            for cy, cx in [(10, 10), (20, 30), (35, 15), (30, 40)])
+    return s[None, None]
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.5, 1.0])
+def test_reprojection_loss_measures_peak_offset_in_px(shift: float) -> None:
+    corr, valid = identity(1, 48, 48), torch.ones(1, 48, 48, dtype=torch.bool)
+    s2 = _blobs(shift).requires_grad_()
+    loss = losses.reprojection_loss(_blobs(0.0), s2, corr, valid, max_points=4)
+    assert float(loss) == pytest.approx(shift, abs=0.05)
+    loss.backward()
+    assert s2.grad is not None and bool(torch.isfinite(s2.grad).all())
+    assert (float(s2.grad.abs().sum()) > 0) == (shift > 0)
+
+
+def test_reprojection_loss_follows_the_correspondence() -> None:
+    """Peaks of I' moved by 3 px with a field that says so: no error."""
+    corr, valid = identity(1, 48, 48) + torch.tensor([3.0, 0.0]), torch.ones(1, 48, 48,
+                                                                             dtype=torch.bool)
+    loss = losses.reprojection_loss(_blobs(0.0), _blobs(3.0), corr, valid, max_points=4)
+    assert float(loss) < 0.05
+    invalid = torch.zeros(1, 48, 48, dtype=torch.bool)
+    assert float(losses.reprojection_loss(_blobs(0.0), _blobs(3.0), corr, invalid)) == 0.0

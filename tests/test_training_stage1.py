@@ -41,10 +41,11 @@ def test_train_checkpoint_resume_export(tmp_path: Path) -> None:
     common = ["train", "stage1", "--data", str(data), "--out", str(out), "--crop", "48",
               "--batch-pairs", "2"]
     assert main([*common, "--steps", "2"]) == 0
-    assert main([*common, "--steps", "3", "--resume"]) == 0
+    assert main([*common, "--steps", "3", "--resume", "--reproj-weight", "0.25"]) == 0
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) for r in log)
+    assert ["reproj_px" in r for r in log] == [False, False, True]
     onnx = tmp_path / "m.onnx"
     assert main(["export", str(out / "checkpoint.pt"), "--out", str(onnx)]) == 0
     from models.runtime import load_model
@@ -58,3 +59,14 @@ def test_train_rejects_missing_data(tmp_path: Path, capsys: pytest.CaptureFixtur
 
     assert main(["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "naip_ca" in capsys.readouterr().err
+
+
+def test_train_rejects_negative_reprojection_weight(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    data = tmp_path / "train"
+    write_tree(data)
+    assert main(["train", "stage1", "--data", str(data), "--out", str(tmp_path / "o"),
+                 "--reproj-weight", "-1"]) == 2
+    assert "--reproj-weight must be >= 0" in capsys.readouterr().err

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.losses import ap_descriptor_loss, detector_loss
+from models.losses import ap_descriptor_loss, detector_loss, reprojection_loss
 from models.network import CONFIGS, LLFENet
 from training.data import STAGE2_WEIGHTS, PairConfig, PairSampler, load_images
 
@@ -48,6 +48,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # 0 = no wall-time limit
     workers: int = 0  # processes making pairs; 0 = in the training process
     mix: str = "stage1"  # "stage1": Algorithm 1's sources; "stage2": plus pseudo-labelled pairs
+    reproj_weight: float = 0.0  # weight of models.losses.reprojection_loss (px); 0 = off
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -185,6 +186,10 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
         l_det = detector_loss(s[:n], s[n:], corr, valid, mu=cfg.mu)
         l_ap = ap_descriptor_loss(d[:n], d[n:], corr, valid, generator=gen)
         loss = l_det + cfg.ap_weight * l_ap
+        l_rep = None
+        if cfg.reproj_weight:
+            l_rep = reprojection_loss(s[:n], s[n:], corr, valid)
+            loss = loss + cfg.reproj_weight * l_rep
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -192,6 +197,7 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
         step += 1
         rec = {"step": step, "loss": float(loss.detach()), "det": float(l_det.detach()),
                "ap_loss": float(l_ap.detach()),
+               **({"reproj_px": float(l_rep.detach())} if l_rep is not None else {}),
                "lr": sched.get_last_lr()[0], "elapsed_s": round(time.monotonic() - t0, 1)}
         log_file.write(json.dumps(rec) + "\n")
         log_file.flush()

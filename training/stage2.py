@@ -88,6 +88,7 @@ class Stage2Config:
     seed: int = 0
     max_minutes: float = 0.0  # wall-time budget of the whole run; 0 = none
     max_pairs: int = 0  # quick runs: label only the first N pairs of each dataset; 0 = all
+    reproj_weight: float = 0.0  # weight of models.losses.reprojection_loss; 0 = off
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
@@ -402,7 +403,8 @@ def run(data_root: Path, start: Path, out_dir: Path, cfg: Stage2Config,
                 cfg.iterations - k + 1)
         tcfg = TrainConfig(net=cfg.net, steps=cfg.steps_per_iteration,
                            batch_pairs=cfg.batch_pairs, crop_px=cfg.crop_px, lr=cfg.lr,
-                           seed=cfg.seed + k, max_minutes=remaining)
+                           seed=cfg.seed + k, max_minutes=remaining,
+                           reproj_weight=cfg.reproj_weight)
         ckpt = train(data_root / "train", it, tcfg, resume=True, device=pick_device(),
                      progress=progress, sampler=sampler, init=prev)
         _export(ckpt, out_dir / f"iter{k}.onnx", cfg.net)
