@@ -49,6 +49,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=14)
     p.add_argument("--mix", choices=["stage1", "stage2"], default="stage2")
     p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--reproj-weight", type=float, default=0.25,
+                   help="keypoint reprojection loss weight (models.losses; 0 = off)")
     p.add_argument("--device", default=None, help="torch device (default: cuda if present)")
     return p.parse_args(argv)
 
@@ -70,6 +72,7 @@ def summarise(out: Path, wall_s: float, device: str, onnx: dict[str, object]) ->
         "ap_loss_first_100": _mean([r["ap_loss"] for r in rows[:100]]),
         "ap_loss_last_100": _mean([r["ap_loss"] for r in rows[-100:]]),
         "det_loss_last_100": _mean([r["det"] for r in rows[-100:]]),
+        "reproj_px_last_100": _mean([r["reproj_px"] for r in rows[-100:] if "reproj_px" in r]),
         "config": cfg, "onnx": onnx}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -104,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info("device %s; %s", name, describe(args.pack))
     cfg = TrainConfig(net=args.net, steps=args.steps, batch_pairs=args.batch_pairs,
                       crop_px=args.crop, lr=args.lr, seed=args.seed, workers=args.workers,
-                      mix=args.mix, max_minutes=args.minutes, checkpoint_every=200)
+                      mix=args.mix, max_minutes=args.minutes, checkpoint_every=200,
+                      reproj_weight=args.reproj_weight)
     t0 = time.monotonic()
     try:
         ckpt = train(args.pack, args.out, cfg, device=device, init=args.init,
