@@ -28,9 +28,10 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + seventeen stage-2 iterations (5, then 3, 3, 3, 3; models/MODEL_CARD.md)
+        # default: stage 1 + twenty stage-2 iterations (5, then 3 × 5; the last 3 with the
+        # keypoint reprojection loss; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "b36827354223eca8ddd015218428fc82f9aac370077dfa911439e84fe0a8a4fc",
+                  "5d1d748d54d23e3b115e3db6583ebb60a5f5e31539993e4379ad9176f38316e0",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",
