@@ -28,10 +28,10 @@ class ModelSpec:
 MODELS: dict[str, ModelSpec] = {
     spec.name: spec
     for spec in (
-        # default: stage 1 + twenty stage-2 iterations (5, then 3 × 5; the last 3 with the
+        # default: stage 1 + twenty-two stage-2 iterations (5, 3 × 5, 2; the last 5 with the
         # keypoint reprojection loss; models/MODEL_CARD.md)
         ModelSpec("llfe-fast", "llfe-fast.onnx",
-                  "5d1d748d54d23e3b115e3db6583ebb60a5f5e31539993e4379ad9176f38316e0",
+                  "f449f840c69403c7622cbcaa92758c6f9a81e347e84c5023508954a486be0369",
                   "llfe-fast"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",

@@ -187,7 +187,7 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
 
 
 STGL_XFAIL = ("LLFE cannot yet localize real night-time thermal against the satellite image: "
-              "with every model so far, the shipped llfe-fast (sha256 5d1d748d…) included, "
+              "with every model so far, the shipped llfe-fast (sha256 f449f840…) included, "
               "0/8 frames verify, all no_match (docs/BENCHMARKS.md, 'Localization service')")
 
 
