@@ -39,6 +39,10 @@ import math
 import torch
 import torch.nn.functional as F
 
+from models.keypoints import DetectorConfig
+
+_INFERENCE = DetectorConfig()  # the keypoint settings reprojection_loss mirrors
+
 
 def to_grid(corr: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Pixel coordinates (…, 2) → grid_sample coordinates with align_corners=True."""
@@ -171,7 +175,8 @@ def ap_descriptor_loss(d1: torch.Tensor, d2: torch.Tensor, corr: torch.Tensor,
 def _window_softargmax(s: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
                        radius: int, temperature: float) -> torch.Tensor:
     """Eq. 2 on (H, W) ``s`` around integer (N,) peaks (≥ ``radius`` from the border) →
-    (N, 2) subpixel (x, y), pixel centres at integers."""
+    (N, 2) subpixel (x, y), pixel centres at integers. The torch twin of
+    ``models.keypoints.softargmax_offsets`` (which inference runs in numpy, without torch)."""
     offs = torch.arange(-radius, radius + 1, device=s.device)
     dy, dx = torch.meshgrid(offs, offs, indexing="ij")
     win = s[rows[:, None, None] + dy, cols[:, None, None] + dx].reshape(rows.shape[0], -1)
@@ -182,8 +187,9 @@ def _window_softargmax(s: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
 
 
 def reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
-                      valid: torch.Tensor, radius: int = 2, temperature: float = 0.15,
-                      max_points: int = 128, border: int = 4) -> torch.Tensor:
+                      valid: torch.Tensor, radius: int = _INFERENCE.nms_radius,
+                      temperature: float = _INFERENCE.temperature, max_points: int = 128,
+                      border: int = _INFERENCE.border_px) -> torch.Tensor:
     """Mean distance (px) between a keypoint of I carried to I' and the softargmax of S'
     there (see module docstring). s1, s2 (B, 1, H, W); corr (B, H, W, 2); valid (B, H, W)."""
     batch, _, height, width = s1.shape
