@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 
 from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundError
 from models.keypoints import DetectorConfig, detect
+from models.multiscale import check_scales, inside_valid, merge, resize_input, to_original
 from models.preprocess import DEFAULT_PERCENTILES, normalize
 from models.registry import MODELS
 from models.types import DenseDescriptors, Features
@@ -47,11 +49,13 @@ class LLFEModel:
     """An LLFE network on onnxruntime plus the NMS/softargmax post-processing."""
 
     def __init__(self, session: ort.InferenceSession, name: str, sha256: str,
-                 detector: DetectorConfig | None = None) -> None:
+                 detector: DetectorConfig | None = None,
+                 scales: Sequence[float] = (1.0,)) -> None:
         self._session = session
         self.name = name
         self.sha256 = sha256
         self.detector = detector or DetectorConfig()
+        self.scales = check_scales(scales)
         self._input = session.get_inputs()[0].name
         desc, _ = self.dense(np.zeros((MIN_SIDE_PX, MIN_SIDE_PX), np.float32))
         self.descriptor_dim = int(desc.shape[0])
@@ -59,9 +63,14 @@ class LLFEModel:
 
     @property
     def preprocessing(self) -> dict[str, object]:
-        """Settings that change the features: part of any feature-cache key."""
-        return {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
-                "detector": asdict(self.detector), "pad_multiple": PAD_MULTIPLE}
+        """Settings that change the features: part of any feature-cache key (``scales`` only
+        when not the single-scale default, so single-scale caches keep their key)."""
+        out: dict[str, object] = {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
+                                  "detector": asdict(self.detector),
+                                  "pad_multiple": PAD_MULTIPLE}
+        if self.scales != (1.0,):
+            out["scales"] = list(self.scales)
+        return out
 
     def dense(self, image01: NDArray[np.float32]) -> tuple[NDArray[np.float32],
                                                            NDArray[np.float32]]:
@@ -72,12 +81,15 @@ class LLFEModel:
 
     def extract(self, image: NDArray[np.generic], *, valid: NDArray[np.bool_] | None = None,
                 max_keypoints: int | None = None,
-                score_threshold: float | None = None, keep_dense: bool = False) -> Features:
+                score_threshold: float | None = None, keep_dense: bool = False,
+                scales: Sequence[float] | None = None) -> Features:
         """Keypoints and descriptors of a raw image (H, W) or (H, W, C), any numeric dtype.
 
         ``valid`` (H, W) marks pixels with data: no keypoint is placed on or next to nodata.
         ``keep_dense`` attaches the dense descriptor map (float32) as ``Features.dense``, for
-        ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``.
+        ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``, nor when the
+        scales (default: the model's ``scales``) leave out 1. More than one scale runs the
+        network on each resized copy and merges the keypoints (``models.multiscale``).
         """
         arr = np.asarray(image)
         if arr.ndim not in (2, 3) or min(arr.shape[:2]) < MIN_SIDE_PX:
@@ -88,12 +100,39 @@ class LLFEModel:
             config = replace(config, max_keypoints=int(max_keypoints))
         if score_threshold is not None:
             config = replace(config, score_threshold=float(score_threshold))
+        use = self.scales if scales is None else check_scales(scales)
         image01 = normalize(arr, valid)
+        if use == (1.0,):
+            return self._extract_one(image01, valid, config, keep_dense)
+        return self._extract_scales(image01, valid, config, keep_dense, use)
+
+    def _extract_one(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
+                     config: DetectorConfig, keep_dense: bool) -> Features:
+        """Single-scale features of a normalised image (windowed when it is large)."""
         height, width = image01.shape
         keep = keep_dense and self._dense_bytes(height, width) <= MAX_DENSE_BYTES
         if max(height, width) <= WINDOW_PX + 2 * MARGIN_PX:
             return self._detect(image01, valid, config, keep)
         return self._extract_windows(image01, valid, config, keep)
+
+    def _extract_scales(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
+                        config: DetectorConfig, keep_dense: bool,
+                        scales: tuple[float, ...]) -> Features:
+        """Features of every resized copy, in original coordinates, merged by score; the
+        dense map (with ``keep_dense``) is scale 1's."""
+        height, width = image01.shape
+        parts: list[Features] = []
+        dense = None
+        for s in scales:
+            img, val = (image01, valid) if s == 1.0 else resize_input(image01, valid, s)
+            if min(img.shape) < MIN_SIDE_PX or (val is not None and not val.any()):
+                continue
+            f = self._extract_one(img, val, config, keep_dense and s == 1.0)
+            if s == 1.0:
+                dense = f.dense
+            parts.append(to_original(f, (width, height)))
+        merged = merge(parts, (width, height), config.max_keypoints, self.descriptor_dim)
+        return replace(inside_valid(merged, valid), dense=dense)
 
     def extract_dense(self, image: NDArray[np.generic], *,
                       valid: NDArray[np.bool_] | None = None,
@@ -185,12 +224,15 @@ def _session(path: Path, threads: int | None) -> ort.InferenceSession:
 
 
 def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None = None,
-               threads: int | None = None, detector: DetectorConfig | None = None) -> LLFEModel:
+               threads: int | None = None, detector: DetectorConfig | None = None,
+               scales: Sequence[float] = (1.0,)) -> LLFEModel:
     """Load a shipped model by name, or an ONNX file by path, after checking its sha256.
 
     A registry name is checked against the registry's sha256; a path is checked against
-    ``expected_sha256`` when given.
+    ``expected_sha256`` when given. ``scales`` (``models.multiscale``) are the model's
+    default extraction scales; invalid ones raise ``ValueError`` before anything is read.
     """
+    scales = check_scales(scales)
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
         path, name = spec.path, spec.name
@@ -210,4 +252,4 @@ def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None =
             f"sha256 of {path} is {digest}, expected {expected}: the file is corrupt or "
             "was replaced")
     log.info("loading %s (%s) sha256=%s", name, path, digest[:12])
-    return LLFEModel(_session(path, threads), name, digest, detector)
+    return LLFEModel(_session(path, threads), name, digest, detector, scales)

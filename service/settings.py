@@ -11,6 +11,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from models.multiscale import parse_scales
 from models.rotation import rotation_hypotheses
 
 
@@ -63,6 +64,11 @@ class Settings(BaseSettings):
                     "matched again (models.refine), each pass kept when it verifies at least "
                     "half as many inliers as the estimate before it; 0: off; each pass costs "
                     "about one more extraction and match")
+    extract_scales: str = Field(
+        default="single",
+        description="multi-scale extraction (models.multiscale): a preset (single, multi, fine) "
+                    "or comma-separated factors; frames and caches alike, so it must be what "
+                    "`irfix index --extract-scales` used (LLFE models only)")
     subpixel: bool = Field(
         default=True,
         description="in each refinement pass, move the matched frame keypoints to the peak of "
@@ -87,6 +93,17 @@ class Settings(BaseSettings):
         default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
     log_format: Literal["text", "json"] = Field(
         default="text", description="log lines: text, or JSON lines (one object a line)")
+
+    @property
+    def scales(self) -> tuple[float, ...]:
+        """``extract_scales`` as factors."""
+        return parse_scales(self.extract_scales)
+
+    @field_validator("extract_scales")
+    @classmethod
+    def _valid_scales(cls, v: str) -> str:
+        parse_scales(v)  # raises ValueError naming the problem
+        return v
 
     @field_validator("rotation_step_deg")
     @classmethod

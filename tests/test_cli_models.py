@@ -52,6 +52,21 @@ def test_extract_writes_npz(weights: str, aerial_pair: tuple[Path, Path, np.ndar
     assert data["descriptors"].dtype == np.float32
 
 
+def test_extract_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
+                               tmp_path: Path) -> None:
+    single, multi = tmp_path / "s.npz", tmp_path / "m.npz"
+    for out, scales in ((single, "single"), (multi, "multi")):
+        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "5000", "--out", str(out),
+                  "--extract-scales", scales)
+        assert r.returncode == 0, r.stderr
+    assert len(np.load(multi)["x"]) > len(np.load(single)["x"])
+    assert np.load(multi)["x"].max() < 512  # original image coordinates
+    bad = irfix("extract", str(aerial_pair[1]), "--out", str(tmp_path / "b.npz"),
+                "--extract-scales", "1,9")
+    assert bad.returncode == 2 and "--extract-scales" in bad.stderr and "lie in" in bad.stderr
+    assert not (tmp_path / "b.npz").exists()
+
+
 def test_match_recovers_known_homography(weights: str,
                                          aerial_pair: tuple[Path, Path, np.ndarray]) -> None:
     ref, frame, H = aerial_pair
@@ -124,3 +139,10 @@ def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
     assert not (tmp_path / "x.npz").exists()
     r = irfix("extract", str(tmp_path / "missing.png"), "--out", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_index_refuses_extract_scales_for_sift(tmp_path: Path) -> None:
+    r = irfix("index", str(tmp_path / "ref.tif"), "--cache", str(tmp_path / "c"), "--model",
+              "sift", "--extract-scales", "multi")
+    assert r.returncode == 2 and "LLFE models only" in r.stderr
+    assert not (tmp_path / "c").exists()

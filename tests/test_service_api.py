@@ -237,6 +237,21 @@ def test_cache_of_another_extractor_refuses_to_start(world: dict[str, Any],
         pass
 
 
+def test_extract_scales_setting_is_checked(world: dict[str, Any], tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from service.errors import ConfigurationError
+
+    assert Settings(extract_scales="multi").scales == (1.41, 1.0)
+    with pytest.raises(ValidationError, match="distinct"):
+        Settings(extract_scales="1,1")
+    settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
+                        extract_scales="multi")
+    with pytest.raises(ConfigurationError, match="LLFE models only"), \
+            TestClient(create_app(settings)):
+        pass
+
+
 def test_restart_resumes_an_unfinished_job(world: dict[str, Any], tmp_path: Path) -> None:
     db = tmp_path / "db.sqlite"
     frames = path_frames(world, 3)

@@ -29,11 +29,10 @@ from affine import Affine
 
 from models.registry import DEFAULT_MODEL, MODELS
 from service.api import create_app
-from service.api.context import load_extractor
 from service.api.live import LiveServer
 from service.settings import Settings
 from tests.conftest_tiles import write_geotiff
-from tiles.extract import FeatureExtractor
+from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
 from tiles.index import IndexSettings, build_index
 

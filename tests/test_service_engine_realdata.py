@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from affine import Affine
 
-from service.api.context import load_extractor
 from service.engine import EngineConfig, Prior, Reference, localize
 from tests.conftest_tiles import write_geotiff
+from tiles.extract import load_extractor
 from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
 from tiles.index import IndexSettings, build_index
 from tiles.store import open_store

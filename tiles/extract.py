@@ -7,7 +7,7 @@ The index builder takes any ``FeatureExtractor`` (``models.runtime.LLFEModel`` i
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -136,3 +136,18 @@ class SiftExtractor:
         order = np.argsort(-scores, kind="stable")
         order = order[scores[order] >= score_threshold][:max_keypoints]
         return Features(xy[order], scores[order].astype(np.float32), desc[order], (w, h))
+
+
+def load_extractor(name: str, threads: int = 0,
+                   scales: Sequence[float] = (1.0,)) -> FeatureExtractor:
+    """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
+    with ``threads`` (0: all cores) and multi-scale ``scales`` (``models.multiscale``; SIFT
+    has its own scale space, so it takes none: ``ValueError``)."""
+    if name.lower() == "sift":
+        if tuple(scales) != (1.0,):
+            raise ValueError("extract scales apply to LLFE models only, not to 'sift'")
+        return SiftExtractor()
+    from models.runtime import load_model
+
+    model: FeatureExtractor = load_model(name, threads=threads or None, scales=scales)
+    return model

@@ -230,12 +230,14 @@ def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
 
 
 def onnx_masked_extractors(path: Path, max_keypoints: int,
+                           scales: Sequence[float] = (1.0,),
                            ) -> tuple[MaskedExtractor, MaskedExtractor]:
     """``onnx_masked_extractor`` and the same model keeping its dense map
-    (``Features.dense``, for the subpixel step of the refinement), sharing one session."""
+    (``Features.dense``, for the subpixel step of the refinement), sharing one session;
+    ``scales`` as in ``models.multiscale``."""
     from models.runtime import load_model
 
-    model = load_model(str(path))
+    model = load_model(str(path), scales=scales)
 
     def plain(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=max_keypoints)

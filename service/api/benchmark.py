@@ -1,7 +1,7 @@
 """Benchmark of ``POST /localize`` over real HTTP (numbers for docs/BENCHMARKS.md).
 
     python -m service.api.benchmark [--model llfe-fast|X.onnx] [--requests 20]
-        [--reference ../shared/data/geotiff/rasterio/cogeo.tif]
+        [--reference ../shared/data/geotiff/rasterio/cogeo.tif] [--extract-scales multi]
 
 Indexes the reference (512 px tiles, 64 px overlap: a 1024² raster is a 3×3 grid) once with
 the LLFE model and once with SIFT, serves each with uvicorn on loopback, and sends a
@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 
 from service.api import create_app
-from service.api.context import load_extractor
+from service.commands import add_extract_scales
 from service.settings import Settings
-from tiles.extract import FeatureExtractor
+from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import map_to_lonlat, parse_crs
 from tiles.index import IndexSettings, build_index
 from tiles.raster import open_reference
@@ -117,15 +117,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=20)
     p.add_argument("--no-heading", action="store_true",
                    help="omit heading_deg: the engine tries up to 8 rotations")
+    add_extract_scales(p)  # the model's (index and frames); SIFT always runs as it is
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        for name in (args.model, "sift"):
-            out = bench(load_extractor(name), args.reference, args.requests,
+        for name, scales in ((args.model, args.extract_scales), ("sift", (1.0,))):
+            out = bench(load_extractor(name, scales=scales), args.reference, args.requests,
                         not args.no_heading, Path(tmp))
-            print(json.dumps(out), flush=True)
+            print(json.dumps({**out, "extract_scales": list(scales)}), flush=True)
     return 0
 
 

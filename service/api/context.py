@@ -19,7 +19,7 @@ from service.settings import Settings
 from service.store import Store
 from service.trajectory import iso
 from tiles.errors import TilesError
-from tiles.extract import FeatureExtractor, SiftExtractor
+from tiles.extract import FeatureExtractor, load_extractor
 from tiles.store import open_store
 
 log = logging.getLogger(__name__)
@@ -36,16 +36,6 @@ def engine_config(settings: Settings) -> EngineConfig:
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
         scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
         refine_passes=settings.refine_passes, subpixel=settings.subpixel)
-
-
-def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:
-    """``sift`` → the OpenCV baseline, anything else → ``models.runtime.load_model``."""
-    if name.lower() == "sift":
-        return SiftExtractor()
-    from models.runtime import load_model
-
-    model: FeatureExtractor = load_model(name, threads=threads or None)
-    return model
 
 
 @dataclass
@@ -69,7 +59,10 @@ class ServiceContext:
         s = self.settings
         self.config = engine_config(s)
         self._slots = threading.Semaphore(s.concurrency)
-        self.extractor = extractor or load_extractor(s.model, s.threads)
+        try:
+            self.extractor = extractor or load_extractor(s.model, s.threads, s.scales)
+        except ValueError as exc:
+            raise ConfigurationError(f"model {s.model!r}: {exc}") from exc
         names: set[str] = set()
         for given in s.caches:
             cache = given.expanduser().resolve()  # tiles' SQLite URIs need absolute paths

@@ -1,1 +1,21 @@
 """CLI sub-commands, one module each."""
+
+import argparse
+
+from models.multiscale import SCALE_PRESETS, parse_scales
+
+
+def scales_arg(text: str) -> tuple[float, ...]:
+    """argparse ``type`` for ``--extract-scales``: a preset or comma-separated factors."""
+    try:
+        return parse_scales(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_extract_scales(p: argparse.ArgumentParser) -> None:
+    """The ``--extract-scales`` option (``models.multiscale``), shared by the commands."""
+    p.add_argument("--extract-scales", type=scales_arg, default=(1.0,), metavar="SCALES",
+                   help="run the network on resized copies and merge the keypoints: a preset "
+                        f"({', '.join(SCALE_PRESETS)}) or factors such as 1.41,1,0.71 "
+                        "(default: single; multi costs about 3× the time, docs/BENCHMARKS.md)")

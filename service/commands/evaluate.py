@@ -16,7 +16,9 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from models.multiscale import scales_label
 from models.registry import MODELS
+from service.commands import scales_arg
 
 if TYPE_CHECKING:
     from training.evaluate import Extractor, MaskedExtractor, SearchRow
@@ -60,6 +62,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score the RGB↔RGB pairs in two groups: those whose homography "
                         "stretches the image centre by at most S in every direction, and the "
                         "rest (e.g. 1.5)")
+    p.add_argument("--extract-scales", nargs="+", type=scales_arg, default=[],
+                   metavar="SCALES",
+                   help="also score each trained model with multi-scale extraction "
+                        "(models.multiscale): a preset (single, multi, fine) or comma-separated "
+                        "factors such as 1.41,1,0.71; one row per value")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -92,6 +99,9 @@ def _methods(args: argparse.Namespace, tmp: Path,
             continue
         masked, dense = onnx_masked_extractors(path, args.max_keypoints)
         methods[name] = unmasked(masked)
+        for scales in args.extract_scales:
+            methods[f"{name} scales {scales_label(scales)}"] = unmasked(
+                onnx_masked_extractors(path, args.max_keypoints, scales)[0])
         rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
             rows[" + rotation search"] = SearchRow(name, masked)

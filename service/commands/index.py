@@ -11,8 +11,9 @@ import logging
 import sys
 from typing import Any
 
+from service.commands import add_extract_scales
 from tiles.errors import TilesError
-from tiles.extract import ExtractionSettings, FeatureExtractor, SiftExtractor
+from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
 from tiles.index import IndexProgress, IndexReport, IndexSettings, build_index
 from tiles.store import CacheInfo, describe_cache
 
@@ -42,6 +43,7 @@ def register(subparsers: Any) -> None:
                    help="LLFE model name or .onnx path; 'sift' for the OpenCV SIFT baseline")
     p.add_argument("--max-keypoints", type=int, default=2048, metavar="N",
                    help="keypoints per tile (default 2048)")
+    add_extract_scales(p)
     p.add_argument("--checksum", action="store_true",
                    help="identify the reference by sha256 instead of path + size + mtime")
     p.set_defaults(handler=run)
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             extraction=ExtractionSettings(max_keypoints=args.max_keypoints),
             checksum=args.checksum)
         _check_settings(settings)
-        extractor = load_extractor(args.model)
+        extractor = load_extractor(args.model, scales=args.extract_scales)
         report = _build(args.reference, args.cache, extractor, settings)
     except TilesError as exc:
         return _fail(str(exc))
@@ -72,16 +74,6 @@ def run(args: argparse.Namespace) -> int:
         raise
     print(format_report(report))
     return 0
-
-
-def load_extractor(name: str) -> FeatureExtractor:
-    """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``."""
-    if name.lower() == "sift":
-        return SiftExtractor()
-    from models.runtime import load_model
-
-    model: FeatureExtractor = load_model(name)
-    return model
 
 
 def _build(reference: str, cache: str, extractor: FeatureExtractor,

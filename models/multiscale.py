@@ -1,0 +1,119 @@
+"""Multi-scale extraction: the network run on resized copies of an image, keypoints mapped
+back and merged (as in R2D2 / D2-Net's multi-scale inference).
+
+Why: ``llfe-fast`` runs its backbone at half resolution, so its heatmap peaks sit on a 2 px
+grid and one network pass sees one scale. An upsampled copy (×√2, ×2) gives finer keypoint
+positions; a downsampled one (×1/√2) lets a keypoint match its partner in an image that is
+magnified or tilted. Everything here is pure numpy/OpenCV; ``models.runtime`` calls it.
+
+Coordinates: pixel-corner convention (``models.types.Features``), so a point x in a copy
+resized from W to w px wide is x · W / w in the original.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models.types import Features
+
+SCALE_PRESETS: dict[str, tuple[float, ...]] = {
+    "single": (1.0,),
+    "multi": (1.41, 1.0),
+    "fine": (2.0, 1.41, 1.0),
+}
+"""Named scale sets (``--extract-scales multi``). ``multi`` was chosen on the validation split
+(training cities) among five sets as the best RGB↔RGB MMA@3 / homography accuracy for its
+cost; docs/BENCHMARKS.md has the accuracy and cost of each."""
+MIN_SCALE, MAX_SCALE = 0.25, 4.0
+
+
+def check_scales(scales: Sequence[float]) -> tuple[float, ...]:
+    """Validated scale factors, in the given order; raises ``ValueError`` naming the problem."""
+    out = tuple(float(s) for s in scales)
+    if not out:
+        raise ValueError("scales must name at least one factor")
+    for s in out:
+        if not (math.isfinite(s) and MIN_SCALE <= s <= MAX_SCALE):
+            raise ValueError(f"scale factors must lie in [{MIN_SCALE}, {MAX_SCALE}], got {s}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"scale factors must be distinct, got {list(out)}")
+    return out
+
+
+def parse_scales(text: str) -> tuple[float, ...]:
+    """A preset name (``SCALE_PRESETS``) or comma-separated factors, e.g. ``"1.41,1,0.71"``."""
+    name = text.strip().lower()
+    if name in SCALE_PRESETS:
+        return SCALE_PRESETS[name]
+    try:
+        values = [float(v) for v in name.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"scales must be one of {sorted(SCALE_PRESETS)} or comma-separated "
+                         f"numbers, got {text!r}") from None
+    return check_scales(values)
+
+
+def scales_label(scales: Sequence[float]) -> str:
+    """The preset name of ``scales``, else its factors joined by commas."""
+    for name, preset in SCALE_PRESETS.items():
+        if tuple(scales) == preset:
+            return name
+    return ",".join(f"{s:g}" for s in scales)
+
+
+def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    """(w, h) of a copy resized by ``scale`` (at least 1 px a side)."""
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def resize_input(image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
+                 scale: float) -> tuple[NDArray[np.float32], NDArray[np.bool_] | None]:
+    """A normalised (H, W) image and its valid mask resized by ``scale``: area averaging
+    when shrinking, bilinear when enlarging; a pixel of the copy is valid only when all the
+    source pixels it covers are (so no keypoint of the copy sits on nodata)."""
+    h, w = image01.shape
+    size = scaled_size(w, h, scale)
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    img = np.asarray(cv2.resize(image01, size, interpolation=interp), np.float32)
+    if valid is None:
+        return img, None
+    frac = cv2.resize(valid.astype(np.float32), size, interpolation=interp)
+    return img, np.asarray(frac >= 0.999)
+
+
+def to_original(features: Features, image_size: tuple[int, int]) -> Features:
+    """Features of a resized copy expressed in the original image of ``image_size`` (W, H)
+    (the dense map, which describes the copy, is dropped)."""
+    sx = image_size[0] / features.image_size[0]
+    sy = image_size[1] / features.image_size[1]
+    xy = (features.xy * np.array([sx, sy], np.float32)).astype(np.float32)
+    return Features(xy, features.scores, features.descriptors, image_size)
+
+
+def merge(parts: Sequence[Features], image_size: tuple[int, int], max_keypoints: int,
+          descriptor_dim: int) -> Features:
+    """The union of per-scale features (already in original coordinates), best
+    ``max_keypoints`` by score; ties keep the order of ``parts``."""
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return Features.empty(descriptor_dim, image_size)
+    scores = np.concatenate([p.scores for p in parts])
+    order = np.argsort(-scores, kind="stable")[:max_keypoints]
+    return Features(np.concatenate([p.xy for p in parts])[order], scores[order],
+                    np.concatenate([p.descriptors for p in parts])[order], image_size)
+
+
+def inside_valid(features: Features, valid: NDArray[np.bool_] | None) -> Features:
+    """Only the keypoints on valid pixels of the original image."""
+    if valid is None or len(features) == 0:
+        return features
+    h, w = valid.shape
+    cols = np.clip(np.floor(features.xy[:, 0]).astype(np.intp), 0, w - 1)
+    rows = np.clip(np.floor(features.xy[:, 1]).astype(np.intp), 0, h - 1)
+    keep = valid[rows, cols]
+    return features if keep.all() else features.subset(keep)
