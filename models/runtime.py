@@ -87,9 +87,9 @@ class LLFEModel:
 
         ``valid`` (H, W) marks pixels with data: no keypoint is placed on or next to nodata.
         ``keep_dense`` attaches the dense descriptor map (float32) as ``Features.dense``, for
-        ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``, nor when the
-        scales (default: the model's ``scales``) leave out 1. More than one scale runs the
-        network on each resized copy and merges the keypoints (``models.multiscale``).
+        ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``, nor with
+        multi-scale ``scales`` (default: the model's ``scales``), which run the network on
+        each resized copy and merge the keypoints (``models.multiscale``).
         """
         arr = np.asarray(image)
         if arr.ndim not in (2, 3) or min(arr.shape[:2]) < MIN_SIDE_PX:
@@ -104,7 +104,7 @@ class LLFEModel:
         image01 = normalize(arr, valid)
         if use == (1.0,):
             return self._extract_one(image01, valid, config, keep_dense)
-        return self._extract_scales(image01, valid, config, keep_dense, use)
+        return self._extract_scales(image01, valid, config, use)
 
     def _extract_one(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
                      config: DetectorConfig, keep_dense: bool) -> Features:
@@ -116,23 +116,21 @@ class LLFEModel:
         return self._extract_windows(image01, valid, config, keep)
 
     def _extract_scales(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
-                        config: DetectorConfig, keep_dense: bool,
-                        scales: tuple[float, ...]) -> Features:
-        """Features of every resized copy, in original coordinates, merged by score; the
-        dense map (with ``keep_dense``) is scale 1's."""
+                        config: DetectorConfig, scales: tuple[float, ...]) -> Features:
+        """Features of every resized copy, in original coordinates, merged by score. No
+        dense map is kept: it would describe one scale while the merged descriptors come
+        from several, and the subpixel step against it made fixes worse (docs/BENCHMARKS.md,
+        session 8), so ``models.refine`` skips that step for multi-scale features."""
         height, width = image01.shape
         parts: list[Features] = []
-        dense = None
         for s in scales:
             img, val = (image01, valid) if s == 1.0 else resize_input(image01, valid, s)
             if min(img.shape) < MIN_SIDE_PX or (val is not None and not val.any()):
                 continue
-            f = self._extract_one(img, val, config, keep_dense and s == 1.0)
-            if s == 1.0:
-                dense = f.dense
-            parts.append(to_original(f, (width, height)))
+            parts.append(to_original(self._extract_one(img, val, config, False),
+                                     (width, height)))
         merged = merge(parts, (width, height), config.max_keypoints, self.descriptor_dim)
-        return replace(inside_valid(merged, valid), dense=dense)
+        return inside_valid(merged, valid)
 
     def extract_dense(self, image: NDArray[np.generic], *,
                       valid: NDArray[np.bool_] | None = None,

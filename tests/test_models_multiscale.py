@@ -112,8 +112,8 @@ def test_multiscale_extraction_keeps_mask_budget_and_cache_key(model: LLFEModel)
                       keep_dense=True)
     assert 0 < len(f) <= 200 and f.xy[:, 0].max() < 80
     assert (np.diff(f.scores) <= 0).all()
-    assert f.dense is not None and f.dense.image_size == (160, 128)  # scale 1's map
-    assert model.extract(img, scales=(1.41,), keep_dense=True).dense is None
+    assert f.dense is None  # one scale's map would not fit the merged descriptors
+    assert model.extract(img, keep_dense=True).dense is not None
     multi = load_model(DEFAULT_MODEL, scales=SCALE_PRESETS["multi"])
     assert "scales" not in model.preprocessing
     assert multi.preprocessing["scales"] == [1.41, 1.0]
@@ -123,8 +123,8 @@ def test_multiscale_extraction_keeps_mask_budget_and_cache_key(model: LLFEModel)
 
 def test_multiscale_matches_a_strongly_zoomed_real_image(model: LLFEModel,
                                                          shared_data: Path) -> None:
-    """A real aerial crop against itself zoomed 1.9× and turned 20°: with the multi preset
-    the homography lands within 3 px at the corners."""
+    """A real aerial crop against itself zoomed 1.9× and turned 20°: beyond what one scale
+    verifies, but the multi preset's homography lands within 3 px."""
     import rasterio
 
     with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
@@ -139,11 +139,14 @@ def test_multiscale_matches_a_strongly_zoomed_real_image(model: LLFEModel,
     frame = cv2.warpPerspective(grey, H, (256, 256))  # ref px → frame px = H
     t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
     H = t @ H @ np.linalg.inv(t)  # in the keypoints' pixel-corner convention
-    multi = load_model(DEFAULT_MODEL, scales=SCALE_PRESETS["multi"])
-    f_ref = multi.extract(grey, max_keypoints=1024)
-    f_frame = multi.extract(frame, max_keypoints=1024)
-    m = match_features(f_ref, f_frame)
-    res = estimate_homography(f_ref.xy[m.index0], f_frame.xy[m.index1], HomographyConfig())
+    inliers = {}
+    for scales in ((1.0,), SCALE_PRESETS["multi"]):
+        f_ref = model.extract(grey, max_keypoints=1024, scales=scales)
+        f_frame = model.extract(frame, max_keypoints=1024, scales=scales)
+        m = match_features(f_ref, f_frame)
+        res = estimate_homography(f_ref.xy[m.index0], f_frame.xy[m.index1], HomographyConfig())
+        inliers[scales] = res.n_inliers
+    assert inliers[SCALE_PRESETS["multi"]] > inliers[(1.0,)] + 15, inliers  # single: ~0
     assert res.matrix is not None, res.reason
     inner = np.array([[96, 96], [160, 96], [160, 160], [96, 160]], np.float64)[None]
     err = np.linalg.norm(cv2.perspectiveTransform(inner, res.matrix)[0]
