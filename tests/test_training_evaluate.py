@@ -96,6 +96,18 @@ def test_subpixel_row_places_matches_better_than_the_refinement_alone() -> None:
         rows["llfe + refinement"]["mma@3"] - 0.02, rows
 
 
+def test_multiscale_row_places_matches_better_at_one_pixel() -> None:
+    """The ``multi`` preset on held-out RGB pairs (features alone): clearly more matches
+    within 1 px than one scale, and no fewer within 3 px."""
+    from models.multiscale import SCALE_PRESETS
+
+    multi = onnx_masked_extractors(WEIGHTS, 1024, SCALE_PRESETS["multi"])[0]
+    rows = evaluate(DATA, {"llfe": onnx_extractor(WEIGHTS, 1024),
+                           "multi": lambda img: multi(img, None)}, 3)["naip-rgb"]
+    assert rows["multi"]["mma@1"] > rows["llfe"]["mma@1"] + 0.08, rows
+    assert rows["multi"]["mma@3"] >= rows["llfe"]["mma@3"] - 0.02, rows
+
+
 def test_validation_split_is_drawn_from_the_training_cities() -> None:
     pairs = list(validation_pairs(DATA, 3))
     assert [p.suite for p in pairs] == ["naip-rgb", "naip-rgb-nir"] * 3

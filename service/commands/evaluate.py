@@ -100,8 +100,12 @@ def _methods(args: argparse.Namespace, tmp: Path,
         masked, dense = onnx_masked_extractors(path, args.max_keypoints)
         methods[name] = unmasked(masked)
         for scales in args.extract_scales:
-            methods[f"{name} scales {scales_label(scales)}"] = unmasked(
-                onnx_masked_extractors(path, args.max_keypoints, scales)[0])
+            row_name = f"{name} scales {scales_label(scales)}"
+            multi = onnx_masked_extractors(path, args.max_keypoints, scales)[0]
+            methods[row_name] = unmasked(multi)
+            if args.refine:  # multi-scale features keep no dense map: no subpixel row
+                rotation[f"{row_name} + refinement"] = SearchRow(row_name, multi, (0.0,),
+                                                                 refine=True)
         rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
             rows[" + rotation search"] = SearchRow(name, masked)
