@@ -172,3 +172,12 @@ def test_a_single_scale_cache_refuses_a_multiscale_model(model: LLFEModel,
             open_store(tmp_path / "cache", model_sha256=multi.sha256,
                        preprocessing=multi.preprocessing):
         pass
+    from service.commands.index import format_info
+    from tiles.store import describe_cache
+
+    assert "extract scales single" in format_info(describe_cache(tmp_path / "cache"))
+    build_index(tif, tmp_path / "multi", multi, IndexSettings(tile_px=256, overlap_px=32))
+    with open_store(tmp_path / "multi", model_sha256=multi.sha256,
+                    preprocessing=multi.preprocessing):
+        pass
+    assert "extract scales multi" in format_info(describe_cache(tmp_path / "multi"))

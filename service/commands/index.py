@@ -9,8 +9,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Mapping
 from typing import Any
 
+from models.multiscale import scales_label
 from service.commands import add_extract_scales
 from tiles.errors import TilesError
 from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
@@ -153,10 +155,20 @@ def format_info(info: CacheInfo) -> str:
         f"{s.tiles_done} done, {s.tiles_with_features} with features",
         f"keypoints:  {s.keypoints}",
         f"size:       {_human_bytes(s.size_bytes)}",
-        f"model:      {m.model.name} sha256 {m.model.sha256}",
+        f"model:      {m.model.name} sha256 {m.model.sha256}, extract scales "
+        f"{_scales(m.preprocessing)}",
         f"schema:     {m.schema_version}, created {m.created_utc}",
     ]
     return "\n".join(lines)
+
+
+def _scales(preprocessing: Mapping[str, object]) -> str:
+    """The extraction scales a cache was built with (what IRFIX_EXTRACT_SCALES must be)."""
+    extractor = preprocessing.get("extractor")
+    scales = extractor.get("scales") if isinstance(extractor, Mapping) else None
+    if not isinstance(scales, list):
+        return "single"
+    return scales_label([float(v) for v in scales])
 
 
 def _short_crs(crs: str) -> str:
