@@ -279,6 +279,9 @@ def test_serve_command_fails_fast_and_writes_openapi(tmp_path: Path) -> None:
     from service.cli import main
 
     assert main(["serve", "--cache", str(tmp_path / "missing"), "--model", "sift"]) == 2
+    assert main(["serve", "--db", str(tmp_path / "db.sqlite"), "--model", "sift",
+                 "--extract-scales", "multi"]) == 2  # SIFT takes no extract scales
+    assert not (tmp_path / "db.sqlite").exists()
     out = tmp_path / "spec.yaml"
     assert main(["serve", "--write-openapi", str(out)]) == 0
     assert out.read_text(encoding="utf-8") == openapi_yaml()

@@ -13,9 +13,10 @@ def scales_arg(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_extract_scales(p: argparse.ArgumentParser) -> None:
+def add_extract_scales(p: argparse.ArgumentParser,
+                       default: tuple[float, ...] | None = (1.0,)) -> None:
     """The ``--extract-scales`` option (``models.multiscale``), shared by the commands."""
-    p.add_argument("--extract-scales", type=scales_arg, default=(1.0,), metavar="SCALES",
+    p.add_argument("--extract-scales", type=scales_arg, default=default, metavar="SCALES",
                    help="run the network on resized copies and merge the keypoints: a preset "
                         f"({', '.join(SCALE_PRESETS)}) or factors such as 1.41,1,0.71 "
                         "(default: single; multi costs about 3× the time, docs/BENCHMARKS.md)")
