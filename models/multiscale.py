@@ -29,7 +29,7 @@ SCALE_PRESETS: dict[str, tuple[float, ...]] = {
 """Named scale sets (``--extract-scales multi``). ``multi`` was chosen on the validation split
 (training cities) among five sets as the best RGB↔RGB MMA@3 / homography accuracy for its
 cost; docs/BENCHMARKS.md has the accuracy and cost of each."""
-MIN_SCALE, MAX_SCALE = 0.25, 4.0
+MIN_SCALE, MAX_SCALE = 0.25, 2.0  # above 2 the copy of a large image gets too big
 
 
 def check_scales(scales: Sequence[float]) -> tuple[float, ...]:
