@@ -26,6 +26,7 @@ from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
 from models.types import Features
+from tiles.extract import erode_mask
 from training.data import (
     PairConfig,
     TrainingImages,
@@ -200,9 +201,7 @@ def sift_masked_extractor(max_keypoints: int) -> MaskedExtractor:
 
     def run(img01: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         u8 = (np.clip(np.asarray(img01, np.float32), 0, 1) * 255).astype(np.uint8)
-        mask = None
-        if valid is not None:
-            mask = cv2.erode(valid.astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+        mask = None if valid is None else erode_mask(valid, 4).astype(np.uint8) * 255
         kps, desc = sift.detectAndCompute(u8, mask)
         h, w = u8.shape
         if desc is None or not kps:
