@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from models.errors import ModelError
 from models.match import MatchConfig, Matches, match_features
+from models.multiscale import scales_label
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
@@ -189,26 +190,31 @@ class LLFEMethod(SharedMatcher):
 
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
-                 threads: int | None = None) -> tuple[list[Method], list[Skipped]]:
-    """Registered models whose weights exist and load, plus extra ONNX files."""
+                 threads: int | None = None, scales: Sequence[float] = (1.0,),
+                 ) -> tuple[list[Method], list[Skipped]]:
+    """Registered models whose weights exist and load, plus extra ONNX files; with
+    multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
+    tag = "" if tuple(scales) == (1.0,) else f"@{scales_label(scales)}"
     for name in names:
         spec = MODELS[name]
         if not spec.path.is_file():
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            methods.append(LLFEMethod(name, load_model(name, threads=threads)))
+            methods.append(LLFEMethod(name + tag, load_model(name, threads=threads,
+                                                             scales=scales)))
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
     for path in model_paths:
-        label = f"llfe:{path.stem}"
+        label = f"llfe:{path.stem}{tag}"
         while label in used:
             label += "'"
         try:
-            methods.append(LLFEMethod(label, load_model(str(path), threads=threads)))
+            methods.append(LLFEMethod(label, load_model(str(path), threads=threads,
+                                                        scales=scales)))
             used.add(label)
         except ModelError as exc:
             skipped.append(Skipped(label, f"cannot load {path}: {exc}"))
@@ -222,7 +228,8 @@ def known_method_names() -> tuple[str, ...]:
 
 
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
-                  threads: int | None = None) -> tuple[list[Method], list[Skipped]]:
+                  threads: int | None = None, scales: Sequence[float] = (1.0,),
+                  ) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 
     "llfe" means every registered model plus the ``--model`` files. Peers that are not
@@ -238,7 +245,7 @@ def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] =
     skipped: list[Skipped] = []
     llfe_names = [n for n in MODELS if n in names or "llfe" in names]
     if llfe_names or model_paths:
-        m, s = llfe_methods(llfe_names, model_paths, threads)
+        m, s = llfe_methods(llfe_names, model_paths, threads, scales)
         methods += m
         skipped += s
     for n in OPENCV_METHODS:

@@ -21,6 +21,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from service.commands import add_extract_scales
+
 log = logging.getLogger("irfix.bench")
 
 DEFAULT_OUT = Path("runs") / "bench"
@@ -49,6 +51,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-inliers", type=int, default=None,
                    help="RANSAC acceptance (default: models.homography.HomographyConfig, 15)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_extract_scales(p)  # LLFE methods only; their names get an @<scales> suffix
 
 
 def _matching_flags(p: argparse.ArgumentParser) -> None:
@@ -335,7 +338,8 @@ def run(args: argparse.Namespace) -> int:
         elif not args.data.is_dir():
             return _err(f"data folder not found: {args.data}")
         try:
-            methods, skipped = build_methods(args.methods, args.model, args.threads)
+            methods, skipped = build_methods(args.methods, args.model, args.threads,
+                                             args.extract_scales)
         except ValueError as exc:
             return _err(str(exc))
         if not methods:
