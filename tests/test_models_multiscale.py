@@ -181,3 +181,15 @@ def test_a_single_scale_cache_refuses_a_multiscale_model(model: LLFEModel,
                     preprocessing=multi.preprocessing):
         pass
     assert "extract scales multi" in format_info(describe_cache(tmp_path / "multi"))
+
+
+def test_benchmark_methods_carry_their_scales(model: LLFEModel) -> None:
+    from service.bench.methods import build_methods
+
+    methods, _ = build_methods([DEFAULT_MODEL, "sift"], scales=SCALE_PRESETS["multi"])
+    names = {m.name: m for m in methods}
+    assert set(names) == {f"{DEFAULT_MODEL}@multi", "sift"}
+    llfe = names[f"{DEFAULT_MODEL}@multi"]
+    assert llfe.model.scales == (1.41, 1.0)  # type: ignore[attr-defined]
+    single, _ = build_methods([DEFAULT_MODEL])
+    assert [m.name for m in single] == [DEFAULT_MODEL]
