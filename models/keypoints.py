@@ -96,6 +96,19 @@ def sample_descriptors(dense: NDArray[np.float32], xy: NDArray[np.float32],
     return (d / np.maximum(norm, 1e-8)).astype(np.float32)
 
 
+def keep_valid(features: Features, valid: NDArray[np.bool_]) -> Features:
+    """Drop keypoints that fall on invalid pixels of ``valid`` (H, W), or outside it."""
+    if len(features) == 0:
+        return features
+    cols = np.floor(features.xy[:, 0]).astype(np.intp)
+    rows = np.floor(features.xy[:, 1]).astype(np.intp)
+    h, w = valid.shape
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    keep = inside.copy()
+    keep[inside] = valid[rows[inside], cols[inside]]
+    return features if keep.all() else features.subset(keep)
+
+
 def detect(
     descriptors: NDArray[np.float32],
     heatmap: NDArray[np.float32],

@@ -15,14 +15,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from models.rotation import resize_image
 from models.types import Features
 
+SINGLE_SCALE: tuple[float, ...] = (1.0,)
+"""The default: one pass at the image's own size."""
 SCALE_PRESETS: dict[str, tuple[float, ...]] = {
-    "single": (1.0,),
+    "single": SINGLE_SCALE,
     "multi": (1.41, 1.0),
     "fine": (2.0, 1.41, 1.0),
 }
@@ -66,24 +68,16 @@ def scales_label(scales: Sequence[float]) -> str:
     return ",".join(f"{s:g}" for s in scales)
 
 
-def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
-    """(w, h) of a copy resized by ``scale`` (at least 1 px a side)."""
-    return max(1, round(width * scale)), max(1, round(height * scale))
-
-
 def resize_input(image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
                  scale: float) -> tuple[NDArray[np.float32], NDArray[np.bool_] | None]:
     """A normalised (H, W) image and its valid mask resized by ``scale``: area averaging
     when shrinking, bilinear when enlarging; a pixel of the copy is valid only when all the
     source pixels it covers are (so no keypoint of the copy sits on nodata)."""
-    h, w = image01.shape
-    size = scaled_size(w, h, scale)
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    img = np.asarray(cv2.resize(image01, size, interpolation=interp), np.float32)
+    img = np.asarray(resize_image(image01, scale)[0], np.float32)
     if valid is None:
         return img, None
-    frac = cv2.resize(valid.astype(np.float32), size, interpolation=interp)
-    return img, np.asarray(frac >= 0.999)
+    frac = np.asarray(resize_image(valid.astype(np.float32), scale)[0], np.float32)
+    return img, frac >= 0.999
 
 
 def to_original(features: Features, image_size: tuple[int, int]) -> Features:
@@ -107,13 +101,3 @@ def merge(parts: Sequence[Features], image_size: tuple[int, int], max_keypoints:
     return Features(np.concatenate([p.xy for p in parts])[order], scores[order],
                     np.concatenate([p.descriptors for p in parts])[order], image_size)
 
-
-def inside_valid(features: Features, valid: NDArray[np.bool_] | None) -> Features:
-    """Only the keypoints on valid pixels of the original image."""
-    if valid is None or len(features) == 0:
-        return features
-    h, w = valid.shape
-    cols = np.clip(np.floor(features.xy[:, 0]).astype(np.intp), 0, w - 1)
-    rows = np.clip(np.floor(features.xy[:, 1]).astype(np.intp), 0, h - 1)
-    keep = valid[rows, cols]
-    return features if keep.all() else features.subset(keep)

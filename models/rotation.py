@@ -96,11 +96,14 @@ def rotation_matrix(width: int, height: int, rotation_deg: float) -> tuple[Matri
     return shift @ rot @ centred, new_w, new_h
 
 
-def _resize(image: NDArray[np.generic], scale: float) -> tuple[NDArray[np.generic], Matrix]:
-    """``image`` resized by ``scale`` (area-averaged when shrinking), and original px →
-    resized px (exact per axis: the sizes are rounded to whole pixels)."""
+def resize_image(image: NDArray[np.generic], scale: float,
+                 min_side_px: int = 8) -> tuple[NDArray[np.generic], Matrix]:
+    """``image`` resized by ``scale`` (area-averaged when shrinking, bilinear when enlarging;
+    sides at least ``min_side_px``), and original px → resized px (exact per axis: the
+    sizes are rounded to whole pixels)."""
     height, width = image.shape[:2]
-    new_w, new_h = max(round(width * scale), 8), max(round(height * scale), 8)
+    new_w = max(round(width * scale), min_side_px)
+    new_h = max(round(height * scale), min_side_px)
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     out = cv2.resize(np.asarray(image), (new_w, new_h), interpolation=interp)
     return out, np.diag([new_w / width, new_h / height, 1.0])
@@ -113,7 +116,7 @@ def rotate_image(image: NDArray[np.generic], rotation_deg: float,
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale {scale} must be a positive number")
     angle = rotation_deg % 360.0
-    sized, m_scale = (image, np.eye(3)) if abs(scale - 1.0) < 1e-9 else _resize(image, scale)
+    sized, m_scale = (image, np.eye(3)) if abs(scale - 1.0) < 1e-9 else resize_image(image, scale)
     if angle < 1e-6 or 360.0 - angle < 1e-6:
         return RotatedImage(sized, None, m_scale, 0.0, scale)
     height, width = sized.shape[:2]

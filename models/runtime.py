@@ -22,8 +22,14 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundError
-from models.keypoints import DetectorConfig, detect
-from models.multiscale import check_scales, inside_valid, merge, resize_input, to_original
+from models.keypoints import DetectorConfig, detect, keep_valid
+from models.multiscale import (
+    SINGLE_SCALE,
+    check_scales,
+    merge,
+    resize_input,
+    to_original,
+)
 from models.preprocess import DEFAULT_PERCENTILES, normalize
 from models.registry import MODELS
 from models.types import DenseDescriptors, Features
@@ -50,7 +56,7 @@ class LLFEModel:
 
     def __init__(self, session: ort.InferenceSession, name: str, sha256: str,
                  detector: DetectorConfig | None = None,
-                 scales: Sequence[float] = (1.0,)) -> None:
+                 scales: Sequence[float] = SINGLE_SCALE) -> None:
         self._session = session
         self.name = name
         self.sha256 = sha256
@@ -68,7 +74,7 @@ class LLFEModel:
         out: dict[str, object] = {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
                                   "detector": asdict(self.detector),
                                   "pad_multiple": PAD_MULTIPLE}
-        if self.scales != (1.0,):
+        if self.scales != SINGLE_SCALE:
             out["scales"] = list(self.scales)
         return out
 
@@ -102,7 +108,7 @@ class LLFEModel:
             config = replace(config, score_threshold=float(score_threshold))
         use = self.scales if scales is None else check_scales(scales)
         image01 = normalize(arr, valid)
-        if use == (1.0,):
+        if use == SINGLE_SCALE:
             return self._extract_one(image01, valid, config, keep_dense)
         return self._extract_scales(image01, valid, config, use)
 
@@ -130,7 +136,7 @@ class LLFEModel:
             parts.append(to_original(self._extract_one(img, val, config, False),
                                      (width, height)))
         merged = merge(parts, (width, height), config.max_keypoints, self.descriptor_dim)
-        return inside_valid(merged, valid)
+        return merged if valid is None else keep_valid(merged, valid)
 
     def extract_dense(self, image: NDArray[np.generic], *,
                       valid: NDArray[np.bool_] | None = None,
@@ -223,7 +229,7 @@ def _session(path: Path, threads: int | None) -> ort.InferenceSession:
 
 def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None = None,
                threads: int | None = None, detector: DetectorConfig | None = None,
-               scales: Sequence[float] = (1.0,)) -> LLFEModel:
+               scales: Sequence[float] = SINGLE_SCALE) -> LLFEModel:
     """Load a shipped model by name, or an ONNX file by path, after checking its sha256.
 
     A registry name is checked against the registry's sha256; a path is checked against

@@ -37,7 +37,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -49,7 +48,7 @@ from models.homography import (
 )
 from models.match import MatchConfig, match_features
 from models.refine import RefineConfig, refine_homography
-from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
+from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
 from models.types import Features
 from tiles.extract import DenseFeatureExtractor, FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
@@ -236,10 +235,7 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
     out = np.asarray(image)
     m = np.eye(3)
     if abs(scale - 1.0) > 0.02:
-        nw, nh = max(round(w * scale), 16), max(round(h * scale), 16)
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-        out = cv2.resize(out, (nw, nh), interpolation=interp)
-        m = np.diag([nw / w, nh / h, 1.0])
+        out, m = resize_image(out, scale, min_side_px=16)
     turned = rotate_image(out, rotation_deg)
     return PreparedFrame(turned.image, turned.valid, turned.from_original @ m, (w, h),
                          turned.rotation_deg, float(scale))

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from models.homography import HomographyConfig, estimate_homography
+from models.keypoints import keep_valid
 from models.match import match_features
 from models.multiscale import (
     SCALE_PRESETS,
-    inside_valid,
     merge,
     parse_scales,
     resize_input,
@@ -81,7 +81,7 @@ def test_resized_mask_never_grows_into_nodata() -> None:
         xs = np.nonzero(mask)[1]
         assert ((xs + 1) / scale <= 31 + 1e-6).all(), scale
     f = _features([(10.5, 5.5), (40.5, 5.5)], [0.9, 0.8], (60, 40))
-    assert inside_valid(f, valid).xy.tolist() == [[10.5, 5.5]]
+    assert keep_valid(f, valid).xy.tolist() == [[10.5, 5.5]]
 
 
 def test_load_model_rejects_bad_scales() -> None:

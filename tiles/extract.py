@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from models.keypoints import keep_valid
+from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize
 from models.types import Features
 from tiles.raster import RasterPatch
@@ -69,19 +71,6 @@ def erode_mask(valid: NDArray[np.bool_], radius_px: int) -> NDArray[np.bool_]:
     kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
     out = cv2.erode(valid.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE)
     return out.astype(bool)
-
-
-def keep_valid(features: Features, valid: NDArray[np.bool_]) -> Features:
-    """Drop keypoints that fall on invalid pixels (or outside the image)."""
-    if len(features) == 0:
-        return features
-    cols = np.floor(features.xy[:, 0]).astype(np.intp)
-    rows = np.floor(features.xy[:, 1]).astype(np.intp)
-    h, w = valid.shape
-    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    keep = inside.copy()
-    keep[inside] = valid[rows[inside], cols[inside]]
-    return features if keep.all() else features.subset(keep)
 
 
 def extract_patch(extractor: FeatureExtractor, patch: RasterPatch,
@@ -139,12 +128,12 @@ class SiftExtractor:
 
 
 def load_extractor(name: str, threads: int = 0,
-                   scales: Sequence[float] = (1.0,)) -> FeatureExtractor:
+                   scales: Sequence[float] = SINGLE_SCALE) -> FeatureExtractor:
     """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
     with ``threads`` (0: all cores) and multi-scale ``scales`` (``models.multiscale``; SIFT
     has its own scale space, so it takes none: ``ValueError``)."""
     if name.lower() == "sift":
-        if tuple(scales) != (1.0,):
+        if tuple(scales) != SINGLE_SCALE:
             raise ValueError("extract scales apply to LLFE models only, not to 'sift'")
         return SiftExtractor()
     from models.runtime import load_model

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography, jacobian
 from models.match import match_features
+from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
@@ -229,7 +230,7 @@ def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
 
 
 def onnx_masked_extractors(path: Path, max_keypoints: int,
-                           scales: Sequence[float] = (1.0,),
+                           scales: Sequence[float] = SINGLE_SCALE,
                            ) -> tuple[MaskedExtractor, MaskedExtractor]:
     """``onnx_masked_extractor`` and the same model keeping its dense map
     (``Features.dense``, for the subpixel step of the refinement), sharing one session;

@@ -26,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from models.multiscale import SINGLE_SCALE
 from service.api import create_app
 from service.commands import add_extract_scales
 from service.settings import Settings
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        for name, scales in ((args.model, args.extract_scales), ("sift", (1.0,))):
+        for name, scales in ((args.model, args.extract_scales), ("sift", SINGLE_SCALE)):
             out = bench(load_extractor(name, scales=scales), args.reference, args.requests,
                         not args.no_heading, Path(tmp))
             print(json.dumps({**out, "extract_scales": list(scales)}), flush=True)

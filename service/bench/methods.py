@@ -27,8 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ModelError
+from models.keypoints import keep_valid as on_valid
 from models.match import MatchConfig, Matches, match_features
-from models.multiscale import scales_label
+from models.multiscale import SINGLE_SCALE, scales_label
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
@@ -76,11 +77,7 @@ def eroded(valid: NDArray[np.bool_] | None, px: int = MASK_ERODE_PX) -> NDArray[
 def keep_valid(feats: Features, valid: NDArray[np.bool_] | None) -> Features:
     """Drop keypoints on or near invalid pixels (for extractors without a mask input)."""
     mask = eroded(valid)
-    if mask is None or len(feats) == 0:
-        return feats
-    col = np.clip(np.floor(feats.xy[:, 0]).astype(np.intp), 0, mask.shape[1] - 1)
-    row = np.clip(np.floor(feats.xy[:, 1]).astype(np.intp), 0, mask.shape[0] - 1)
-    return feats.subset(mask[row, col])
+    return feats if mask is None else on_valid(feats, mask)
 
 
 def binary_to_float(desc: NDArray[np.uint8], nbits: int) -> NDArray[np.float32]:
@@ -190,13 +187,13 @@ class LLFEMethod(SharedMatcher):
 
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
-                 threads: int | None = None, scales: Sequence[float] = (1.0,),
+                 threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
                  ) -> tuple[list[Method], list[Skipped]]:
     """Registered models whose weights exist and load, plus extra ONNX files; with
     multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
-    tag = "" if tuple(scales) == (1.0,) else f"@{scales_label(scales)}"
+    tag = "" if tuple(scales) == SINGLE_SCALE else f"@{scales_label(scales)}"
     for name in names:
         spec = MODELS[name]
         if not spec.path.is_file():
@@ -228,7 +225,7 @@ def known_method_names() -> tuple[str, ...]:
 
 
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
-                  threads: int | None = None, scales: Sequence[float] = (1.0,),
+                  threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
                   ) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 

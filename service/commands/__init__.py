@@ -2,7 +2,7 @@
 
 import argparse
 
-from models.multiscale import SCALE_PRESETS, parse_scales
+from models.multiscale import SCALE_PRESETS, SINGLE_SCALE, parse_scales
 
 
 def scales_arg(text: str) -> tuple[float, ...]:
@@ -14,7 +14,7 @@ def scales_arg(text: str) -> tuple[float, ...]:
 
 
 def add_extract_scales(p: argparse.ArgumentParser,
-                       default: tuple[float, ...] | None = (1.0,)) -> None:
+                       default: tuple[float, ...] | None = SINGLE_SCALE) -> None:
     """The ``--extract-scales`` option (``models.multiscale``), shared by the commands."""
     p.add_argument("--extract-scales", type=scales_arg, default=default, metavar="SCALES",
                    help="run the network on resized copies and merge the keypoints: a preset "
