@@ -32,6 +32,7 @@ from models.multiscale import (
 )
 from models.preprocess import DEFAULT_PERCENTILES, normalize
 from models.registry import MODELS
+from models.tta import NO_TTA, TTA_KEY, average_heatmap, check_tta
 from models.types import DenseDescriptors, Features
 
 log = logging.getLogger(__name__)
@@ -56,12 +57,13 @@ class LLFEModel:
 
     def __init__(self, session: ort.InferenceSession, name: str, sha256: str,
                  detector: DetectorConfig | None = None,
-                 scales: Sequence[float] = SINGLE_SCALE) -> None:
+                 scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA) -> None:
         self._session = session
         self.name = name
         self.sha256 = sha256
         self.detector = detector or DetectorConfig()
         self.scales = check_scales(scales)
+        self.heatmap_tta = check_tta(heatmap_tta)
         self._input = session.get_inputs()[0].name
         desc, _ = self.dense(np.zeros((MIN_SIDE_PX, MIN_SIDE_PX), np.float32))
         self.descriptor_dim = int(desc.shape[0])
@@ -69,13 +71,15 @@ class LLFEModel:
 
     @property
     def preprocessing(self) -> dict[str, object]:
-        """Settings that change the features: part of any feature-cache key (``scales`` only
-        when not the single-scale default, so single-scale caches keep their key)."""
+        """Settings that change the features: part of any feature-cache key (``scales`` and
+        ``heatmap_tta`` only when not their defaults, so older caches keep their key)."""
         out: dict[str, object] = {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
                                   "detector": asdict(self.detector),
                                   "pad_multiple": PAD_MULTIPLE}
         if self.scales != SINGLE_SCALE:
             out["scales"] = list(self.scales)
+        if self.heatmap_tta != NO_TTA:
+            out[TTA_KEY] = self.heatmap_tta
         return out
 
     def dense(self, image01: NDArray[np.float32]) -> tuple[NDArray[np.float32],
@@ -167,6 +171,7 @@ class LLFEModel:
             inside = np.ones((height, width), bool) if valid is None else valid
             valid = np.pad(inside, ((0, pad_y), (0, pad_x)), constant_values=False)
         desc, heat = self.dense(image01)
+        heat = average_heatmap(lambda img: self.dense(img)[1], image01, heat, self.heatmap_tta)
         f = detect(desc, heat, config, valid)
         dense = None
         if keep_dense:  # the map of the padded image: its own size keeps the scale exact
@@ -229,14 +234,17 @@ def _session(path: Path, threads: int | None) -> ort.InferenceSession:
 
 def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None = None,
                threads: int | None = None, detector: DetectorConfig | None = None,
-               scales: Sequence[float] = SINGLE_SCALE) -> LLFEModel:
+               scales: Sequence[float] = SINGLE_SCALE,
+               heatmap_tta: int = NO_TTA) -> LLFEModel:
     """Load a shipped model by name, or an ONNX file by path, after checking its sha256.
 
     A registry name is checked against the registry's sha256; a path is checked against
     ``expected_sha256`` when given. ``scales`` (``models.multiscale``) are the model's
-    default extraction scales; invalid ones raise ``ValueError`` before anything is read.
+    default extraction scales and ``heatmap_tta`` its heatmap augmentation
+    (``models.tta``); invalid ones raise ``ValueError`` before anything is read.
     """
     scales = check_scales(scales)
+    heatmap_tta = check_tta(heatmap_tta)
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
         path, name = spec.path, spec.name
@@ -256,4 +264,4 @@ def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None =
             f"sha256 of {path} is {digest}, expected {expected}: the file is corrupt or "
             "was replaced")
     log.info("loading %s (%s) sha256=%s", name, path, digest[:12])
-    return LLFEModel(_session(path, threads), name, digest, detector, scales)
+    return LLFEModel(_session(path, threads), name, digest, detector, scales, heatmap_tta)

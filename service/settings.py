@@ -13,6 +13,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.multiscale import parse_scales
 from models.rotation import rotation_hypotheses
+from models.tta import check_tta
 
 
 class Settings(BaseSettings):
@@ -69,6 +70,12 @@ class Settings(BaseSettings):
         description="multi-scale extraction (models.multiscale): a preset (single, multi, fine) "
                     "or comma-separated factors; frames and caches alike, so it must be what "
                     "`irfix index --extract-scales` used (LLFE models only)")
+    heatmap_tta: int = Field(
+        default=1,
+        description="frames only: average the detector heatmap over this many flipped / "
+                    "transposed copies (models.tta; 1: off; each copy costs one more network "
+                    "pass); independent of the caches' `irfix index --heatmap-tta`, which is "
+                    "free at query time (LLFE models only)")
     subpixel: bool = Field(
         default=True,
         description="in each refinement pass, move the matched frame keypoints to the peak of "
@@ -104,6 +111,11 @@ class Settings(BaseSettings):
     def _valid_scales(cls, v: str) -> str:
         parse_scales(v)  # raises ValueError naming the problem
         return v
+
+    @field_validator("heatmap_tta")
+    @classmethod
+    def _valid_tta(cls, v: int) -> int:
+        return check_tta(v)  # raises ValueError naming the choices
 
     @field_validator("rotation_step_deg")
     @classmethod

@@ -67,6 +67,24 @@ def test_extract_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.n
     assert not (tmp_path / "b.npz").exists()
 
 
+def test_heatmap_tta_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
+                            tmp_path: Path) -> None:
+    plain, tta = tmp_path / "p.npz", tmp_path / "t.npz"
+    for out, n in ((plain, "1"), (tta, "4")):
+        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "300", "--out", str(out),
+                  "--heatmap-tta", n)
+        assert r.returncode == 0, r.stderr
+    assert not np.allclose(np.load(plain)["x"], np.load(tta)["x"])  # keypoints moved
+    bad = irfix("extract", str(aerial_pair[1]), "--out", str(tmp_path / "b.npz"),
+                "--heatmap-tta", "3")
+    assert bad.returncode == 2 and "--heatmap-tta" in bad.stderr and "choose from" in bad.stderr
+    assert not (tmp_path / "b.npz").exists()
+    r = irfix("index", str(tmp_path / "ref.tif"), "--cache", str(tmp_path / "c"), "--model",
+              "sift", "--heatmap-tta", "8")
+    assert r.returncode == 2 and "LLFE models only" in r.stderr
+    assert not (tmp_path / "c").exists()
+
+
 def test_match_recovers_known_homography(weights: str,
                                          aerial_pair: tuple[Path, Path, np.ndarray]) -> None:
     ref, frame, H = aerial_pair

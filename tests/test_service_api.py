@@ -252,6 +252,24 @@ def test_extract_scales_setting_is_checked(world: dict[str, Any], tmp_path: Path
         pass
 
 
+def test_heatmap_tta_setting_is_checked(world: dict[str, Any], tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    from pydantic import ValidationError
+
+    from service.errors import ConfigurationError
+
+    monkeypatch.setenv("IRFIX_HEATMAP_TTA", "4")
+    assert Settings().heatmap_tta == 4
+    monkeypatch.delenv("IRFIX_HEATMAP_TTA")
+    with pytest.raises(ValidationError, match=r"one of \[1, 2, 4, 8\]"):
+        Settings(heatmap_tta=3)
+    settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
+                        heatmap_tta=2)
+    with pytest.raises(ConfigurationError, match="LLFE models only"), \
+            TestClient(create_app(settings)):
+        pass
+
+
 def test_restart_resumes_an_unfinished_job(world: dict[str, Any], tmp_path: Path) -> None:
     db = tmp_path / "db.sqlite"
     frames = path_frames(world, 3)

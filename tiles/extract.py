@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from models.keypoints import keep_valid
 from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize
+from models.tta import NO_TTA
 from models.types import Features
 from tiles.raster import RasterPatch
 
@@ -127,16 +128,20 @@ class SiftExtractor:
         return Features(xy[order], scores[order].astype(np.float32), desc[order], (w, h))
 
 
-def load_extractor(name: str, threads: int = 0,
-                   scales: Sequence[float] = SINGLE_SCALE) -> FeatureExtractor:
+def load_extractor(name: str, threads: int = 0, scales: Sequence[float] = SINGLE_SCALE,
+                   heatmap_tta: int = NO_TTA) -> FeatureExtractor:
     """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
-    with ``threads`` (0: all cores) and multi-scale ``scales`` (``models.multiscale``; SIFT
-    has its own scale space, so it takes none: ``ValueError``)."""
+    with ``threads`` (0: all cores), multi-scale ``scales`` (``models.multiscale``) and
+    ``heatmap_tta`` (``models.tta``). SIFT has its own scale space and no heatmap, so it
+    takes neither: ``ValueError``."""
     if name.lower() == "sift":
         if tuple(scales) != SINGLE_SCALE:
             raise ValueError("extract scales apply to LLFE models only, not to 'sift'")
+        if heatmap_tta != NO_TTA:
+            raise ValueError("heatmap TTA applies to LLFE models only, not to 'sift'")
         return SiftExtractor()
     from models.runtime import load_model
 
-    model: FeatureExtractor = load_model(name, threads=threads or None, scales=scales)
+    model: FeatureExtractor = load_model(name, threads=threads or None, scales=scales,
+                                         heatmap_tta=heatmap_tta)
     return model

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from models.tta import comparable_preprocessing
 from models.types import Features
 from tiles.errors import CacheError, IncompleteCacheError, StaleCacheError
 from tiles.grid import Bounds, TileGrid, TileKey, pixel_to_map
@@ -357,7 +358,10 @@ def check_fresh(manifest: Manifest, *, model_sha256: str | None = None,
     if preprocessing is not None:
         stored = manifest.preprocessing.get("extractor")
         current = json.loads(json.dumps(dict(preprocessing), default=str))
-        if stored != current:
+        # the heatmap augmentation only moves keypoints: a cache indexed with it serves
+        # frames extracted without it (models.tta)
+        if not isinstance(stored, Mapping) or (comparable_preprocessing(stored)
+                                               != comparable_preprocessing(current)):
             raise StaleCacheError(f"cache preprocessing {stored} differs from {current}")
     ref = manifest.reference
     if check_reference and ref.size_bytes is not None:

@@ -230,14 +230,14 @@ def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
 
 
 def onnx_masked_extractors(path: Path, max_keypoints: int,
-                           scales: Sequence[float] = SINGLE_SCALE,
+                           scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = 1,
                            ) -> tuple[MaskedExtractor, MaskedExtractor]:
     """``onnx_masked_extractor`` and the same model keeping its dense map
     (``Features.dense``, for the subpixel step of the refinement), sharing one session;
-    ``scales`` as in ``models.multiscale``."""
+    ``scales`` as in ``models.multiscale``, ``heatmap_tta`` as in ``models.tta``."""
     from models.runtime import load_model
 
-    model = load_model(str(path), scales=scales)
+    model = load_model(str(path), scales=scales, heatmap_tta=heatmap_tta)
 
     def plain(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=max_keypoints)

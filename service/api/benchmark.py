@@ -2,6 +2,7 @@
 
     python -m service.api.benchmark [--model llfe-fast|X.onnx] [--requests 20]
         [--reference ../shared/data/geotiff/rasterio/cogeo.tif] [--extract-scales multi]
+        [--heatmap-tta N] [--index-heatmap-tta N]
 
 Indexes the reference (512 px tiles, 64 px overlap: a 1024² raster is a 3×3 grid) once with
 the LLFE model and once with SIFT, serves each with uvicorn on loopback, and sends a
@@ -27,8 +28,9 @@ import cv2
 import numpy as np
 
 from models.multiscale import SINGLE_SCALE
+from models.tta import NO_TTA, TTA_CHOICES
 from service.api import create_app
-from service.commands import add_extract_scales
+from service.commands import add_extract_scales, add_heatmap_tta
 from service.settings import Settings
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import map_to_lonlat, parse_crs
@@ -53,12 +55,15 @@ def _serve(app: Any) -> tuple[Any, threading.Thread, socket.socket, str]:
 
 
 def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: bool,
-          work: Path) -> dict[str, Any]:
+          work: Path, index_extractor: FeatureExtractor | None = None) -> dict[str, Any]:
+    """Latency of ``extractor``'s frames against a cache built by ``index_extractor``
+    (default: the same extractor)."""
     import httpx
 
     cache = work / f"cache-{extractor.name}"
     t0 = time.perf_counter()
-    report = build_index(reference, cache, extractor, IndexSettings(tile_px=512, overlap_px=64))
+    report = build_index(reference, cache, index_extractor or extractor,
+                         IndexSettings(tile_px=512, overlap_px=64))
     index_s = time.perf_counter() - t0
     grid = report.manifest.grid
     f = grid.frame
@@ -119,15 +124,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-heading", action="store_true",
                    help="omit heading_deg: the engine tries up to 8 rotations")
     add_extract_scales(p)  # the model's (index and frames); SIFT always runs as it is
+    add_heatmap_tta(p)  # the model's frames
+    p.add_argument("--index-heatmap-tta", type=int, choices=TTA_CHOICES, default=NO_TTA,
+                   metavar="N", help="the model's tiles (models.tta; default 1 = off)")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        for name, scales in ((args.model, args.extract_scales), ("sift", SINGLE_SCALE)):
-            out = bench(load_extractor(name, scales=scales), args.reference, args.requests,
-                        not args.no_heading, Path(tmp))
-            print(json.dumps({**out, "extract_scales": list(scales)}), flush=True)
+        runs = ((args.model, args.extract_scales, args.heatmap_tta, args.index_heatmap_tta),
+                ("sift", SINGLE_SCALE, NO_TTA, NO_TTA))
+        for name, scales, tta, index_tta in runs:
+            index = None if index_tta == tta else load_extractor(name, scales=scales,
+                                                                  heatmap_tta=index_tta)
+            out = bench(load_extractor(name, scales=scales, heatmap_tta=tta), args.reference,
+                        args.requests, not args.no_heading, Path(tmp), index)
+            print(json.dumps({**out, "extract_scales": list(scales), "heatmap_tta": tta,
+                              "index_heatmap_tta": index_tta}), flush=True)
     return 0
 
 

@@ -60,7 +60,8 @@ class ServiceContext:
         self.config = engine_config(s)
         self._slots = threading.Semaphore(s.concurrency)
         try:
-            self.extractor = extractor or load_extractor(s.model, s.threads, s.scales)
+            self.extractor = extractor or load_extractor(s.model, s.threads, s.scales,
+                                                         s.heatmap_tta)
         except ValueError as exc:
             raise ConfigurationError(f"model {s.model!r}: {exc}") from exc
         names: set[str] = set()

@@ -33,6 +33,7 @@ from models.multiscale import SINGLE_SCALE, scales_label
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
+from models.tta import NO_TTA
 from models.types import Features
 
 log = logging.getLogger(__name__)
@@ -188,20 +189,22 @@ class LLFEMethod(SharedMatcher):
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
                  threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                 ) -> tuple[list[Method], list[Skipped]]:
+                 heatmap_tta: int = NO_TTA) -> tuple[list[Method], list[Skipped]]:
     """Registered models whose weights exist and load, plus extra ONNX files; with
-    multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``."""
+    multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``, with
+    ``heatmap_tta`` (``models.tta``) in ``+tta<n>``."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
     tag = "" if tuple(scales) == SINGLE_SCALE else f"@{scales_label(scales)}"
+    tag += "" if heatmap_tta == NO_TTA else f"+tta{heatmap_tta}"
     for name in names:
         spec = MODELS[name]
         if not spec.path.is_file():
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            methods.append(LLFEMethod(name + tag, load_model(name, threads=threads,
-                                                             scales=scales)))
+            methods.append(LLFEMethod(name + tag, load_model(
+                name, threads=threads, scales=scales, heatmap_tta=heatmap_tta)))
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
@@ -210,8 +213,8 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
         while label in used:
             label += "'"
         try:
-            methods.append(LLFEMethod(label, load_model(str(path), threads=threads,
-                                                        scales=scales)))
+            methods.append(LLFEMethod(label, load_model(
+                str(path), threads=threads, scales=scales, heatmap_tta=heatmap_tta)))
             used.add(label)
         except ModelError as exc:
             skipped.append(Skipped(label, f"cannot load {path}: {exc}"))
@@ -226,7 +229,7 @@ def known_method_names() -> tuple[str, ...]:
 
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
                   threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                  ) -> tuple[list[Method], list[Skipped]]:
+                  heatmap_tta: int = NO_TTA) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 
     "llfe" means every registered model plus the ``--model`` files. Peers that are not
@@ -242,7 +245,7 @@ def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] =
     skipped: list[Skipped] = []
     llfe_names = [n for n in MODELS if n in names or "llfe" in names]
     if llfe_names or model_paths:
-        m, s = llfe_methods(llfe_names, model_paths, threads, scales)
+        m, s = llfe_methods(llfe_names, model_paths, threads, scales, heatmap_tta)
         methods += m
         skipped += s
     for n in OPENCV_METHODS:

@@ -3,6 +3,7 @@
 import argparse
 
 from models.multiscale import SCALE_PRESETS, SINGLE_SCALE, parse_scales
+from models.tta import NO_TTA, TTA_CHOICES
 
 
 def scales_arg(text: str) -> tuple[float, ...]:
@@ -20,3 +21,12 @@ def add_extract_scales(p: argparse.ArgumentParser,
                    help="run the network on resized copies and merge the keypoints: a preset "
                         f"({', '.join(SCALE_PRESETS)}) or factors such as 1.41,1,0.71 "
                         "(default: single; multi costs about 3× the time, docs/BENCHMARKS.md)")
+
+
+def add_heatmap_tta(p: argparse.ArgumentParser, default: int | None = NO_TTA) -> None:
+    """The ``--heatmap-tta`` option (``models.tta``), shared by the commands."""
+    p.add_argument("--heatmap-tta", type=int, choices=TTA_CHOICES, default=default,
+                   metavar="N",
+                   help="average the detector heatmap over N flipped/transposed copies "
+                        f"({', '.join(map(str, TTA_CHOICES))}; default 1 = off); each copy "
+                        "costs one more network pass (docs/BENCHMARKS.md, session 9)")

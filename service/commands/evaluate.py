@@ -16,7 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from models.multiscale import scales_label
+from models.multiscale import SINGLE_SCALE, scales_label
+from models.tta import TTA_CHOICES
 from models.registry import MODELS
 from service.commands import scales_arg
 
@@ -67,6 +68,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model with multi-scale extraction "
                         "(models.multiscale): a preset (single, multi, fine) or comma-separated "
                         "factors such as 1.41,1,0.71; one row per value")
+    p.add_argument("--heatmap-tta", nargs="+", type=int, choices=TTA_CHOICES[1:], default=[],
+                   metavar="N",
+                   help="also score each trained model with its heatmap averaged over N "
+                        "flipped/transposed copies (models.tta), at single scale and at every "
+                        "--extract-scales value; one row per combination")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -106,6 +112,11 @@ def _methods(args: argparse.Namespace, tmp: Path,
             if args.refine:  # multi-scale features keep no dense map: no subpixel row
                 rotation[f"{row_name} + refinement"] = SearchRow(row_name, multi, (0.0,),
                                                                  refine=True)
+        for scales in [SINGLE_SCALE, *args.extract_scales]:
+            for tta in args.heatmap_tta:
+                label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"
+                methods[f"{name}{label} tta {tta}"] = unmasked(
+                    onnx_masked_extractors(path, args.max_keypoints, scales, tta)[0])
         rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
             rows[" + rotation search"] = SearchRow(name, masked)

@@ -12,7 +12,7 @@ import numpy as np
 
 from models.errors import ModelError
 from models.registry import DEFAULT_MODEL
-from service.commands import add_extract_scales
+from service.commands import add_extract_scales, add_heatmap_tta
 from service.imageio import ImageReadError, read_image
 
 
@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--max-keypoints", type=int, default=2048)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
     add_extract_scales(p)
+    add_heatmap_tta(p)
     p.set_defaults(handler=run)
 
 
@@ -35,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         image = read_image(args.image)
-        model = load_model(args.model, scales=args.extract_scales)
+        model = load_model(args.model, scales=args.extract_scales,
+                           heatmap_tta=args.heatmap_tta)
         t0 = time.perf_counter()
         feats = model.extract(image, max_keypoints=args.max_keypoints)
         elapsed = (time.perf_counter() - t0) * 1000

@@ -13,7 +13,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from models.multiscale import scales_label
-from service.commands import add_extract_scales
+from models.tta import NO_TTA, TTA_KEY
+from service.commands import add_extract_scales, add_heatmap_tta
 from tiles.errors import TilesError
 from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
 from tiles.index import IndexProgress, IndexReport, IndexSettings, build_index
@@ -46,6 +47,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--max-keypoints", type=int, default=2048, metavar="N",
                    help="keypoints per tile (default 2048)")
     add_extract_scales(p)
+    add_heatmap_tta(p)  # tiles only: the service's frames need not use it
     p.add_argument("--checksum", action="store_true",
                    help="identify the reference by sha256 instead of path + size + mtime")
     p.set_defaults(handler=run)
@@ -64,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
             extraction=ExtractionSettings(max_keypoints=args.max_keypoints),
             checksum=args.checksum)
         _check_settings(settings)
-        extractor = load_extractor(args.model, scales=args.extract_scales)
+        extractor = load_extractor(args.model, scales=args.extract_scales,
+                                   heatmap_tta=args.heatmap_tta)
         report = _build(args.reference, args.cache, extractor, settings)
     except TilesError as exc:
         return _fail(str(exc))
@@ -156,7 +159,7 @@ def format_info(info: CacheInfo) -> str:
         f"keypoints:  {s.keypoints}",
         f"size:       {_human_bytes(s.size_bytes)}",
         f"model:      {m.model.name} sha256 {m.model.sha256}, extract scales "
-        f"{_scales(m.preprocessing)}",
+        f"{_scales(m.preprocessing)}, heatmap TTA {_tta(m.preprocessing)}",
         f"schema:     {m.schema_version}, created {m.created_utc}",
     ]
     return "\n".join(lines)
@@ -169,6 +172,13 @@ def _scales(preprocessing: Mapping[str, object]) -> str:
     if not isinstance(scales, list):
         return "single"
     return scales_label([float(v) for v in scales])
+
+
+def _tta(preprocessing: Mapping[str, object]) -> int:
+    """The heatmap augmentation the tiles were extracted with (1: none; models.tta)."""
+    extractor = preprocessing.get("extractor")
+    n = extractor.get(TTA_KEY) if isinstance(extractor, Mapping) else None
+    return n if isinstance(n, int) else NO_TTA
 
 
 def _short_crs(crs: str) -> str:

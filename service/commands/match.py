@@ -15,7 +15,7 @@ from models.errors import ModelError
 from models.homography import HomographyConfig
 from models.registry import DEFAULT_MODEL
 from models.types import Features
-from service.commands import add_extract_scales
+from service.commands import add_extract_scales, add_heatmap_tta
 from service.imageio import ImageReadError, read_image
 
 
@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
     add_extract_scales(p)
+    add_heatmap_tta(p)
     p.add_argument("--rotation-step", type=int, default=0, metavar="DEG",
                    help="frame heading unknown: also try the frame turned by multiples of DEG "
                         "(e.g. 45; must divide 360) and keep the hypothesis with the most "
@@ -63,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         reference = read_image(args.reference)
         frame = read_image(args.frame)
-        model = load_model(args.model, scales=args.extract_scales)
+        model = load_model(args.model, scales=args.extract_scales,
+                           heatmap_tta=args.heatmap_tta)
     except (ImageReadError, ModelError) as exc:
         print(f"irfix match: error: {exc}", file=sys.stderr)
         return 2
