@@ -144,9 +144,8 @@ def test_heatmap_tta_places_keypoints_better_on_real_held_out_pairs(
         model: LLFEModel, model8: LLFEModel, shared_data: Path) -> None:
     """Held-out NAIP pairs under known homographies: the averaged heatmap's keypoints match
     within 1 px more often (measured 0.52 → 0.62 on 20 pairs, docs/BENCHMARKS.md session 9)."""
-    from training.evaluate import eval_pairs, score_pair
-
     from models.homography import HomographyConfig
+    from training.evaluate import eval_pairs, score_pair
 
     mma1: dict[int, list[float]] = {1: [], 8: []}
     pairs = [p for p in eval_pairs(shared_data, 8) if p.suite == "naip-rgb"]

@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from models.multiscale import SINGLE_SCALE, scales_label
-from models.tta import TTA_CHOICES
 from models.registry import MODELS
+from models.tta import TTA_CHOICES
 from service.commands import scales_arg
 
 if TYPE_CHECKING:
