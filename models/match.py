@@ -1,4 +1,13 @@
-"""Descriptor matching: mutual nearest neighbours on cosine similarity, optional ratio test."""
+"""Descriptor matching: mutual nearest neighbours on cosine similarity, optional ratio test.
+
+The ratio test compares the best similarity with the second best, and the mutual check asks
+that the best reference keypoint's best query be the query itself. A keypoint detected twice
+at one place (by two scales of ``models.multiscale``, or SIFT at two orientations) fails
+both: its twin is its rival, and the reverse nearest neighbour may be the query's twin. With
+``duplicate_radius_px`` > 0, keypoints closer than that count as one place: the second best
+is taken only among reference keypoints farther than that from the best, and the mutual
+check accepts a reverse nearest neighbour within that distance of the query.
+"""
 
 from __future__ import annotations
 
@@ -12,12 +21,14 @@ from models.types import Features
 
 @dataclass(frozen=True)
 class MatchConfig:
-    """Matching settings. ``ratio`` ≥ 1 disables the ratio test."""
+    """Matching settings. ``ratio`` ≥ 1 disables the ratio test; ``duplicate_radius_px`` > 0
+    treats keypoints that close (image px) as one place (see the module docstring)."""
 
     mutual: bool = True
     ratio: float = 0.95
     min_similarity: float = 0.0
     chunk: int = 4096
+    duplicate_radius_px: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -39,12 +50,18 @@ class Matches:
 
 
 def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
+          b_xy: NDArray[np.float32] | None = None, radius_px: float = 0.0,
           ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]:
     """One chunked pass over the similarity matrix a @ b.T.
 
     Returns, per row of ``a``, the best column, its similarity and the second-best similarity
-    (−inf when b has one row), and per column of ``b`` its best row (for the mutual check).
+    (−inf when b has no other candidate), and per column of ``b`` its best row (for the
+    mutual check). With ``b_xy`` (M, 2) and ``radius_px`` > 0 the second best excludes the
+    columns within ``radius_px`` of the best column's position.
     """
+    spatial = b_xy is not None and radius_px > 0
+    if spatial:  # a (chunk, M) distance mask per chunk: keep it to ~16 M entries
+        chunk = max(1, min(chunk, (1 << 24) // max(len(b), 1)))
     n, m = len(a), len(b)
     best = np.zeros(n, np.intp)
     s1 = np.empty(n, np.float32)
@@ -57,7 +74,10 @@ def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
         j = np.argmax(sims, axis=1)
         top = sims[rows, j]
         best[start:start + len(rows)], s1[start:start + len(rows)] = j, top
-        if m > 1:
+        if spatial and b_xy is not None:
+            d2 = ((b_xy[j][:, None, :] - b_xy[None, :, :]) ** 2).sum(axis=2)
+            s2[start:start + len(rows)] = np.where(d2 > radius_px ** 2, sims, -np.inf).max(axis=1)
+        elif m > 1:
             sims[rows, j] = -np.inf
             s2[start:start + len(rows)] = sims.max(axis=1)
             sims[rows, j] = top
@@ -77,7 +97,9 @@ def match_features(query: Features, reference: Features,
         return Matches(empty, empty, np.zeros(0, np.float32))
     a = query.descriptors.astype(np.float32, copy=False)
     b = reference.descriptors.astype(np.float32, copy=False)
-    nn01, s1, s2, nn10 = _scan(a, b, config.chunk)
+    radius = config.duplicate_radius_px
+    nn01, s1, s2, nn10 = _scan(a, b, config.chunk, reference.xy.astype(np.float32),
+                               radius if config.ratio < 1.0 else 0.0)
     keep = s1 >= config.min_similarity
     if config.ratio < 1.0:
         # ratio test on cosine distances: d1 < ratio · d2 with d = sqrt(2 − 2s)
@@ -85,6 +107,11 @@ def match_features(query: Features, reference: Features,
         d2 = np.sqrt(np.maximum(2 - 2 * s2, 0))
         keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
     if config.mutual:
-        keep &= nn10[nn01] == np.arange(len(a))
+        back = nn10[nn01]
+        mutual = back == np.arange(len(a))
+        if radius > 0:  # the reverse nearest neighbour may be the query's twin
+            gap = np.linalg.norm(query.xy[back] - query.xy, axis=1)
+            mutual |= gap <= radius
+        keep &= mutual
     idx0 = np.nonzero(keep)[0]
     return Matches(idx0, nn01[idx0], s1[idx0].astype(np.float32))

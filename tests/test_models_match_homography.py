@@ -32,6 +32,39 @@ def test_ratio_test_drops_ambiguous() -> None:
     assert len(match_features(a, dup, MatchConfig(ratio=1.0, mutual=False))) == 50
 
 
+def _twins(f: Features, seed: int, shift_px: float = 0.7, noise: float = 0.01) -> Features:
+    """Every keypoint detected twice: a twin ``shift_px`` away with a slightly different
+    descriptor (what two scales of one image give)."""
+    rng = np.random.default_rng(seed)
+    d2 = f.descriptors + noise * rng.normal(size=f.descriptors.shape).astype(np.float32)
+    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
+    return Features(np.r_[f.xy, f.xy + shift_px].astype(np.float32), np.r_[f.scores, f.scores],
+                    np.r_[f.descriptors, d2].astype(np.float32), f.image_size)
+
+
+def test_duplicate_radius_keeps_matches_that_twins_reject() -> None:
+    a = random_features(100, 0)
+    noisy = Features(a.xy, a.scores, a.descriptors + 0.05 * np.random.default_rng(9).normal(
+        size=a.descriptors.shape).astype(np.float32), a.image_size)
+    q, r = _twins(noisy, 1), _twins(a, 2)  # both sides have twins
+    plain = match_features(q, r)
+    spatial = match_features(q, r, MatchConfig(duplicate_radius_px=2.0))
+    assert len(plain) < 40  # the twin is the rival, and mutual checks cross
+    assert len(spatial) >= 100
+    same_place = np.linalg.norm(q.xy[spatial.index0] - r.xy[spatial.index1], axis=1) < 2.0
+    assert same_place.all()
+
+
+def test_duplicate_radius_still_rejects_a_rival_elsewhere() -> None:
+    """A near-identical descriptor farther than the radius stays a rival."""
+    a = random_features(60, 0)
+    far = Features(np.r_[a.xy, a.xy + 50], np.r_[a.scores, a.scores],
+                   np.r_[a.descriptors, a.descriptors], a.image_size)
+    assert len(match_features(a, far, MatchConfig(duplicate_radius_px=3.0))) == 0
+    near = Features(np.r_[a.xy, a.xy + 1], far.scores, far.descriptors, a.image_size)
+    assert len(match_features(a, near, MatchConfig(duplicate_radius_px=3.0))) == 60
+
+
 def brute_force(q: np.ndarray, r: np.ndarray, config: MatchConfig) -> np.ndarray:
     """Reference implementation on the full similarity matrix: (index0, index1) rows."""
     sims = q @ r.T

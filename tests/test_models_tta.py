@@ -162,3 +162,14 @@ def test_sift_takes_no_heatmap_tta() -> None:
 
     with pytest.raises(ValueError, match="LLFE models only"):
         load_extractor("sift", heatmap_tta=4)
+
+
+def test_benchmark_methods_carry_their_tta(model8: LLFEModel) -> None:
+    from service.bench.methods import build_methods
+
+    methods, _ = build_methods([DEFAULT_MODEL, "sift"], heatmap_tta=8)
+    names = {m.name: m for m in methods}
+    assert set(names) == {f"{DEFAULT_MODEL}+tta8", "sift"}
+    assert names[f"{DEFAULT_MODEL}+tta8"].model.heatmap_tta == 8  # type: ignore[attr-defined]
+    both, _ = build_methods([DEFAULT_MODEL], scales=(1.41, 1.0), heatmap_tta=4)
+    assert [m.name for m in both] == [f"{DEFAULT_MODEL}@multi+tta4"]

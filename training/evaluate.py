@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography, jacobian
-from models.match import match_features
+from models.match import MatchConfig, match_features
 from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
@@ -164,8 +164,8 @@ def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[n
 
 
 def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
-               hconfig: HomographyConfig) -> PairResult:
-    m = match_features(f1, f2)
+               hconfig: HomographyConfig, match_config: MatchConfig | None = None) -> PairResult:
+    m = match_features(f1, f2, match_config)
     return score_matches(f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64),
                          H, size, hconfig)
 
@@ -175,18 +175,20 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
                           rotations_deg: tuple[float, ...] = ROTATIONS_45,
                           scales: tuple[float, ...] = (1.0,), refine: bool = False,
                           refine_extract: MaskedExtractor | None = None,
-                          refine_config: RefineConfig | None = None) -> PairResult:
+                          refine_config: RefineConfig | None = None,
+                          match_config: MatchConfig | None = None) -> PairResult:
     """``score_pair`` with the first image matched under every hypothesis (scales ×
     rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
     choice), after the refinement pass when ``refine`` and it is accepted."""
     best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
-                           scales=scales)
+                           scales=scales, match_config=match_config)
     m = best.matches
     p1 = best.features.xy[m.index0].astype(np.float64)
     p2 = f2.xy[m.index1].astype(np.float64)
     if refine and best.homography.ok:
         second = refine_homography(refine_extract or extract, img1, f2, best.homography,
-                                   homography_config=hconfig, config=refine_config)
+                                   homography_config=hconfig, config=refine_config,
+                                   match_config=match_config)
         if second.accepted:
             p1, p2 = second.points0, second.points1
     return score_matches(p1, p2, H, size, hconfig)
@@ -263,13 +265,15 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
              hconfig: HomographyConfig | None = None,
              rotation_methods: dict[str, SearchRow] | None = None,
              stretch_threshold: float | None = None, split: str = "holdout",
+             match_config: MatchConfig | None = None,
              ) -> dict[str, dict[str, dict[str, float]]]:
     """{suite: {method: metrics}} over the held-out pairs (``split`` "holdout"), or over
     ``validation_pairs`` from the training cities (``split`` "validation").
 
     ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
     ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
-    much their homography stretches the image centre (``local_stretch``).
+    much their homography stretches the image centre (``local_stretch``). ``match_config``
+    is the matcher of every row (default ``MatchConfig()``).
     """
     hconfig = hconfig or HomographyConfig()
     per: dict[str, dict[str, list[PairResult]]] = {}
@@ -288,12 +292,12 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
         rows: dict[str, PairResult] = {}
         for name, extract in methods.items():
             f1, second[name] = extract(pair.img1), extract(pair.img2)
-            rows[name] = score_pair(f1, second[name], pair.H, size, hconfig)
+            rows[name] = score_pair(f1, second[name], pair.H, size, hconfig, match_config)
         for name, row in (rotation_methods or {}).items():
             rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,
                                                size, hconfig, row.rotations_deg, row.scales,
                                                row.refine, row.refine_extract,
-                                               row.refine_config)
+                                               row.refine_config, match_config)
         for suite in suites:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)

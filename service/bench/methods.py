@@ -103,8 +103,10 @@ class SharedMatcher:
 
 def with_ratios(methods: Sequence[Method], configs: Sequence[MatchConfig]) -> list[Method]:
     """Methods using the shared matcher, once per matcher config (same extractor, so the
-    features are computed once); with several configs the names get `` r=<ratio>``. Methods
-    with their own matcher (LightGlue) are kept once."""
+    features are computed once); with several configs the names get `` r=<ratio>`` (and
+    `` dup=<px>`` when some config has a ``duplicate_radius_px``). Methods with their own matcher
+    (LightGlue) are kept once."""
+    spatial = any(c.duplicate_radius_px > 0 for c in configs)
     out: list[Method] = []
     for m in methods:
         if not isinstance(m, SharedMatcher):
@@ -116,6 +118,8 @@ def with_ratios(methods: Sequence[Method], configs: Sequence[MatchConfig]) -> li
             clone.extractor = getattr(m, "extractor", m.name)  # type: ignore[attr-defined]
             if len(configs) > 1:
                 clone.name = f"{m.name} r={config.ratio:g}"
+                if spatial:
+                    clone.name += f" dup={config.duplicate_radius_px:g}"
             out.append(clone)
     return out
 

@@ -48,6 +48,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="ratio test(s) of the shared matcher (default: models.match.MatchConfig, "
                         "0.95; 1 disables it). Several values run each method once per value "
                         "on the same features (names get ' r=R')")
+    p.add_argument("--duplicate-radius", type=float, nargs="+", default=None, metavar="PX",
+                   help="the shared matcher treats keypoints closer than PX as one place in "
+                        "its ratio test and mutual check (models.match; 0: off); several "
+                        "values run each method once per value (names get ' dup=PX')")
     p.add_argument("--min-inliers", type=int, default=None,
                    help="RANSAC acceptance (default: models.homography.HomographyConfig, 15)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -115,6 +119,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _setup(args: argparse.Namespace, methods: Sequence[Any], homography: Any) -> str:
     ratios = args.ratio if args.ratio is not None else [0.95]
     ratio_text = " / ".join("no ratio test" if r >= 1 else f"ratio {r:g}" for r in ratios)
+    if args.duplicate_radius:
+        ratio_text += (", keypoints within " + " / ".join(f"{r:g}" for r in args.duplicate_radius)
+                       + " px as one place")
     lg = [m.name for m in methods if getattr(m, "lightglue", None) is not None]
     extra = f" ({', '.join(lg)}: LightGlue instead)" if lg else ""
     return (f"Matcher: mutual NN on cosine, {ratio_text}{extra}; RANSAC: USAC MAGSAC++ "
@@ -346,11 +353,14 @@ def run(args: argparse.Namespace) -> int:
         if not methods:
             return _err("no method can run: " + "; ".join(f"{s.name}: {s.reason}"
                                                           for s in skipped))
-        if args.ratio is not None:
+        if args.ratio is not None or args.duplicate_radius is not None:
             from models.match import MatchConfig
             from service.bench.methods import with_ratios
 
-            methods = with_ratios(methods, [MatchConfig(ratio=float(r)) for r in args.ratio])
+            methods = with_ratios(methods, [
+                MatchConfig(ratio=float(r), duplicate_radius_px=float(rr))
+                for r in (args.ratio or [MatchConfig.ratio])
+                for rr in (args.duplicate_radius or [MatchConfig.duplicate_radius_px])])
         log.warning("methods: %s", ", ".join(m.name for m in methods))
         if args.bench_command in ("matching", "custom", "all"):
             rc = _run_matching(args, methods, skipped, pairset, title, out_dir)

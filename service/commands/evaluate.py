@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model with its heatmap averaged over N "
                         "flipped/transposed copies (models.tta), at single scale and at every "
                         "--extract-scales value; one row per combination")
+    p.add_argument("--duplicate-radius", type=float, default=0.0, metavar="PX",
+                   help="every row's matcher treats keypoints closer than PX as one place in "
+                        "its ratio test and mutual check (models.match; default 0: off)")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -189,8 +192,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods, rotation = _methods(args, Path(tmp))
+        from models.match import MatchConfig
+
         results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
-                           stretch_threshold=args.stretch_split, split=args.split)
+                           stretch_threshold=args.stretch_split, split=args.split,
+                           match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius))
         sweep = {}
         if args.rotation_sweep > 0:
             plain = {m: fn for m, fn in methods.items() if "random" not in m}
