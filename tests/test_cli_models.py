@@ -75,6 +75,8 @@ def test_heatmap_tta_option(weights: str, aerial_pair: tuple[Path, Path, np.ndar
                   "--heatmap-tta", n)
         assert r.returncode == 0, r.stderr
     assert not np.allclose(np.load(plain)["x"], np.load(tta)["x"])  # keypoints moved
+    assert int(np.load(tta)["heatmap_tta"]) == 4 and int(np.load(plain)["heatmap_tta"]) == 1
+    assert list(np.load(tta)["extract_scales"]) == [1.0]  # the file says how it was made
     bad = irfix("extract", str(aerial_pair[1]), "--out", str(tmp_path / "b.npz"),
                 "--heatmap-tta", "3")
     assert bad.returncode == 2 and "--heatmap-tta" in bad.stderr and "choose from" in bad.stderr

@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         np.savez_compressed(tmp, x=feats.xy[:, 0], y=feats.xy[:, 1], scores=feats.scores,
                             descriptors=feats.descriptors,
                             image_size=np.array(feats.image_size), model=model.name,
-                            model_sha256=model.sha256)
+                            model_sha256=model.sha256, extract_scales=np.array(model.scales),
+                            heatmap_tta=model.heatmap_tta)
         tmp.replace(args.out)
     except OSError as exc:
         print(f"irfix extract: error: cannot write {args.out}: {exc}", file=sys.stderr)
