@@ -50,17 +50,16 @@ class Matches:
 
 
 def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
-          b_xy: NDArray[np.float32] | None = None, radius_px: float = 0.0,
+          b_xy: NDArray[np.floating] | None = None, radius_px: float = 0.0,
           ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]:
     """One chunked pass over the similarity matrix a @ b.T.
 
     Returns, per row of ``a``, the best column, its similarity and the second-best similarity
     (−inf when b has no other candidate), and per column of ``b`` its best row (for the
-    mutual check). With ``b_xy`` (M, 2) and ``radius_px`` > 0 the second best excludes the
-    columns within ``radius_px`` of the best column's position.
+    mutual check). With ``b_xy`` (M, 2) the second best excludes the columns within
+    ``radius_px`` of the best column's position.
     """
-    spatial = b_xy is not None and radius_px > 0
-    if spatial:  # a (chunk, M) distance mask per chunk: keep it to ~16 M entries
+    if b_xy is not None:  # a (chunk, M) distance mask per chunk: keep it to ~16 M entries
         chunk = max(1, min(chunk, (1 << 24) // max(len(b), 1)))
     n, m = len(a), len(b)
     best = np.zeros(n, np.intp)
@@ -74,7 +73,7 @@ def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
         j = np.argmax(sims, axis=1)
         top = sims[rows, j]
         best[start:start + len(rows)], s1[start:start + len(rows)] = j, top
-        if spatial and b_xy is not None:
+        if b_xy is not None:
             d2 = ((b_xy[j][:, None, :] - b_xy[None, :, :]) ** 2).sum(axis=2)
             s2[start:start + len(rows)] = np.where(d2 > radius_px ** 2, sims, -np.inf).max(axis=1)
         elif m > 1:
@@ -98,8 +97,8 @@ def match_features(query: Features, reference: Features,
     a = query.descriptors.astype(np.float32, copy=False)
     b = reference.descriptors.astype(np.float32, copy=False)
     radius = config.duplicate_radius_px
-    nn01, s1, s2, nn10 = _scan(a, b, config.chunk, reference.xy.astype(np.float32),
-                               radius if config.ratio < 1.0 else 0.0)
+    spatial = radius > 0 and config.ratio < 1.0  # only the ratio test needs the positions
+    nn01, s1, s2, nn10 = _scan(a, b, config.chunk, reference.xy if spatial else None, radius)
     keep = s1 >= config.min_similarity
     if config.ratio < 1.0:
         # ratio test on cosine distances: d1 < ratio · d2 with d = sqrt(2 − 2s)

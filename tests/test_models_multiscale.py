@@ -17,16 +17,15 @@ from models.multiscale import (
     scales_label,
     to_original,
 )
-from models.registry import DEFAULT_MODEL, MODELS
+from models.registry import DEFAULT_MODEL
 from models.runtime import LLFEModel, load_model
 from models.types import Features
+from tests.conftest import load_shipped
 
 
 @pytest.fixture(scope="module")
 def model() -> LLFEModel:
-    if not MODELS[DEFAULT_MODEL].path.exists():
-        pytest.skip("default model weights not shipped yet")
-    return load_model(DEFAULT_MODEL)
+    return load_shipped()
 
 
 def _features(xy: list[tuple[float, float]], scores: list[float],

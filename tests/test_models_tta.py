@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models.registry import DEFAULT_MODEL, MODELS
+from models.registry import DEFAULT_MODEL
 from models.runtime import LLFEModel, load_model
 from models.tta import (
     TTA_CHOICES,
@@ -16,20 +16,17 @@ from models.tta import (
     comparable_preprocessing,
     transforms,
 )
+from tests.conftest import load_shipped
 
 
 @pytest.fixture(scope="module")
 def model() -> LLFEModel:
-    if not MODELS[DEFAULT_MODEL].path.exists():
-        pytest.skip("default model weights not shipped yet")
-    return load_model(DEFAULT_MODEL)
+    return load_shipped()
 
 
 @pytest.fixture(scope="module")
 def model8() -> LLFEModel:
-    if not MODELS[DEFAULT_MODEL].path.exists():
-        pytest.skip("default model weights not shipped yet")
-    return load_model(DEFAULT_MODEL, heatmap_tta=8)
+    return load_shipped(heatmap_tta=8)
 
 
 @pytest.mark.parametrize("bad", [0, 3, 16, -1, True, 2.0, "8"])
@@ -110,7 +107,8 @@ def test_heatmap_tta_keeps_descriptors_and_shape_contract(model: LLFEModel,
     np.testing.assert_allclose(f8.descriptors,
                                sample_descriptors(f1.dense.values, f8.xy, f1.dense.scale),
                                atol=1e-5)
-    assert not np.allclose(f8.xy[:20], f1.xy[:20])  # the keypoints did move
+    gap = np.linalg.norm(f8.xy[:, None] - f1.xy[None], axis=2).min(axis=1)
+    assert np.mean(gap < 1e-3) < 0.5  # the keypoints did move
 
 
 def test_preprocessing_names_tta_but_caches_stay_compatible(model: LLFEModel,

@@ -26,6 +26,7 @@ from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
+from models.tta import NO_TTA
 from models.types import Features
 from tiles.extract import erode_mask
 from training.data import (
@@ -232,7 +233,7 @@ def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
 
 
 def onnx_masked_extractors(path: Path, max_keypoints: int,
-                           scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = 1,
+                           scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA,
                            ) -> tuple[MaskedExtractor, MaskedExtractor]:
     """``onnx_masked_extractor`` and the same model keeping its dense map
     (``Features.dense``, for the subpixel step of the refinement), sharing one session;

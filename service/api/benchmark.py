@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from models.multiscale import SINGLE_SCALE
-from models.tta import NO_TTA, TTA_CHOICES
+from models.tta import NO_TTA
 from service.api import create_app
 from service.commands import add_extract_scales, add_heatmap_tta
 from service.settings import Settings
@@ -124,9 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-heading", action="store_true",
                    help="omit heading_deg: the engine tries up to 8 rotations")
     add_extract_scales(p)  # the model's (index and frames); SIFT always runs as it is
-    add_heatmap_tta(p)  # the model's frames
-    p.add_argument("--index-heatmap-tta", type=int, choices=TTA_CHOICES, default=NO_TTA,
-                   metavar="N", help="the model's tiles (models.tta; default 1 = off)")
+    add_heatmap_tta(p, what="the model's frames: ")
+    add_heatmap_tta(p, flag="--index-heatmap-tta", what="the model's tiles: ")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)

@@ -23,10 +23,11 @@ def add_extract_scales(p: argparse.ArgumentParser,
                         "(default: single; multi costs about 3× the time, docs/BENCHMARKS.md)")
 
 
-def add_heatmap_tta(p: argparse.ArgumentParser, default: int | None = NO_TTA) -> None:
-    """The ``--heatmap-tta`` option (``models.tta``), shared by the commands."""
-    p.add_argument("--heatmap-tta", type=int, choices=TTA_CHOICES, default=default,
-                   metavar="N",
-                   help="average the detector heatmap over N flipped/transposed copies "
+def add_heatmap_tta(p: argparse.ArgumentParser, default: int | None = NO_TTA,
+                    flag: str = "--heatmap-tta", what: str = "") -> None:
+    """The ``--heatmap-tta`` option (``models.tta``), shared by the commands; ``flag`` and
+    ``what`` (e.g. "the tiles: ") name a second one."""
+    p.add_argument(flag, type=int, choices=TTA_CHOICES, default=default, metavar="N",
+                   help=f"{what}average the detector heatmap over N flipped/transposed copies "
                         f"({', '.join(map(str, TTA_CHOICES))}; default 1 = off); each copy "
                         "costs one more network pass (docs/BENCHMARKS.md, session 9)")

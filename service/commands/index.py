@@ -165,10 +165,15 @@ def format_info(info: CacheInfo) -> str:
     return "\n".join(lines)
 
 
+def _extractor_setting(preprocessing: Mapping[str, object], key: str) -> object:
+    """One setting of the extractor a cache was built with (None when not recorded)."""
+    extractor = preprocessing.get("extractor")
+    return extractor.get(key) if isinstance(extractor, Mapping) else None
+
+
 def _scales(preprocessing: Mapping[str, object]) -> str:
     """The extraction scales a cache was built with (what IRFIX_EXTRACT_SCALES must be)."""
-    extractor = preprocessing.get("extractor")
-    scales = extractor.get("scales") if isinstance(extractor, Mapping) else None
+    scales = _extractor_setting(preprocessing, "scales")
     if not isinstance(scales, list):
         return "single"
     return scales_label([float(v) for v in scales])
@@ -176,8 +181,7 @@ def _scales(preprocessing: Mapping[str, object]) -> str:
 
 def _tta(preprocessing: Mapping[str, object]) -> int:
     """The heatmap augmentation the tiles were extracted with (1: none; models.tta)."""
-    extractor = preprocessing.get("extractor")
-    n = extractor.get(TTA_KEY) if isinstance(extractor, Mapping) else None
+    n = _extractor_setting(preprocessing, TTA_KEY)
     return n if isinstance(n, int) else NO_TTA
 
 
