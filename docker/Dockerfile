@@ -23,7 +23,7 @@ WORKDIR /home/irfix
 ENV PYTHONUNBUFFERED=1 \
     IRFIX_DB=/data/irfix-service.sqlite \
     IRFIX_CACHES='["/caches/reference"]' \
-    IRFIX_MODEL=llfe-fast
+    IRFIX_MODEL=llfe-fast-fr
 VOLUME ["/data"]
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

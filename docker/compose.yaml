@@ -12,7 +12,7 @@ services:
     environment:
       IRFIX_CACHES: '["/caches/reference"]'
       IRFIX_DB: /data/irfix-service.sqlite
-      IRFIX_MODEL: llfe-fast
+      IRFIX_MODEL: llfe-fast-fr
       IRFIX_THREADS: "2"
       IRFIX_MAX_UPLOAD_BYTES: "33554432"
     volumes:

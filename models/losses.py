@@ -30,6 +30,14 @@ What we implemented, and why (the paper's equations are loose in places):
   the eq. 2 softargmax over the same window, their true position in I' (bilinear in
   ``corr``), the softargmax of S' over the window at that position; the loss is the mean
   distance between the two, in px. Gradients reach both heatmaps through the softargmax.
+* ``peak_reprojection_loss`` (not in the paper; session 10, trains ``llfe-fast-fr``'s
+  full-resolution detector head): ``reprojection_loss`` takes the softargmax of S' around
+  the carried point wherever S' peaks, so a heatmap blurred there scores well although
+  inference would not detect that point at all. Matching compares two *independent*
+  detections, so here the target is S′'s own NMS peak nearest the carried point, within
+  the NMS radius (chosen without gradient, then refined by the same softargmax); carried
+  points without one are counted (``miss``), not penalised. The loss follows what MMA@1
+  measures.
 """
 
 from __future__ import annotations
@@ -223,3 +231,71 @@ def reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
     if not errors:
         return s1.sum() * 0.0
     return torch.cat(errors).mean()
+
+
+def _peak_mask(s: torch.Tensor, radius: int, border: int) -> torch.Tensor:
+    """(B, H, W) NMS peaks of (B, 1, H, W) ``s`` above 0 (ties kept, as
+    ``models.keypoints`` with its default threshold), none within ``border`` px of the edge."""
+    peak = ((s == F.max_pool2d(s, 2 * radius + 1, stride=1, padding=radius)) & (s > 0))[:, 0]
+    b = max(border, radius)
+    peak[:, :b], peak[:, -b:], peak[:, :, :b], peak[:, :, -b:] = False, False, False, False
+    return peak
+
+
+def _nearest_peaks(peaks: torch.Tensor, q: torch.Tensor, radius: int,
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For (N, 2) points ``q`` (x, y) at least 2·radius from the border of the (H, W) mask:
+    integer (rows, cols) of the nearest peak within the (2r+1)² window around each rounded
+    point, and the (N,) bool of points that have one."""
+    offs = torch.arange(-radius, radius + 1, device=q.device)
+    oy, ox = (o.reshape(1, -1) for o in torch.meshgrid(offs, offs, indexing="ij"))
+    centre = q.round().long()
+    wy, wx = centre[:, 1:2] + oy, centre[:, 0:1] + ox
+    dist = (wx - q[:, 0:1]) ** 2 + (wy - q[:, 1:2]) ** 2
+    found = peaks[wy, wx]
+    best = torch.where(found, dist, torch.full_like(dist, float("inf"))).argmin(dim=1)
+    pick = torch.arange(q.shape[0], device=q.device)
+    return wy[pick, best], wx[pick, best], found.any(dim=1)
+
+
+def peak_reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
+                           valid: torch.Tensor, radius: int = _INFERENCE.nms_radius,
+                           temperature: float = _INFERENCE.temperature, max_points: int = 128,
+                           border: int = _INFERENCE.border_px,
+                           ) -> tuple[torch.Tensor, float]:
+    """Mean distance (px) between a keypoint of I carried to I' and the nearest keypoint
+    detected in I' (see module docstring), and the fraction of carried points with no
+    detection within ``radius``. s1, s2 (B, 1, H, W); corr (B, H, W, 2); valid (B, H, W)."""
+    batch, _, height, width = s1.shape
+    with torch.no_grad():
+        ok = F.max_pool2d((~valid[:, None]).float(), 2 * radius + 1, stride=1,
+                          padding=radius)[:, 0] == 0
+        cand = _peak_mask(s1, radius, border) & ok
+        peaks2 = _peak_mask(s2, radius, border)
+    errors, missed, carried = [], 0, 0
+    lo, hi_x, hi_y = 2 * radius, width - 1 - 2 * radius, height - 1 - 2 * radius
+    for k in range(batch):
+        rows, cols = torch.nonzero(cand[k], as_tuple=True)
+        if rows.numel() == 0:
+            continue
+        top = torch.argsort(s1[k, 0, rows, cols].detach(), descending=True)[:max_points]
+        p1 = _window_softargmax(s1[k, 0], rows[top], cols[top], radius, temperature)
+        grid = to_grid(p1, height, width)[None, None]
+        q = F.grid_sample(corr[k].permute(2, 0, 1)[None], grid, mode="bilinear",
+                          align_corners=True)[0, :, 0].T  # (N, 2) position in I'
+        qd = q.detach()
+        inside = ((qd[:, 0] >= lo) & (qd[:, 0] <= hi_x) & (qd[:, 1] >= lo)
+                  & (qd[:, 1] <= hi_y))
+        if not bool(inside.any()):
+            continue
+        r2, c2, found = _nearest_peaks(peaks2[k], qd[inside], radius)
+        carried += int(found.numel())
+        missed += int((~found).sum())
+        if not bool(found.any()):
+            continue
+        p2 = _window_softargmax(s2[k, 0], r2[found], c2[found], radius, temperature)
+        errors.append(torch.sqrt(((p2 - q[inside][found]) ** 2).sum(dim=1) + 1e-4))
+    miss = missed / carried if carried else 0.0
+    if not errors:
+        return s1.sum() * 0.0, miss
+    return torch.cat(errors).mean(), miss

@@ -14,6 +14,14 @@ softargmax refinement and NMS of eq. 1–2 run at inference time (``models.keypo
 
 The ``fast`` configuration uses half the channels and a stride-2 stem: the backbone runs at
 half resolution and both heads are bilinearly upsampled to the input size (D renormalised).
+
+``llfe-fast-fr`` adds a full-resolution detector head (not in the paper; ``FineDetector``):
+a stride-2 heatmap can only place its peaks as well as the bilinear interpolation of a
+half-resolution map lets it, so three small convolutions over the full-resolution image and
+the upsampled detector logit predict a correction of that logit, pixel by pixel:
+``S = sigmoid(up(conv1×1(x²)) + fine(I, up(conv1×1(x²))))``. The backbone and both paper heads
+are unchanged (``training.fine_head`` trains the new head alone, on top of frozen weights),
+so its descriptors are those of the model it was built on.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ class NetConfig:
     name: str
     layers: tuple[tuple[int, int, int], ...]
     stem_stride: int = 1
+    fine_head: int = 0  # channels of the full-resolution detector head; 0 = none (the paper)
 
     @property
     def descriptor_dim(self) -> int:
@@ -52,7 +61,32 @@ FAST = NetConfig(
             (128, 2, 4), (128, 2, 8), (128, 2, 8)),
     stem_stride=2,
 )
-CONFIGS: dict[str, NetConfig] = {c.name: c for c in (REFERENCE, FAST)}
+FAST_FR = NetConfig(name="llfe-fast-fr", layers=FAST.layers, stem_stride=2, fine_head=16)
+CONFIGS: dict[str, NetConfig] = {c.name: c for c in (REFERENCE, FAST, FAST_FR)}
+
+
+class FineDetector(nn.Module):
+    """Full-resolution correction of the upsampled detector logit (``llfe-fast-fr``).
+
+    Input: the standardised image (B, 1, H, W) and the upsampled logit (B, 1, H, W); output:
+    the logit's correction (B, 1, H, W). Three 3×3 convolutions (the middle one dilated by 2:
+    a 9×9 receptive field), ReLU between them; the last one starts at zero, so an untrained
+    head leaves the model's heatmap as it was (up to upsampling before the sigmoid).
+    """
+
+    LOGIT_SCALE = 4.0  # the logits span about ±10: brought near the image's unit range
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.c1 = nn.Conv2d(2, channels, 3, padding=1)
+        self.c2 = nn.Conv2d(channels, channels, 3, padding=2, dilation=2)
+        self.c3 = nn.Conv2d(channels, 1, 3, padding=1)
+        nn.init.zeros_(self.c3.weight)
+        nn.init.zeros_(self.c3.bias)  # type: ignore[arg-type]  # Conv2d has a bias here
+
+    def forward(self, image: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
+        z = torch.cat([image, logit / self.LOGIT_SCALE], dim=1)
+        return self.c3(F.relu(self.c2(F.relu(self.c1(z)))))
 
 
 class LLFENet(nn.Module):
@@ -78,6 +112,7 @@ class LLFENet(nn.Module):
             in_ch = out_ch
         self.backbone = nn.Sequential(*blocks)
         self.detector = nn.Conv2d(in_ch, 1, kernel_size=1)
+        self.fine = FineDetector(config.fine_head) if config.fine_head else None
 
     def forward(self, image: torch.Tensor, coarse_descriptors: bool = False,
                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -89,16 +124,28 @@ class LLFENet(nn.Module):
         the memory.
         """
         height, width = image.shape[-2], image.shape[-1]
-        x = self.backbone((image - 0.5) / 0.25)
-        heat = torch.sigmoid(self.detector(x * x))
+        z = (image - 0.5) / 0.25
+        x = self.backbone(z)
+        heat = self._heatmap(z, x)
         if self.config.stem_stride > 1:
-            heat = F.interpolate(heat, size=(height, width), mode="bilinear",
-                                 align_corners=False)
             if coarse_descriptors:
                 return x, heat
             x = F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
         desc = F.normalize(x, p=2.0, dim=1, eps=1e-8)
         return desc, heat
+
+
+    def _heatmap(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) heatmap from the standardised image ``z`` and the backbone output."""
+        size = (z.shape[-2], z.shape[-1])
+        logit = self.detector(x * x)
+        if self.fine is not None:
+            logit = F.interpolate(logit, size=size, mode="bilinear", align_corners=False)
+            return torch.sigmoid(logit + self.fine(z, logit))
+        heat = torch.sigmoid(logit)
+        if self.config.stem_stride > 1:
+            heat = F.interpolate(heat, size=size, mode="bilinear", align_corners=False)
+        return heat
 
 
 class ExportWrapper(nn.Module):

@@ -2,7 +2,7 @@
 
 Usage::
 
-    model = load_model("llfe-fast")          # or a path to an .onnx file
+    model = load_model("llfe-fast-fr")       # or a path to an .onnx file
     feats = model.extract(image, max_keypoints=2048)
 
 ``load_model`` never downloads anything; a name must be in ``models.registry.MODELS``.
@@ -31,7 +31,7 @@ from models.multiscale import (
     to_original,
 )
 from models.preprocess import DEFAULT_PERCENTILES, normalize
-from models.registry import MODELS
+from models.registry import DEFAULT_MODEL, MODELS
 from models.tta import NO_TTA, TTA_KEY, average_heatmap, check_tta
 from models.types import DenseDescriptors, Features
 
@@ -232,7 +232,7 @@ def _session(path: Path, threads: int | None) -> ort.InferenceSession:
                                 providers=["CPUExecutionProvider"])
 
 
-def load_model(name_or_path: str = "llfe-fast", *, expected_sha256: str | None = None,
+def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None = None,
                threads: int | None = None, detector: DetectorConfig | None = None,
                scales: Sequence[float] = SINGLE_SCALE,
                heatmap_tta: int = NO_TTA) -> LLFEModel:

@@ -12,6 +12,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.multiscale import parse_scales
+from models.registry import DEFAULT_MODEL
 from models.rotation import rotation_hypotheses
 from models.tta import check_tta
 
@@ -24,7 +25,7 @@ class Settings(BaseSettings):
     caches: tuple[Path, ...] = Field(
         default=(), description="tile cache directories built by `irfix index` (one per reference)")
     model: str = Field(
-        default="llfe-fast",
+        default=DEFAULT_MODEL,
         description="LLFE model name, .onnx path, or 'sift' (OpenCV baseline); must be the "
                     "extractor the caches were built with")
     db: Path = Field(default=Path("irfix-service.sqlite"),

@@ -56,8 +56,8 @@ def test_extract_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.n
                                tmp_path: Path) -> None:
     single, multi = tmp_path / "s.npz", tmp_path / "m.npz"
     for out, scales in ((single, "single"), (multi, "multi")):
-        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "5000", "--out", str(out),
-                  "--extract-scales", scales)
+        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "100000", "--out",
+                  str(out), "--extract-scales", scales)  # a budget neither reaches
         assert r.returncode == 0, r.stderr
     assert len(np.load(multi)["x"]) > len(np.load(single)["x"])
     assert np.load(multi)["x"].max() < 512  # original image coordinates

@@ -138,21 +138,25 @@ def test_preprocessing_names_tta_but_caches_stay_compatible(model: LLFEModel,
         pass
 
 
+@pytest.mark.parametrize("name, gain", [("llfe-fast", 0.04), (DEFAULT_MODEL, 0.0)])
 def test_heatmap_tta_places_keypoints_better_on_real_held_out_pairs(
-        model: LLFEModel, model8: LLFEModel, shared_data: Path) -> None:
+        name: str, gain: float, shared_data: Path) -> None:
     """Held-out NAIP pairs under known homographies: the averaged heatmap's keypoints match
-    within 1 px more often (measured 0.52 → 0.62 on 20 pairs, docs/BENCHMARKS.md session 9)."""
+    within 1 px more often. With llfe-fast's half-resolution heatmap by 0.10 on 20 pairs
+    (0.52 → 0.62, docs/BENCHMARKS.md session 9); llfe-fast-fr's full-resolution head has
+    learnt most of it (0.762 → 0.774, session 10), so for it the test only asks for no loss."""
     from models.homography import HomographyConfig
     from training.evaluate import eval_pairs, score_pair
 
     mma1: dict[int, list[float]] = {1: [], 8: []}
     pairs = [p for p in eval_pairs(shared_data, 8) if p.suite == "naip-rgb"]
     assert len(pairs) == 8
+    plain, averaged = load_model(name), load_model(name, heatmap_tta=8)
     for p in pairs:
-        for n, m in ((1, model), (8, model8)):
+        for n, m in ((1, plain), (8, averaged)):
             f1, f2 = m.extract(p.img1, max_keypoints=1024), m.extract(p.img2, max_keypoints=1024)
             mma1[n].append(score_pair(f1, f2, p.H, 256, HomographyConfig()).mma[0])
-    assert np.mean(mma1[8]) > np.mean(mma1[1]) + 0.04, mma1
+    assert np.mean(mma1[8]) > np.mean(mma1[1]) + gain, mma1
 
 
 def test_sift_takes_no_heatmap_tta() -> None:

@@ -186,7 +186,8 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
 
 
 STGL_XFAIL = ("LLFE cannot yet localize real night-time thermal against the satellite image: "
-              "with every model so far, the shipped llfe-fast (sha256 f449f840…) included, "
+              "with every model so far, the shipped llfe-fast-fr (sha256 9b90feda…) and "
+              "llfe-fast (f449f840…) included, "
               "0/8 frames verify, all no_match (docs/BENCHMARKS.md, 'Localization service')")
 
 

@@ -1,6 +1,6 @@
 """Benchmark of ``POST /localize`` over real HTTP (numbers for docs/BENCHMARKS.md).
 
-    python -m service.api.benchmark [--model llfe-fast|X.onnx] [--requests 20]
+    python -m service.api.benchmark [--model llfe-fast-fr|llfe-fast|X.onnx] [--requests 20]
         [--reference ../shared/data/geotiff/rasterio/cogeo.tif] [--extract-scales multi]
         [--heatmap-tta N] [--index-heatmap-tta N]
 
@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from models.multiscale import SINGLE_SCALE
+from models.registry import DEFAULT_MODEL
 from models.tta import NO_TTA
 from service.api import create_app
 from service.commands import add_extract_scales, add_heatmap_tta
@@ -118,7 +119,7 @@ def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="llfe-fast")
+    p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
     p.add_argument("--requests", type=int, default=20)
     p.add_argument("--no-heading", action="store_true",

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from models.dense_align import correlate, peak_to_sidelobe
 from models.errors import ModelError
 from models.preprocess import normalize, to_grey
+from models.registry import DEFAULT_MODEL
 from models.runtime import LLFEModel, load_model
 from models.types import DenseDescriptors
 
@@ -159,7 +160,7 @@ def markdown(rows: list[ProbeRow]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=Path("../shared/data"))
-    parser.add_argument("--model", default="llfe-fast")
+    parser.add_argument("--model", default=DEFAULT_MODEL)
     args = parser.parse_args(argv)
     base = args.data / "cross_modal" / "stgl_boson"
     sat_img = cv2.imread(str(base / "satellite_1536.png"))

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from models.multiscale import scales_label
+from models.registry import DEFAULT_MODEL
 from models.tta import NO_TTA, TTA_KEY
 from service.commands import add_extract_scales, add_heatmap_tta
 from tiles.errors import TilesError
@@ -42,7 +43,7 @@ def register(subparsers: Any) -> None:
                    help="tile overlap in pixels (default 64)")
     p.add_argument("--crs", metavar="CRS",
                    help="working CRS (default: native if metric and true to scale, else UTM)")
-    p.add_argument("--model", default="llfe-fast",
+    p.add_argument("--model", default=DEFAULT_MODEL,
                    help="LLFE model name or .onnx path; 'sift' for the OpenCV SIFT baseline")
     p.add_argument("--max-keypoints", type=int, default=2048, metavar="N",
                    help="keypoints per tile (default 2048)")

@@ -11,7 +11,8 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("train", help="train an LLFE model (stage 1 or stage 2)")
+    p = sub.add_parser("train", help="train an LLFE model (stage 1, stage 2, or the "
+                       "full-resolution detector head)")
     stages = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     s1 = stages.add_parser("stage1", help="Algorithm 1: self-supervised pairs from real imagery")
     s1.add_argument("--data", type=Path, required=True,
@@ -71,6 +72,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     help="quick run: pseudo-label only the first N pairs of each dataset")
     _add_reproj_weight(s2)
     s2.set_defaults(handler=run_stage2)
+    hd = stages.add_parser("head", help="train the full-resolution detector head "
+                           "(llfe-fast-fr) on a frozen trained model")
+    hd.add_argument("--from", dest="start", type=Path, required=True, metavar="CHECKPOINT",
+                    help="trained llfe-fast checkpoint whose backbone and heads stay frozen "
+                         "(e.g. training/checkpoints/llfe-fast-stage2.pt)")
+    hd.add_argument("--data", type=Path, required=True,
+                    help="training root as for stage1 (e.g. ../shared/data/train) or a pack")
+    hd.add_argument("--out", type=Path, required=True, help="run directory (checkpoint, log)")
+    hd.add_argument("--steps", type=int, default=1200)
+    hd.add_argument("--batch-pairs", type=int, default=8)
+    hd.add_argument("--crop", type=int, default=160, help="training crop side in px")
+    hd.add_argument("--seed", type=int, default=0)
+    hd.add_argument("--max-minutes", type=float, default=0.0,
+                    help="stop (with a checkpoint) after this wall time; 0 = no limit")
+    hd.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    hd.add_argument("--device", default=None, help="torch device (default: cuda if present)")
+    hd.set_defaults(handler=run_head)
 
 
 def _add_reproj_weight(parser: argparse.ArgumentParser) -> None:
@@ -167,6 +185,40 @@ def run_pack(args: argparse.Namespace) -> int:
         print(f"irfix train pack: error: {exc}", file=sys.stderr)
         return 2
     print(describe(report.path))
+    return 0
+
+
+def run_head(args: argparse.Namespace) -> int:
+    """Train ``llfe-fast-fr``'s detector head (``training.fine_head``)."""
+    try:
+        from training.fine_head import HeadConfig, train_head
+        from training.stage1 import pick_device
+    except ImportError as exc:
+        print(f"irfix train: error: training needs the 'train' extra "
+              f"(pip install '.[train]'): {exc}", file=sys.stderr)
+        return 2
+    from training.pack import is_pack
+
+    subdirs = () if is_pack(args.data) else ("naip_ca", "hit_uav_thermal",
+                                             "srif_nighttime_vis_thermal")
+    error = None if args.start.is_file() else f"--from {args.start} is not a file"
+    if error is None and min(args.steps, args.batch_pairs) < 1:
+        error = f"--steps and --batch-pairs must be >= 1, got {args.steps}, {args.batch_pairs}"
+    if error is None and args.crop < 32:
+        error = f"--crop must be >= 32 px, got {args.crop}"
+    error = error or _input_error(args.data, subdirs, args.out)
+    if error:
+        print(f"irfix train: error: {error}", file=sys.stderr)
+        return 2
+    cfg = HeadConfig(steps=args.steps, batch_pairs=args.batch_pairs, crop_px=args.crop,
+                     seed=args.seed, max_minutes=args.max_minutes)
+    try:
+        path = train_head(args.data, args.start, args.out, cfg, resume=args.resume,
+                          device=pick_device(args.device))
+    except ValueError as exc:  # a checkpoint of another backbone, or a bad pack
+        print(f"irfix train: error: {exc}", file=sys.stderr)
+        return 2
+    print(path)
     return 0
 
 
