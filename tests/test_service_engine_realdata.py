@@ -49,8 +49,8 @@ def tilted_frames(grey: np.ndarray, n: int = 10) -> list[tuple[np.ndarray, float
 
 
 # median / max fix error bounds (m) after refinement, without and with the subpixel step;
-# measured (session 10): llfe-fast-fr 0.026/0.066 and 0.039/0.147, llfe-fast 0.125/0.142 and
-# 0.071/0.162, SIFT 0.036 (docs/BENCHMARKS.md)
+# measured (session 10): llfe-fast-fr 0.026/0.066 and 0.039/0.147, llfe-fast 0.073/0.191 and
+# 0.071/0.162, SIFT 0.036/0.102 (docs/BENCHMARKS.md)
 BOUNDS_M = {"llfe-fast-fr": {"refined": (0.06, 0.15), "subpixel": (0.07, 0.25)},
             "llfe-fast": {"refined": (0.15, 0.4), "subpixel": (0.1, 0.3)},
             "sift": {"refined": (0.15, 0.4)}}
