@@ -194,6 +194,22 @@ def _window_softargmax(s: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
     return torch.stack([cols.to(s.dtype) + ox, rows.to(s.dtype) + oy], dim=1)
 
 
+def _carried_keypoints(s: torch.Tensor, cand: torch.Tensor, corr: torch.Tensor, radius: int,
+                       temperature: float, max_points: int) -> torch.Tensor | None:
+    """The ``max_points`` best candidate peaks of (H, W) ``s`` (bool (H, W) ``cand``), eq. 2
+    softargmax-refined, carried into I' through (H, W, 2) ``corr``: (N, 2) x, y with the
+    gradient of the softargmax; None without candidates."""
+    rows, cols = torch.nonzero(cand, as_tuple=True)
+    if rows.numel() == 0:
+        return None
+    height, width = s.shape
+    top = torch.argsort(s[rows, cols].detach(), descending=True)[:max_points]
+    p1 = _window_softargmax(s, rows[top], cols[top], radius, temperature)
+    grid = to_grid(p1, height, width)[None, None]
+    return F.grid_sample(corr.permute(2, 0, 1)[None], grid, mode="bilinear",
+                         align_corners=True)[0, :, 0].T
+
+
 def reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
                       valid: torch.Tensor, radius: int = _INFERENCE.nms_radius,
                       temperature: float = _INFERENCE.temperature, max_points: int = 128,
@@ -211,14 +227,9 @@ def reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tensor,
     errors = []
     lo, hi_x, hi_y = radius, width - 1 - radius, height - 1 - radius
     for k in range(batch):
-        rows, cols = torch.nonzero(cand[k], as_tuple=True)
-        if rows.numel() == 0:
+        q = _carried_keypoints(s1[k, 0], cand[k], corr[k], radius, temperature, max_points)
+        if q is None:
             continue
-        top = torch.argsort(s1[k, 0, rows, cols].detach(), descending=True)[:max_points]
-        p1 = _window_softargmax(s1[k, 0], rows[top], cols[top], radius, temperature)
-        grid = to_grid(p1, height, width)[None, None]
-        q = F.grid_sample(corr[k].permute(2, 0, 1)[None], grid, mode="bilinear",
-                          align_corners=True)[0, :, 0].T  # (N, 2) position in I'
         centre = q.detach().round().long()
         inside = ((centre[:, 0] >= lo) & (centre[:, 0] <= hi_x)
                   & (centre[:, 1] >= lo) & (centre[:, 1] <= hi_y))
@@ -275,14 +286,9 @@ def peak_reprojection_loss(s1: torch.Tensor, s2: torch.Tensor, corr: torch.Tenso
     errors, missed, carried = [], 0, 0
     lo, hi_x, hi_y = 2 * radius, width - 1 - 2 * radius, height - 1 - 2 * radius
     for k in range(batch):
-        rows, cols = torch.nonzero(cand[k], as_tuple=True)
-        if rows.numel() == 0:
+        q = _carried_keypoints(s1[k, 0], cand[k], corr[k], radius, temperature, max_points)
+        if q is None:
             continue
-        top = torch.argsort(s1[k, 0, rows, cols].detach(), descending=True)[:max_points]
-        p1 = _window_softargmax(s1[k, 0], rows[top], cols[top], radius, temperature)
-        grid = to_grid(p1, height, width)[None, None]
-        q = F.grid_sample(corr[k].permute(2, 0, 1)[None], grid, mode="bilinear",
-                          align_corners=True)[0, :, 0].T  # (N, 2) position in I'
         qd = q.detach()
         inside = ((qd[:, 0] >= lo) & (qd[:, 0] <= hi_x) & (qd[:, 1] >= lo)
                   & (qd[:, 1] <= hi_y))

@@ -115,24 +115,34 @@ def _input_error(data: Path, subdirs: tuple[str, ...], out: Path) -> str | None:
     return None
 
 
+def _missing_extra(what: str, exc: ImportError, includes: str = "") -> int:
+    """Say that ``what`` needs the ``train`` extra; the exit status 2."""
+    print(f"irfix train: error: {what} needs the 'train' extra "
+          f"(pip install '.[train]'{includes}): {exc}", file=sys.stderr)
+    return 2
+
+
+def _sources_error(data: Path, out: Path) -> str | None:
+    """``_input_error`` for Algorithm 1's sources: a training root or a training pack."""
+    from training.pack import is_pack
+
+    subdirs = () if is_pack(data) else ("naip_ca", "hit_uav_thermal",
+                                        "srif_nighttime_vis_thermal")
+    return _input_error(data, subdirs, out)
+
+
 def run_stage1(args: argparse.Namespace) -> int:
     try:
         from training.stage1 import TrainConfig, pick_device, train
     except ImportError as exc:
-        print(f"irfix train: error: training needs the 'train' extra "
-              f"(pip install '.[train]'): {exc}", file=sys.stderr)
-        return 2
+        return _missing_extra("training", exc)
     from models.network import CONFIGS
 
     if args.net not in CONFIGS:
         print(f"irfix train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
               file=sys.stderr)
         return 2
-    from training.pack import is_pack
-
-    subdirs = () if is_pack(args.data) else ("naip_ca", "hit_uav_thermal",
-                                             "srif_nighttime_vis_thermal")
-    error = _input_error(args.data, subdirs, args.out)
+    error = _sources_error(args.data, args.out)
     if error is None and args.init is not None and not args.init.is_file():
         error = f"--init {args.init} is not a file"
     if error is None:
@@ -194,19 +204,13 @@ def run_head(args: argparse.Namespace) -> int:
         from training.fine_head import HeadConfig, train_head
         from training.stage1 import pick_device
     except ImportError as exc:
-        print(f"irfix train: error: training needs the 'train' extra "
-              f"(pip install '.[train]'): {exc}", file=sys.stderr)
-        return 2
-    from training.pack import is_pack
-
-    subdirs = () if is_pack(args.data) else ("naip_ca", "hit_uav_thermal",
-                                             "srif_nighttime_vis_thermal")
+        return _missing_extra("training", exc)
     error = None if args.start.is_file() else f"--from {args.start} is not a file"
     if error is None and min(args.steps, args.batch_pairs) < 1:
         error = f"--steps and --batch-pairs must be >= 1, got {args.steps}, {args.batch_pairs}"
     if error is None and args.crop < 32:
         error = f"--crop must be >= 32 px, got {args.crop}"
-    error = error or _input_error(args.data, subdirs, args.out)
+    error = error or _sources_error(args.data, args.out)
     if error:
         print(f"irfix train: error: {error}", file=sys.stderr)
         return 2
@@ -229,9 +233,7 @@ def run_stage2(args: argparse.Namespace) -> int:
 
         from training.stage2 import Stage2Config, markdown, run
     except ImportError as exc:
-        print(f"irfix train: error: stage 2 needs the 'train' extra "
-              f"(pip install '.[train]', includes pycolmap): {exc}", file=sys.stderr)
-        return 2
+        return _missing_extra("stage 2", exc, ", includes pycolmap")
     if not args.start.is_file():
         print(f"irfix train: error: --from {args.start} is not a file", file=sys.stderr)
         return 2
