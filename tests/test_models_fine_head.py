@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 from tests.test_training_stage1 import write_tree
+
+if TYPE_CHECKING:
+    from models.runtime import LLFEModel
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
@@ -165,7 +169,7 @@ def test_train_head_rejects_a_checkpoint_of_another_backbone(
     assert "same backbone" in capsys.readouterr().err
 
 
-def _shipped(name: str):  # type: ignore[no-untyped-def]
+def _shipped(name: str) -> LLFEModel:
     from models.registry import MODELS
     from models.runtime import load_model
 

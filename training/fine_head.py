@@ -27,8 +27,7 @@ from tqdm import tqdm
 
 from models.losses import detector_loss, peak_reprojection_loss
 from models.network import CONFIGS, FAST, LLFENet
-from training.data import PairConfig, PairSampler, load_images
-from training.stage1 import TrainConfig, batch_stream, pick_device, save_atomic
+from training.stage1 import TrainConfig, batch_stream, make_sampler, pick_device, save_atomic
 
 log = logging.getLogger(__name__)
 HEAD_PREFIX = "fine."
@@ -102,8 +101,9 @@ def train_head(data_root: Path, base: Path, out_dir: Path, cfg: HeadConfig,
         opt.load_state_dict(state["optimizer"])
         step, elapsed = int(state["step"]), float(state.get("elapsed_s", 0.0))
         log.info("resumed from %s at step %d", ckpt_path, step)
-    sampler = PairSampler(load_images(data_root), PairConfig(size=cfg.crop_px), seed=cfg.seed)
-    stream_cfg = TrainConfig(steps=cfg.steps, batch_pairs=cfg.batch_pairs)
+    stream_cfg = TrainConfig(steps=cfg.steps, batch_pairs=cfg.batch_pairs, crop_px=cfg.crop_px,
+                             seed=cfg.seed)
+    sampler = make_sampler(data_root, stream_cfg)  # Algorithm 1's pair stream
     (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "base": str(base)},
                                                     indent=2))
     t0 = time.monotonic() - elapsed
