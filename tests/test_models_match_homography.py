@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models.homography import HomographyConfig, estimate_homography
+from models.homography import HomographyConfig, estimate_homography, residuals_px
 from models.match import MatchConfig, match_features
 from models.types import Features
 
@@ -114,6 +114,56 @@ def test_homography_recovered_with_outliers() -> None:
     corners = np.array([[[0, 0], [500, 0], [500, 500], [0, 500]]], np.float64)
     err = cv2.perspectiveTransform(corners, res.matrix) - cv2.perspectiveTransform(corners, H)
     assert np.abs(err).max() < 0.5
+
+
+def _corner_error(matrix: np.ndarray, truth: np.ndarray, size: int = 256) -> float:
+    c = np.array([[[0, 0], [size, 0], [size, size], [0, size]]], np.float64)
+    return float(np.linalg.norm(cv2.perspectiveTransform(c, matrix)[0]
+                                - cv2.perspectiveTransform(c, truth)[0], axis=1).mean())
+
+
+def _clustered_matches(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A tilted pair's matches: clustered in the middle of a 256² crop (its overlap), 0.3 px
+    noise, 10 % near misses 3–8 px off and 20 % random outliers."""
+    H = np.array([[0.9, 0.25, 20], [-0.1, 0.7, 30], [1.5e-3, -1e-3, 1.0]])
+    rng = np.random.default_rng(seed)
+    p0 = rng.uniform(60, 200, (240, 2))
+    p1 = cv2.perspectiveTransform(p0[None], H)[0] + rng.normal(0, 0.3, (240, 2))
+    near = rng.choice(240, 25, replace=False)
+    angle, r = rng.uniform(0, 2 * np.pi, 25), rng.uniform(3, 8, 25)
+    p1[near] += np.c_[np.cos(angle), np.sin(angle)] * r[:, None]
+    far = rng.choice(np.setdiff1d(np.arange(240), near), 50, replace=False)
+    p1[far] = rng.uniform(0, 256, (50, 2))
+    return p0, p1, H
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_refit_corrects_magsac_on_clustered_matches(seed: int) -> None:
+    """MAGSAC++ alone leaves the crop's corners ~1–2 px off here; the least-squares refit on
+    the matches within 1.5 px brings them under 0.6 px, and its inliers are its own."""
+    p0, p1, H = _clustered_matches(seed)
+    cv2.setRNGSeed(seed)
+    plain = estimate_homography(p0, p1, HomographyConfig(refit_px=0))
+    cv2.setRNGSeed(seed)
+    refit = estimate_homography(p0, p1)
+    assert plain.ok and refit.ok
+    assert plain.matrix is not None and refit.matrix is not None
+    assert _corner_error(refit.matrix, H) < 0.6
+    assert _corner_error(refit.matrix, H) < _corner_error(plain.matrix, H)
+    assert np.array_equal(refit.inliers, residuals_px(refit.matrix, p0, p1) <= 3.0)
+    assert refit.n_inliers >= 160
+
+
+def test_refit_off_is_plain_magsac() -> None:
+    p0, p1, _ = _clustered_matches(0)
+    cv2.setRNGSeed(0)
+    matrix, mask = cv2.findHomography(p0, p1, cv2.USAC_MAGSAC, 3.0, maxIters=10_000,
+                                      confidence=0.9999)
+    cv2.setRNGSeed(0)
+    res = estimate_homography(p0, p1, HomographyConfig(refit_px=0))
+    assert res.matrix is not None
+    assert np.allclose(res.matrix, matrix / matrix[2, 2])
+    assert np.array_equal(res.inliers, mask.ravel().astype(bool))
 
 
 def test_random_matches_are_rejected() -> None:
