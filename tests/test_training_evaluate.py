@@ -22,6 +22,8 @@ from training.evaluate import (
     score_rotation_search,
     sift_extractor,
     sift_masked_extractor,
+    stretch_breakdown,
+    stretch_markdown,
     validation_pairs,
 )
 
@@ -117,3 +119,21 @@ def test_validation_split_is_drawn_from_the_training_cities() -> None:
         assert all(p.img1.shape != h.shape or not np.allclose(p.img1, h) for h in held_rgb)
     with pytest.raises(ValueError, match="split"):
         evaluate(DATA, {}, 1, split="test")
+
+
+def test_stretch_breakdown_separates_detection_from_description() -> None:
+    """Four validation pairs: three bins as asked; at low stretch both methods match most
+    repeatable keypoints; the shares are shares."""
+    fr = Path(__file__).resolve().parents[1] / "models" / "weights" / "llfe-fast-fr.onnx"
+    methods = {"fr": onnx_extractor(fr, 1024), "sift": sift_extractor(1024)}
+    table = stretch_breakdown(DATA, methods, 4, edges=(1.0, 1.3, 1.7, float("inf")))
+    for name, bins in table.items():
+        assert list(bins) == ["1–1.3", "1.3–1.7", "≥ 1.7"]
+        for v in bins.values():
+            for key in ("repeatable", "matched", "matched_given_repeatable"):
+                assert 0.0 <= v[key] <= 1.0, (name, v)
+        low = bins["1–1.3"]
+        assert low["visible"] > 1000 and low["matched_given_repeatable"] > 0.7, (name, low)
+    # 4 pairs of 1,024 keypoints each: about half of them land inside the other view
+    assert 1000 < sum(v["visible"] for v in table["fr"].values()) < 4 * 1024
+    assert "| fr | ≥ 1.7 |" in stretch_markdown(table)

@@ -307,6 +307,69 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
     return {s: {m: summarise(r) for m, r in per[s].items()} for s in order}
 
 
+STRETCH_BINS = (1.0, 1.3, 1.7, 2.2, float("inf"))
+"""Edges of the ``stretch_breakdown`` bins (``local_stretch`` of the true homography)."""
+REPEAT_PX, MATCH_PX = 2.0, 3.0
+
+
+def _stretch_label(lo: float, hi: float) -> str:
+    return f"{lo:g}–{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
+
+
+def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
+                      split: str = "validation", edges: Sequence[float] = STRETCH_BINS,
+                      match_config: MatchConfig | None = None,
+                      ) -> dict[str, dict[str, dict[str, float]]]:
+    """{method: {stretch bin: counts and shares}} over the RGB↔RGB pairs: which of the first
+    image's keypoints that land inside the second (4 px from its border) are *repeatable* (a
+    detection of the second image within ``REPEAT_PX`` of where the true homography puts them)
+    and which are *correctly matched* (matched within ``MATCH_PX``), binned by the true
+    homography's ``local_stretch`` at the keypoint. It separates the detector's share of a
+    loss under tilt from the descriptor's (``matched | repeatable``)."""
+    pairs = eval_pairs if split == "holdout" else validation_pairs
+    counts: dict[str, np.ndarray] = {m: np.zeros((len(edges) - 1, 3)) for m in methods}
+    for pair in pairs(data_root, n_per_suite):
+        if not pair.suite.endswith("-rgb"):
+            continue
+        h, w = pair.img2.shape[:2]
+        for name, extract in methods.items():
+            f1, f2 = extract(pair.img1), extract(pair.img2)
+            if len(f1) == 0:
+                continue
+            proj = cv2.perspectiveTransform(f1.xy[None].astype(np.float64), pair.H)[0]
+            inside = ((proj >= 4) & (proj < np.array([w - 4, h - 4]))).all(axis=1)
+            nearest = (np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
+                       .min(axis=1) if len(f2) else np.full(len(f1), np.inf))
+            m = match_features(f1, f2, match_config)
+            good = np.zeros(len(f1), bool)
+            err = np.linalg.norm(proj[m.index0] - f2.xy[m.index1], axis=1)
+            good[m.index0[err <= MATCH_PX]] = True
+            stretch = np.array([local_stretch(pair.H, float(x), float(y)) for x, y in f1.xy])
+            for b in range(len(edges) - 1):
+                k = inside & (stretch >= edges[b]) & (stretch < edges[b + 1])
+                counts[name][b] += (k.sum(), (k & (nearest <= REPEAT_PX)).sum(),
+                                    (k & good).sum())
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for name, c in counts.items():
+        out[name] = {}
+        for b, (visible, repeat, matched) in enumerate(c):
+            out[name][_stretch_label(edges[b], edges[b + 1])] = {
+                "visible": float(visible), "repeatable": float(repeat / max(visible, 1)),
+                "matched": float(matched / max(visible, 1)),
+                "matched_given_repeatable": float(matched / max(repeat, 1))}
+    return out
+
+
+def stretch_markdown(table: dict[str, dict[str, dict[str, float]]]) -> str:
+    lines = ["| method | local stretch | visible keypoints | repeatable (≤ 2 px) | "
+             "correctly matched (≤ 3 px) | matched ∣ repeatable |", "|---|---|---|---|---|---|"]
+    for name, bins in table.items():
+        for label, v in bins.items():
+            lines.append(f"| {name} | {label} | {v['visible']:.0f} | {v['repeatable']:.2f} | "
+                         f"{v['matched']:.2f} | {v['matched_given_repeatable']:.2f} |")
+    return "\n".join(lines)
+
+
 def rotation_pairs(data_root: Path, n_tiles: int, angles_deg: Sequence[float],
                    side: int = 180) -> Iterator[tuple[float, EvalPair]]:
     """Held-out NAIP RGB tiles against themselves turned in-plane by each angle (no tilt, no

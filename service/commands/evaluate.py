@@ -63,6 +63,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score the RGB↔RGB pairs in two groups: those whose homography "
                         "stretches the image centre by at most S in every direction, and the "
                         "rest (e.g. 1.5)")
+    p.add_argument("--stretch-breakdown", action="store_true",
+                   help="also count, per local-stretch bin of the RGB↔RGB pairs, the share of "
+                        "keypoints that are repeatable (detected within 2 px in the other "
+                        "view) and correctly matched (within 3 px): the detector's and the "
+                        "descriptor's part of what tilt costs each method")
     p.add_argument("--extract-scales", nargs="+", type=scales_arg, default=[],
                    metavar="SCALES",
                    help="also score each trained model with multi-scale extraction "
@@ -176,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
             evaluate,
             markdown,
             rotation_sweep,
+            stretch_breakdown,
+            stretch_markdown,
             sweep_markdown,
             time_extraction,
             torch_extractor,
@@ -197,6 +204,10 @@ def run(args: argparse.Namespace) -> int:
         results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
                            stretch_threshold=args.stretch_split, split=args.split,
                            match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius))
+        stretch = {}
+        if args.stretch_breakdown:
+            plain = {m: fn for m, fn in methods.items() if "random" not in m}
+            stretch = stretch_breakdown(args.data, plain, args.pairs, split=args.split)
         sweep = {}
         if args.rotation_sweep > 0:
             plain = {m: fn for m, fn in methods.items() if "random" not in m}
@@ -213,6 +224,9 @@ def run(args: argparse.Namespace) -> int:
     print("|---|---|---|")
     for name, ms in timing.items():
         print(f"| {name} | {ms:.0f} | {ms / timing['sift']:.1f} |")
+    if stretch:
+        print()
+        print(stretch_markdown(stretch))
     if sweep:
         print()
         print(sweep_markdown(sweep, "mma@3"))
@@ -222,5 +236,6 @@ def run(args: argparse.Namespace) -> int:
           f"python {platform.python_version()}")
     if args.json:
         args.json.write_text(json.dumps({"matching": results, "timing_ms": timing,
-                                         "rotation_sweep": sweep}, indent=2))
+                                         "rotation_sweep": sweep,
+                                         "stretch_breakdown": stretch}, indent=2))
     return 0
