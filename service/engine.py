@@ -11,7 +11,8 @@ Stages, each a pure function with frozen dataclasses between them:
 3. ``candidate_tiles`` / ``gather_reference`` — the tiles of a reference cache around the prior
    (radius from ``prior_sigma_m``), merged into one feature set in working-frame pixels, each
    point kept once (by the tile whose centre is nearest), so frames spanning tile borders match;
-4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography, plausibility checks;
+4. ``estimate`` — mutual-NN matching and USAC MAGSAC++ homography (with
+   ``models.homography``'s least-squares refit), plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
    with that homography and matched again (``refine_passes`` times, ``models.refine``), each
    pass kept when it verifies at least half as many inliers as the estimate before it, its
@@ -99,6 +100,7 @@ class EngineConfig:
     frame_max_keypoints: int = 2048
     mask_erosion_px: int = 4
     ransac_threshold_px: float = 3.0
+    ransac_refit_px: float = 1.5  # models.homography's least-squares refit (0: off)
     min_inliers: int = 12
     confident_inliers: int = 25
     confident_inlier_ratio: float = 0.08
@@ -343,6 +345,11 @@ def plausibility(matrix: Matrix, size: tuple[int, int], config: EngineConfig,
     return ""
 
 
+def homography_config(config: EngineConfig) -> HomographyConfig:
+    return HomographyConfig(threshold_px=config.ransac_threshold_px,
+                            refit_px=config.ransac_refit_px, min_inliers=config.min_inliers)
+
+
 def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
              config: EngineConfig, expect_unit_scale: bool,
              timings: dict[str, float] | None = None) -> Estimate:
@@ -357,8 +364,7 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
     t1 = time.perf_counter()
     src = feats.xy[m.index0].astype(np.float64)
     dst = ref.features.xy[m.index1].astype(np.float64)
-    res = estimate_homography(src, dst, HomographyConfig(
-        threshold_px=config.ransac_threshold_px, min_inliers=config.min_inliers))
+    res = estimate_homography(src, dst, homography_config(config))
     if timings is not None:
         timings["match"] = timings.get("match", 0.0) + round((t1 - t0) * 1000, 2)
         timings["ransac"] = timings.get("ransac", 0.0) + round((time.perf_counter() - t1)
@@ -387,8 +393,7 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
         return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
                              config, keep_dense=config.subpixel)
 
-    hconfig = HomographyConfig(threshold_px=config.ransac_threshold_px,
-                               min_inliers=config.min_inliers)
+    hconfig = homography_config(config)
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
     out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
                             RefineConfig(passes=config.refine_passes), valid=frame.valid)

@@ -47,6 +47,11 @@ class Settings(BaseSettings):
     frame_max_keypoints: int = Field(default=2048, gt=0, description="keypoints per frame")
     ransac_threshold_px: float = Field(default=3.0, gt=0,
                                        description="RANSAC inlier threshold in reference pixels")
+    ransac_refit_px: float = Field(
+        default=1.5, ge=0,
+        description="after RANSAC, refit the homography by least squares on the matches within "
+                    "this many reference pixels (kept when it lowers the truncated squared "
+                    "error; 0: off)")
     min_inliers: int = Field(default=12, ge=4, description="fewer inliers: no_match")
     confident_inliers: int = Field(default=25, ge=4,
                                    description="fewer inliers: low_confidence")

@@ -147,6 +147,16 @@ def test_match_max_scale_finds_a_frame_at_half_the_resolution(
     assert bad.returncode == 2 and "--max-scale" in bad.stderr
 
 
+@pytest.mark.parametrize("flag, value", [("--threshold-px", "0"), ("--refit-px", "-1"),
+                                         ("--min-inliers", "3")])
+def test_match_rejects_out_of_range_geometry_options(flag: str, value: str,
+                                                     tmp_path: Path) -> None:
+    img = tmp_path / "img.png"
+    cv2.imwrite(str(img), np.zeros((64, 64), np.uint8))
+    r = irfix("match", str(img), str(img), "--json", flag, value)
+    assert r.returncode == 2 and flag in r.stderr and not r.stdout
+
+
 def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n garbage")

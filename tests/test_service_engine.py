@@ -362,6 +362,20 @@ def test_settings_set_the_scale_hypotheses_and_reject_a_factor_below_one() -> No
         Settings(max_unknown_scale=0.5)
 
 
+def test_settings_set_the_homography_refit(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pydantic import ValidationError
+
+    from service.api.context import engine_config
+    from service.engine import homography_config
+    from service.settings import Settings
+
+    assert homography_config(engine_config(Settings())).refit_px == 1.5
+    monkeypatch.setenv("IRFIX_RANSAC_REFIT_PX", "0")
+    assert homography_config(engine_config(Settings())).refit_px == 0.0
+    with pytest.raises(ValidationError, match="ransac_refit_px"):
+        Settings(ransac_refit_px=-1.0)
+
+
 def test_reference_gsd(world: dict[str, Any]) -> None:
     assert world["ref"].gsd_m == pytest.approx(GSD)
     assert isinstance(Path(world["store"].cache_dir), Path)

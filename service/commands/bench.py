@@ -125,7 +125,8 @@ def _setup(args: argparse.Namespace, methods: Sequence[Any], homography: Any) ->
     lg = [m.name for m in methods if getattr(m, "lightglue", None) is not None]
     extra = f" ({', '.join(lg)}: LightGlue instead)" if lg else ""
     return (f"Matcher: mutual NN on cosine, {ratio_text}{extra}; RANSAC: USAC MAGSAC++ "
-            f"{homography.threshold_px:g} px, ≥ {homography.min_inliers} inliers; seed "
+            f"{homography.threshold_px:g} px + least-squares refit "
+            f"{homography.refit_px:g} px, ≥ {homography.min_inliers} inliers; seed "
             f"{args.seed}. Command: `irfix {' '.join(sys.argv[1:])}`")
 
 

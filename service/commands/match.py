@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (default)")
     p.add_argument("--max-keypoints", type=int, default=4096)
     p.add_argument("--threshold-px", type=float, default=3.0, help="RANSAC threshold")
+    p.add_argument("--refit-px", type=float, default=1.5,
+                   help="least-squares refit of the RANSAC homography on the matches within "
+                        "this many px (models.homography; 0: off)")
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
     add_extract_scales(p)
@@ -60,6 +63,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"irfix match: error: --max-scale must be in [1, 16], got {args.max_scale}",
               file=sys.stderr)
         return 2
+    for flag, value, ok in (("--threshold-px", args.threshold_px, args.threshold_px > 0),
+                            ("--refit-px", args.refit_px, args.refit_px >= 0),
+                            ("--min-inliers", args.min_inliers, args.min_inliers >= 4)):
+        if not ok:
+            print(f"irfix match: error: {flag} out of range: {value}", file=sys.stderr)
+            return 2
     scales = scale_hypotheses(args.max_scale)
     try:
         reference = read_image(args.reference)
@@ -71,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     t0 = time.perf_counter()
     f_ref = model.extract(reference, max_keypoints=args.max_keypoints)
-    hconfig = HomographyConfig(threshold_px=args.threshold_px, min_inliers=args.min_inliers)
+    hconfig = HomographyConfig(threshold_px=args.threshold_px, refit_px=args.refit_px,
+                               min_inliers=args.min_inliers)
     def extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=args.max_keypoints)
 
