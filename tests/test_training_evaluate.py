@@ -10,8 +10,10 @@ import pytest
 
 from models.homography import HomographyConfig
 from models.rotation import SCALES_SQRT2
+from models.types import Features
 from training.evaluate import (
     SearchRow,
+    TwoSided,
     eval_pairs,
     evaluate,
     onnx_extractor,
@@ -137,3 +139,16 @@ def test_stretch_breakdown_separates_detection_from_description() -> None:
     # 4 pairs of 1,024 keypoints each: about half of them land inside the other view
     assert 1000 < sum(v["visible"] for v in table["fr"].values()) < 4 * 1024
     assert "| fr | ≥ 1.7 |" in stretch_markdown(table)
+
+
+def test_two_sided_row_extracts_the_second_image_with_its_own_extractor() -> None:
+    sift = sift_extractor(512)
+
+    def nothing(img: np.ndarray) -> Features:
+        return Features.empty(128, (img.shape[1], img.shape[0]))
+
+    rows = evaluate(DATA, {"sift": sift, "same": TwoSided(sift, sift),
+                           "blind": TwoSided(sift, nothing)}, 2, split="validation")
+    got = rows["naip-rgb"]
+    assert got["same"] == got["sift"] and got["sift"]["mma@3"] > 0.5
+    assert got["blind"]["matches"] == 0 and got["blind"]["hacc@10"] == 0.0

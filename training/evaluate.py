@@ -73,6 +73,26 @@ class SearchRow:
 
 
 @dataclass(frozen=True)
+class TwoSided:
+    """A row whose two images are extracted differently: ``first`` for the first image (the
+    frame), ``second`` for the second (the reference, which the service indexes offline, e.g.
+    at several scales)."""
+
+    first: Extractor
+    second: Extractor
+
+
+Method = Extractor | TwoSided
+
+
+def sides(method: Method) -> tuple[Extractor, Extractor]:
+    """The extractors of a row's first and second image."""
+    if isinstance(method, TwoSided):
+        return method.first, method.second
+    return method, method
+
+
+@dataclass(frozen=True)
 class EvalPair:
     suite: str
     img1: NDArray[np.float32]
@@ -262,14 +282,15 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
     return out
 
 
-def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
+def evaluate(data_root: Path, methods: dict[str, Method], n_per_suite: int,
              hconfig: HomographyConfig | None = None,
              rotation_methods: dict[str, SearchRow] | None = None,
              stretch_threshold: float | None = None, split: str = "holdout",
              match_config: MatchConfig | None = None,
              ) -> dict[str, dict[str, dict[str, float]]]:
     """{suite: {method: metrics}} over the held-out pairs (``split`` "holdout"), or over
-    ``validation_pairs`` from the training cities (``split`` "validation").
+    ``validation_pairs`` from the training cities (``split`` "validation"). A ``TwoSided``
+    method extracts the two images of a pair differently.
 
     ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
     ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
@@ -291,8 +312,9 @@ def evaluate(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
             base_of.setdefault(suite, pair.suite)
         second: dict[str, Features] = {}
         rows: dict[str, PairResult] = {}
-        for name, extract in methods.items():
-            f1, second[name] = extract(pair.img1), extract(pair.img2)
+        for name, method in methods.items():
+            first, other = sides(method)
+            f1, second[name] = first(pair.img1), other(pair.img2)
             rows[name] = score_pair(f1, second[name], pair.H, size, hconfig, match_config)
         for name, row in (rotation_methods or {}).items():
             rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,

@@ -22,7 +22,7 @@ from models.tta import TTA_CHOICES
 from service.commands import scales_arg
 
 if TYPE_CHECKING:
-    from training.evaluate import Extractor, MaskedExtractor, SearchRow
+    from training.evaluate import MaskedExtractor, Method, SearchRow
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -73,6 +73,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model with multi-scale extraction "
                         "(models.multiscale): a preset (single, multi, fine) or comma-separated "
                         "factors such as 1.41,1,0.71; one row per value")
+    p.add_argument("--reference-scales", nargs="+", type=scales_arg, default=[],
+                   metavar="SCALES",
+                   help="also score each trained model with the second image of every pair "
+                        "(the reference, which the service indexes offline) extracted at these "
+                        "scales with twice the keypoints, and the first (the frame) at one "
+                        "scale; one row per value, e.g. 1.41,1,0.71")
     p.add_argument("--heatmap-tta", nargs="+", type=int, choices=TTA_CHOICES[1:], default=[],
                    metavar="N",
                    help="also score each trained model with its heatmap averaged over N "
@@ -86,7 +92,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _methods(args: argparse.Namespace, tmp: Path,
-             ) -> tuple[dict[str, Extractor], dict[str, SearchRow]]:
+             ) -> tuple[dict[str, Method], dict[str, SearchRow]]:
     """The plain methods, and (with ``--rotation-search`` / ``--scale-search``) each trained
     model's hypothesis-search rows, sharing one loaded session per model."""
     import torch
@@ -95,6 +101,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
     from models.rotation import SCALES_SQRT2
     from training.evaluate import (
         SearchRow,
+        TwoSided,
         onnx_extractor,
         onnx_masked_extractors,
         sift_extractor,
@@ -103,7 +110,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
     )
     from training.export import export_onnx
 
-    methods: dict[str, Extractor] = {}
+    methods: dict[str, Method] = {}
     rotation: dict[str, SearchRow] = {}
     for name in args.models:
         spec = MODELS.get(name)
@@ -112,7 +119,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
             print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
         masked, dense = onnx_masked_extractors(path, args.max_keypoints)
-        methods[name] = unmasked(masked)
+        plain = methods[name] = unmasked(masked)
         for scales in args.extract_scales:
             row_name = f"{name} scales {scales_label(scales)}"
             multi = onnx_masked_extractors(path, args.max_keypoints, scales)[0]
@@ -120,6 +127,10 @@ def _methods(args: argparse.Namespace, tmp: Path,
             if args.refine:  # multi-scale features keep no dense map: no subpixel row
                 rotation[f"{row_name} + refinement"] = SearchRow(row_name, multi, (0.0,),
                                                                  refine=True)
+        for scales in args.reference_scales:
+            second = onnx_masked_extractors(path, 2 * args.max_keypoints, scales)[0]
+            methods[f"{name} reference {scales_label(scales)}"] = TwoSided(plain,
+                                                                           unmasked(second))
         for scales in [SINGLE_SCALE, *args.extract_scales]:
             for tta in args.heatmap_tta:
                 label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"
@@ -141,7 +152,10 @@ def _methods(args: argparse.Namespace, tmp: Path,
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
                            check_shapes=((64, 64),))
         methods[f"{net_name} (random init)"] = onnx_extractor(rand.path, args.max_keypoints)
-    methods["sift"] = sift_extractor(args.max_keypoints)
+    sift = methods["sift"] = sift_extractor(args.max_keypoints)
+    if args.reference_scales:  # the same keypoint budgets for SIFT (its own scale space)
+        methods["sift reference 2× keypoints"] = TwoSided(
+            sift, sift_extractor(2 * args.max_keypoints))
     if args.refine:
         rotation["sift + refinement"] = SearchRow(
             "sift", sift_masked_extractor(args.max_keypoints), (0.0,), refine=True)
@@ -178,9 +192,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         from models.network import CONFIGS
         from training.evaluate import (
+            TwoSided,
             evaluate,
             markdown,
             rotation_sweep,
+            sides,
             stretch_breakdown,
             stretch_markdown,
             sweep_markdown,
@@ -206,17 +222,20 @@ def run(args: argparse.Namespace) -> int:
                            match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius))
         stretch = {}
         if args.stretch_breakdown:
-            plain = {m: fn for m, fn in methods.items() if "random" not in m}
+            plain = {m: fn for m, fn in methods.items()
+                     if "random" not in m and not isinstance(fn, TwoSided)}
             stretch = stretch_breakdown(args.data, plain, args.pairs, split=args.split)
         sweep = {}
         if args.rotation_sweep > 0:
-            plain = {m: fn for m, fn in methods.items() if "random" not in m}
+            plain = {m: fn for m, fn in methods.items()
+                     if "random" not in m and not isinstance(fn, TwoSided)}
             sweep = rotation_sweep(args.data, plain, args.rotation_sweep)
-        timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items() if m != "sift"}
+        timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items()
+                          if m != "sift" and not isinstance(fn, TwoSided)}
         for net_name in CONFIGS:
             timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
                                                                   args.max_keypoints)
-        timing_methods["sift"] = methods["sift"]
+        timing_methods["sift"] = sides(methods["sift"])[0]
         timing = time_extraction(timing_methods)
     print(markdown(results))
     print()
