@@ -15,9 +15,9 @@ Stages, each a pure function with frozen dataclasses between them:
    ``models.homography``'s least-squares refit), plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
    with that homography and matched again (``refine_passes`` times, ``models.refine``), each
-   pass kept when it verifies at least half as many inliers as the estimate before it, its
-   matched frame points moved to their descriptor-correlation peaks (``models.subpixel``,
-   ``subpixel``; LLFE only: it needs the dense descriptor map);
+   pass kept when it verifies at least half as many inliers as the estimate before it, and
+   with ``subpixel`` (off by default) its matched frame points moved to their
+   descriptor-correlation peaks (``models.subpixel``; LLFE only: it needs the dense map);
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -108,7 +108,7 @@ class EngineConfig:
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
     refine_passes: int = 1
-    subpixel: bool = True
+    subpixel: bool = False  # models.subpixel in the refinement (see service.settings)
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0

@@ -83,10 +83,12 @@ class Settings(BaseSettings):
                     "pass); independent of the caches' `irfix index --heatmap-tta`, which is "
                     "free at query time (LLFE models only)")
     subpixel: bool = Field(
-        default=True,
+        default=False,
         description="in each refinement pass, move the matched frame keypoints to the peak of "
                     "their dense descriptor correlation with the reference (models.subpixel; "
-                    "LLFE models only)")
+                    "LLFE models only). Off since session 11: with llfe-fast-fr's detector it "
+                    "raised the median corner error of refined pairs (0.07 → 0.25 px) and the "
+                    "flights' fix errors; it still helps llfe-fast on RGB↔RGB")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

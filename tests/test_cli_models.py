@@ -101,8 +101,8 @@ def test_match_recovers_known_homography(weights: str,
     err = np.linalg.norm(cv2.perspectiveTransform(c, est) - cv2.perspectiveTransform(c, H),
                          axis=2)
     assert err.mean() < 4.0, (err, out)
-    # --no-subpixel keeps the detector's positions in the refinement pass: still a fix
-    r = irfix("match", str(ref), str(frame), "--json", "--no-subpixel")
+    # --subpixel moves the matched points in the refinement pass: still a fix
+    r = irfix("match", str(ref), str(frame), "--json", "--subpixel")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["homography"] is not None
 

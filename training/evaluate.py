@@ -277,6 +277,7 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
     out = {f"mma@{t}": float(arr[:, i].mean()) for i, t in enumerate(THRESHOLDS_PX)}
     for t in (3, 5, 10):
         out[f"hacc@{t}"] = float((corner <= t).mean())
+    out["corner_median_px"] = float(np.median(corner))  # inf when most pairs failed
     out["matches"] = float(np.mean([r.matches for r in results]))
     out["pairs"] = float(len(results))
     return out
@@ -479,11 +480,11 @@ def torch_extractor(checkpoint: Path | None, net_name: str, max_keypoints: int) 
 
 def markdown(results: dict[str, dict[str, dict[str, float]]]) -> str:
     lines = ["| suite | method | pairs | matches | MMA@1 | MMA@3 | MMA@5 | H acc@3 | H acc@5 |"
-             " H acc@10 |", "|---|---|---|---|---|---|---|---|---|---|"]
+             " H acc@10 | corner err median px |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for suite, d in results.items():
         for m, r in d.items():
             lines.append(
                 f"| {suite} | {m} | {r['pairs']:.0f} | {r['matches']:.0f} | {r['mma@1']:.3f} | "
                 f"{r['mma@3']:.3f} | {r['mma@5']:.3f} | {r['hacc@3']:.2f} | {r['hacc@5']:.2f} | "
-                f"{r['hacc@10']:.2f} |")
+                f"{r['hacc@10']:.2f} | {r.get('corner_median_px', float('nan')):.3f} |")
     return "\n".join(lines)

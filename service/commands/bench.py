@@ -69,9 +69,12 @@ def _matching_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine-passes", type=int, default=0, metavar="N",
                    help="warp-and-rematch passes on every accepted homography (models.refine; "
                         "the service runs 1); default 0, the paper's protocol")
+    p.add_argument("--subpixel", dest="subpixel", action="store_true",
+                   help="with --refine-passes: the descriptor-correlation subpixel step for the "
+                        "LLFE methods (models.subpixel; off by default, as in the service)")
     p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
-                   help="with --refine-passes: no descriptor-correlation subpixel step for the "
-                        "LLFE methods (models.subpixel; on by default, as in the service)")
+                   help="without it (the default)")
+    p.set_defaults(subpixel=False)
 
 
 def _data_flags(p: argparse.ArgumentParser) -> None:

@@ -43,10 +43,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="skip the second matching pass on the frame warped onto the reference "
                         "(models.refine; on by default, as in the service)")
+    p.add_argument("--subpixel", dest="subpixel", action="store_true",
+                   help="in the refinement pass, move the matched keypoints to their "
+                        "descriptor-correlation peak (models.subpixel; off by default, as in "
+                        "the service: it helps llfe-fast, not llfe-fast-fr)")
     p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
-                   help="in the refinement pass, keep the detector's keypoint positions instead "
-                        "of moving them to their descriptor-correlation peak (models.subpixel)")
-    p.set_defaults(handler=run)
+                   help="keep the detector's keypoint positions (the default)")
+    p.set_defaults(handler=run, subpixel=False)
 
 
 def run(args: argparse.Namespace) -> int:
