@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -152,3 +153,27 @@ def test_two_sided_row_extracts_the_second_image_with_its_own_extractor() -> Non
     got = rows["naip-rgb"]
     assert got["same"] == got["sift"] and got["sift"]["mma@3"] > 0.5
     assert got["blind"]["matches"] == 0 and got["blind"]["hacc@10"] == 0.0
+
+
+@pytest.mark.slow
+def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> None:
+    """One validation pair a suite through ``irfix evaluate``: the reference-scales rows, the
+    stretch breakdown and the corner-error medians land in strict JSON (failed pairs' infinite
+    medians as null)."""
+    from service.cli import main
+
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--data", str(DATA), "--split", "validation", "--pairs", "1",
+                 "--models", "llfe-fast-fr", "--reference-scales", "1.41,1,0.71",
+                 "--stretch-breakdown", "--json", str(out)]) == 0
+
+    def no_constants(name: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    doc = json.loads(out.read_text(), parse_constant=no_constants)
+    rows = doc["matching"]["naip-rgb"]
+    assert {"llfe-fast-fr", "llfe-fast-fr reference 1.41,1,0.71", "sift",
+            "sift reference 2× keypoints"} <= set(rows)
+    assert all("corner_median_px" in r for r in rows.values())
+    assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", "sift"}
+    assert "llfe-fast-fr reference 1.41,1,0.71 onnxruntime" not in doc["timing_ms"]

@@ -10,11 +10,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import platform
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from models.multiscale import SINGLE_SCALE, scales_label
 from models.registry import MODELS
@@ -188,6 +189,18 @@ def _with_refinement(name: str, rows: dict[str, SearchRow], refine: bool,
     return out
 
 
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (a median corner error of failed pairs) as None,
+    so that ``--json`` writes strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         from models.network import CONFIGS
@@ -254,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nmachine: {platform.machine()}, {platform.processor() or 'cpu'}, "
           f"python {platform.python_version()}")
     if args.json:
-        args.json.write_text(json.dumps({"matching": results, "timing_ms": timing,
+        args.json.write_text(json.dumps(_json_safe({"matching": results, "timing_ms": timing,
                                          "rotation_sweep": sweep,
-                                         "stretch_breakdown": stretch}, indent=2))
+                                         "stretch_breakdown": stretch}), indent=2,
+                                        allow_nan=False))
     return 0
