@@ -114,14 +114,15 @@ def estimate_homography(points0: NDArray[np.floating], points1: NDArray[np.float
     if n < max(4, config.min_inliers):
         return HomographyResult(None, none, f"only {n} matches (< {max(4, config.min_inliers)})")
     p0, p1 = np.asarray(points0, np.float64), np.asarray(points1, np.float64)
-    matrix, mask = cv2.findHomography(p0, p1, config.method, config.threshold_px,
-                                      maxIters=config.max_iters, confidence=config.confidence)
-    if matrix is None or mask is None:
+    found, mask = cv2.findHomography(p0, p1, config.method, config.threshold_px,
+                                     maxIters=config.max_iters, confidence=config.confidence)
+    if found is None or mask is None:
         return HomographyResult(None, none, "RANSAC found no model")
     inliers = mask.ravel().astype(bool)
-    if _degenerate(np.asarray(matrix, np.float64)):
+    matrix: NDArray[np.float64] = np.asarray(found, np.float64)
+    if _degenerate(matrix):
         return HomographyResult(None, none, "degenerate homography")
-    refit = _refit(np.asarray(matrix, np.float64), p0, p1, config) if config.refit_px > 0 else None
+    refit = _refit(matrix, p0, p1, config) if config.refit_px > 0 else None
     if refit is not None:
         matrix, inliers = refit
     k = int(inliers.sum())

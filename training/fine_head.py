@@ -27,7 +27,14 @@ from tqdm import tqdm
 
 from models.losses import detector_loss, peak_reprojection_loss
 from models.network import CONFIGS, FAST, LLFENet
-from training.stage1 import TrainConfig, batch_stream, make_sampler, pick_device, save_atomic
+from training.stage1 import (
+    TrainConfig,
+    batch_stream,
+    make_sampler,
+    pick_device,
+    restore,
+    save_atomic,
+)
 
 log = logging.getLogger(__name__)
 HEAD_PREFIX = "fine."
@@ -96,11 +103,7 @@ def train_head(data_root: Path, base: Path, out_dir: Path, cfg: HeadConfig,
     opt = torch.optim.Adam(freeze_all_but_head(net), lr=cfg.lr)
     step, elapsed = 0, 0.0
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location=device, weights_only=False)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step, elapsed = int(state["step"]), float(state.get("elapsed_s", 0.0))
-        log.info("resumed from %s at step %d", ckpt_path, step)
+        step, elapsed = restore(ckpt_path, net, opt, device)
     stream_cfg = TrainConfig(steps=cfg.steps, batch_pairs=cfg.batch_pairs, crop_px=cfg.crop_px,
                              seed=cfg.seed)
     sampler = make_sampler(data_root, stream_cfg)  # Algorithm 1's pair stream

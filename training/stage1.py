@@ -122,6 +122,20 @@ def make_sampler(data_root: Path, cfg: TrainConfig) -> PairSampler:
                        seed=cfg.seed)
 
 
+def restore(path: Path, net: torch.nn.Module, opt: torch.optim.Optimizer,
+            device: torch.device, sched: torch.optim.lr_scheduler.LRScheduler | None = None,
+            ) -> tuple[int, float]:
+    """Load a run's checkpoint (model, optimiser, and ``sched`` when given) in place; the
+    step and the wall time it had reached."""
+    state = torch.load(path, map_location=device, weights_only=False)
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    if sched is not None:
+        sched.load_state_dict(state["scheduler"])
+    log.info("resumed from %s at step %d", path, int(state["step"]))
+    return int(state["step"]), float(state.get("elapsed_s", 0.0))
+
+
 def save_atomic(obj: object, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
@@ -148,12 +162,7 @@ def train(data_root: Path, out_dir: Path, cfg: TrainConfig, resume: bool = False
                                             gamma=cfg.lr_decay)
     step, elapsed = 0, 0.0
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location=device, weights_only=False)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        step, elapsed = int(state["step"]), float(state.get("elapsed_s", 0.0))
-        log.info("resumed from %s at step %d", ckpt_path, step)
+        step, elapsed = restore(ckpt_path, net, opt, device, sched)
     elif init is not None:
         state = torch.load(init, map_location=device, weights_only=False)
         net.load_state_dict(state["model"])

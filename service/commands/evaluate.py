@@ -209,7 +209,6 @@ def run(args: argparse.Namespace) -> int:
             evaluate,
             markdown,
             rotation_sweep,
-            sides,
             stretch_breakdown,
             stretch_markdown,
             sweep_markdown,
@@ -233,22 +232,18 @@ def run(args: argparse.Namespace) -> int:
         results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
                            stretch_threshold=args.stretch_split, split=args.split,
                            match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius))
-        stretch = {}
-        if args.stretch_breakdown:
-            plain = {m: fn for m, fn in methods.items()
-                     if "random" not in m and not isinstance(fn, TwoSided)}
-            stretch = stretch_breakdown(args.data, plain, args.pairs, split=args.split)
-        sweep = {}
-        if args.rotation_sweep > 0:
-            plain = {m: fn for m, fn in methods.items()
-                     if "random" not in m and not isinstance(fn, TwoSided)}
-            sweep = rotation_sweep(args.data, plain, args.rotation_sweep)
-        timing_methods = {f"{m} onnxruntime": fn for m, fn in methods.items()
-                          if m != "sift" and not isinstance(fn, TwoSided)}
+        # one extractor for both images: the rows the breakdown, sweep and timing apply to
+        single = {m: fn for m, fn in methods.items() if not isinstance(fn, TwoSided)}
+        trained = {m: fn for m, fn in single.items() if "random" not in m}
+        stretch = (stretch_breakdown(args.data, trained, args.pairs, split=args.split)
+                   if args.stretch_breakdown else {})
+        sweep = (rotation_sweep(args.data, trained, args.rotation_sweep)
+                 if args.rotation_sweep > 0 else {})
+        timing_methods = {f"{m} onnxruntime": fn for m, fn in single.items() if m != "sift"}
         for net_name in CONFIGS:
             timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
                                                                   args.max_keypoints)
-        timing_methods["sift"] = sides(methods["sift"])[0]
+        timing_methods["sift"] = single["sift"]
         timing = time_extraction(timing_methods)
     print(markdown(results))
     print()
