@@ -41,3 +41,31 @@ def test_real_sources_load_and_sample(shared_data: Path) -> None:
     assert "bishop" in HOLDOUT_CITIES
     with pytest.raises(ValueError):
         PairSampler(load_images(shared_data / "nonexistent"), PairConfig())
+
+
+def test_tilt_power_default_is_the_stage1_distribution() -> None:
+    """tilt_power 2 (the default) reproduces the homographies every shipped model was
+    trained and evaluated on, draw for draw."""
+    from training.data import random_homography
+
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    for _ in range(50):
+        assert np.array_equal(random_homography(a, PairConfig()),
+                              random_homography(b, PairConfig(tilt_power=2.0)))
+
+
+def test_tilt_power_draws_more_strongly_tilted_pairs() -> None:
+    from training.data import random_homography
+    from training.evaluate import local_stretch
+
+    def share_above(cfg: PairConfig, threshold: float) -> float:
+        rng = np.random.default_rng(0)
+        c = (cfg.size - 1) / 2
+        s = [local_stretch(random_homography(rng, cfg), c, c) for _ in range(1500)]
+        return float(np.mean(np.array(s) > threshold))
+
+    base = share_above(PairConfig(size=160), 1.7)
+    assert 0.15 < base < 0.3
+    assert share_above(PairConfig(size=160, tilt_power=3.0), 1.7) > base + 0.05
+    assert share_above(PairConfig(size=160, max_tilt_deg=50.0, tilt_power=3.0), 1.7) > 0.4
+    assert share_above(PairConfig(size=160, max_tilt_deg=0.0), 1.34) == 0.0  # scale alone

@@ -133,10 +133,12 @@ def test_stretch_breakdown_separates_detection_from_description() -> None:
     for name, bins in table.items():
         assert list(bins) == ["1–1.3", "1.3–1.7", "≥ 1.7"]
         for v in bins.values():
-            for key in ("repeatable", "matched", "matched_given_repeatable"):
+            for key in ("repeatable", "matched", "matched_given_repeatable",
+                        "nn_correct_given_repeatable", "true_similarity"):
                 assert 0.0 <= v[key] <= 1.0, (name, v)
-        low = bins["1–1.3"]
+        low, high = bins["1–1.3"], bins["≥ 1.7"]
         assert low["visible"] > 1000 and low["matched_given_repeatable"] > 0.7, (name, low)
+        assert low["true_similarity"] > high["true_similarity"], (name, bins)
     # 4 pairs of 1,024 keypoints each: about half of them land inside the other view
     assert 1000 < sum(v["visible"] for v in table["fr"].values()) < 4 * 1024
     assert "| fr | ≥ 1.7 |" in stretch_markdown(table)

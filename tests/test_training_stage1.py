@@ -70,3 +70,31 @@ def test_train_rejects_negative_reprojection_weight(tmp_path: Path,
     assert main(["train", "stage1", "--data", str(data), "--out", str(tmp_path / "o"),
                  "--reproj-weight", "-1"]) == 2
     assert "--reproj-weight must be >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("flag", "value", "message"), [
+    ("--max-tilt-deg", "85", "--max-tilt-deg must be in 0..80"),
+    ("--max-tilt-deg", "-1", "--max-tilt-deg must be in 0..80"),
+    ("--tilt-power", "0", "--tilt-power must be > 0"),
+])
+def test_train_rejects_bad_tilt_options(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        flag: str, value: str, message: str) -> None:
+    from service.cli import main
+
+    data = tmp_path / "train"
+    write_tree(data)
+    assert main(["train", "stage1", "--data", str(data), "--out", str(tmp_path / "o"),
+                 flag, value]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_train_config_carries_the_tilt_into_the_pair_stream(tmp_path: Path) -> None:
+    from training.stage1 import TrainConfig, make_sampler
+
+    data = tmp_path / "train"
+    write_tree(data)
+    cfg = TrainConfig(crop_px=48, max_tilt_deg=50.0, tilt_power=3.0)
+    pairs = make_sampler(data, cfg).cfg
+    assert (pairs.size, pairs.max_tilt_deg, pairs.tilt_power) == (48, 50.0, 3.0)
+    assert cfg.pairs({"naip_same": 1.0}).weights == {"naip_same": 1.0}
+    assert make_sampler(data, TrainConfig()).cfg.weights == cfg.pairs().weights

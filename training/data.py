@@ -42,6 +42,7 @@ class PairConfig:
 
     size: int = 160
     max_tilt_deg: float = 45.0
+    tilt_power: float = 2.0  # tilt = max_tilt_deg · u^(1/tilt_power), u ~ U(0, 1)
     max_rotation_deg: float = 45.0
     scale_range: tuple[float, float] = (0.75, 1.33)
     weights: dict[str, float] = field(default_factory=lambda: {
@@ -181,7 +182,12 @@ def tilt_homography(size: int, tilt_deg: float, axis_deg: float, rotation_deg: f
 
 
 def random_homography(rng: np.random.Generator, cfg: PairConfig) -> NDArray[np.float64]:
-    tilt = cfg.max_tilt_deg * math.sqrt(rng.uniform())  # more mass at larger tilts
+    """A camera tilt, axis, rotation, scale and shift drawn from ``cfg``. ``tilt_power`` > 1
+    puts more mass at large tilts (2, the default: the density grows linearly with the tilt,
+    as the solid angle of a cone of view directions does)."""
+    u = rng.uniform()
+    tilt = cfg.max_tilt_deg * (math.sqrt(u) if cfg.tilt_power == 2.0
+                               else u ** (1.0 / cfg.tilt_power))
     scale = math.exp(rng.uniform(*np.log(cfg.scale_range)))
     shift = tuple(rng.uniform(-cfg.size / 10, cfg.size / 10, 2))
     return tilt_homography(cfg.size, tilt, rng.uniform(0, 360),

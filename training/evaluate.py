@@ -348,9 +348,16 @@ def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suit
     detection of the second image within ``REPEAT_PX`` of where the true homography puts them)
     and which are *correctly matched* (matched within ``MATCH_PX``), binned by the true
     homography's ``local_stretch`` at the keypoint. It separates the detector's share of a
-    loss under tilt from the descriptor's (``matched | repeatable``)."""
+    loss under tilt from the descriptor's (``matched | repeatable``). For the repeatable
+    keypoints it also gives the share whose descriptor's nearest neighbour among all the
+    second image's keypoints lies within ``MATCH_PX`` of the true position (``nn_correct``:
+    the descriptor alone, before the mutual and ratio tests), and the median cosine
+    similarity between a keypoint's descriptor and that of the detection at its true position
+    (``true_similarity``: how much the description changes under the stretch)."""
     pairs = eval_pairs if split == "holdout" else validation_pairs
-    counts: dict[str, np.ndarray] = {m: np.zeros((len(edges) - 1, 3)) for m in methods}
+    counts: dict[str, np.ndarray] = {m: np.zeros((len(edges) - 1, 4)) for m in methods}
+    sims: dict[str, list[list[NDArray[np.float32]]]] = {
+        m: [[] for _ in range(len(edges) - 1)] for m in methods}
     for pair in pairs(data_root, n_per_suite):
         if not pair.suite.endswith("-rgb"):
             continue
@@ -361,8 +368,13 @@ def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suit
                 continue
             proj = cv2.perspectiveTransform(f1.xy[None].astype(np.float64), pair.H)[0]
             inside = ((proj >= 4) & (proj < np.array([w - 4, h - 4]))).all(axis=1)
-            nearest = (np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
-                       .min(axis=1) if len(f2) else np.full(len(f1), np.inf))
+            if len(f2) == 0:
+                continue
+            dist = np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
+            nearest = dist.min(axis=1)
+            sim = f1.descriptors.astype(np.float32) @ f2.descriptors.astype(np.float32).T
+            nn_ok = dist[np.arange(len(f1)), sim.argmax(axis=1)] <= MATCH_PX
+            true_sim = sim[np.arange(len(f1)), dist.argmin(axis=1)]
             m = match_features(f1, f2, match_config)
             good = np.zeros(len(f1), bool)
             err = np.linalg.norm(proj[m.index0] - f2.xy[m.index1], axis=1)
@@ -370,26 +382,34 @@ def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suit
             stretch = np.array([local_stretch(pair.H, float(x), float(y)) for x, y in f1.xy])
             for b in range(len(edges) - 1):
                 k = inside & (stretch >= edges[b]) & (stretch < edges[b + 1])
-                counts[name][b] += (k.sum(), (k & (nearest <= REPEAT_PX)).sum(),
-                                    (k & good).sum())
+                rep = k & (nearest <= REPEAT_PX)
+                counts[name][b] += (k.sum(), rep.sum(), (k & good).sum(), (rep & nn_ok).sum())
+                sims[name][b].append(true_sim[rep])
     out: dict[str, dict[str, dict[str, float]]] = {}
     for name, c in counts.items():
         out[name] = {}
-        for b, (visible, repeat, matched) in enumerate(c):
+        for b, (visible, repeat, matched, nn) in enumerate(c):
+            rep_sims = np.concatenate(sims[name][b]) if sims[name][b] else np.zeros(0)
             out[name][_stretch_label(edges[b], edges[b + 1])] = {
                 "visible": float(visible), "repeatable": float(repeat / max(visible, 1)),
                 "matched": float(matched / max(visible, 1)),
-                "matched_given_repeatable": float(matched / max(repeat, 1))}
+                "matched_given_repeatable": float(matched / max(repeat, 1)),
+                "nn_correct_given_repeatable": float(nn / max(repeat, 1)),
+                "true_similarity": float(np.median(rep_sims)) if len(rep_sims) else float("nan")}
     return out
 
 
 def stretch_markdown(table: dict[str, dict[str, dict[str, float]]]) -> str:
     lines = ["| method | local stretch | visible keypoints | repeatable (≤ 2 px) | "
-             "correctly matched (≤ 3 px) | matched ∣ repeatable |", "|---|---|---|---|---|---|"]
+             "correctly matched (≤ 3 px) | matched ∣ repeatable | descriptor NN correct ∣ "
+             "repeatable | true-partner similarity (median) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, bins in table.items():
         for label, v in bins.items():
             lines.append(f"| {name} | {label} | {v['visible']:.0f} | {v['repeatable']:.2f} | "
-                         f"{v['matched']:.2f} | {v['matched_given_repeatable']:.2f} |")
+                         f"{v['matched']:.2f} | {v['matched_given_repeatable']:.2f} | "
+                         f"{v['nn_correct_given_repeatable']:.2f} | "
+                         f"{v['true_similarity']:.3f} |")
     return "\n".join(lines)
 
 

@@ -14,7 +14,7 @@ import logging
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -49,6 +49,14 @@ class TrainConfig:
     workers: int = 0  # processes making pairs; 0 = in the training process
     mix: str = "stage1"  # "stage1": Algorithm 1's sources; "stage2": plus pseudo-labelled pairs
     reproj_weight: float = 0.0  # weight of models.losses.reprojection_loss (px); 0 = off
+    max_tilt_deg: float = 45.0  # the generated homographies' camera tilt (training.data)
+    tilt_power: float = 2.0  # > 2 draws large tilts more often (training.data.PairConfig)
+
+    def pairs(self, weights: dict[str, float] | None = None) -> PairConfig:
+        """The pair-sampling settings of this run (``weights``: the mix; None = stage 1)."""
+        cfg = PairConfig(size=self.crop_px, max_tilt_deg=self.max_tilt_deg,
+                         tilt_power=self.tilt_power)
+        return cfg if weights is None else replace(cfg, weights=dict(weights))
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -112,14 +120,13 @@ def make_sampler(data_root: Path, cfg: TrainConfig) -> PairSampler:
     which needs pseudo-labelled pairs (a training pack that holds them)."""
     images = load_images(data_root)
     if cfg.mix == "stage1":
-        return PairSampler(images, PairConfig(size=cfg.crop_px), seed=cfg.seed)
+        return PairSampler(images, cfg.pairs(), seed=cfg.seed)
     if cfg.mix != "stage2":
         raise ValueError(f"unknown mix {cfg.mix!r}: 'stage1' or 'stage2'")
     if not images.pseudo:
         raise ValueError(f"mix 'stage2' needs pseudo-labelled pairs; {data_root} has none "
                          "(irfix train pack --pseudo-labels LABELS.json)")
-    return PairSampler(images, PairConfig(size=cfg.crop_px, weights=dict(STAGE2_WEIGHTS)),
-                       seed=cfg.seed)
+    return PairSampler(images, cfg.pairs(STAGE2_WEIGHTS), seed=cfg.seed)
 
 
 def restore(path: Path, net: torch.nn.Module, opt: torch.optim.Optimizer,
