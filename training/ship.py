@@ -5,7 +5,8 @@
 
 ``--evaluate`` is the ``--json`` output of ``irfix evaluate`` on the held-out split with both
 models in one run; ``--bench`` one or more ``matching.json`` of ``irfix bench matching`` (test
-split) holding both models and SIFT (the benchmark is deterministic, so runs combine). The rule, fixed in session 4 and applied by hand since:
+split) holding both models and SIFT (the benchmark is deterministic, so runs combine).
+The rule, fixed in session 4 and applied by hand since:
 
 1. **held-out features**: the mean MMA@3 over ``SUITES`` (NAIP RGB↔RGB, RGB↔NIR, GeoTIFF) is
    at least the default's plus ``margin``;
