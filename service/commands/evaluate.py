@@ -68,7 +68,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also count, per local-stretch bin of the RGB↔RGB pairs, the share of "
                         "keypoints that are repeatable (detected within 2 px in the other "
                         "view) and correctly matched (within 3 px): the detector's and the "
-                        "descriptor's part of what tilt costs each method")
+                        "descriptor's part of what tilt costs each method; for the repeatable "
+                        "ones, how often the descriptor's nearest neighbour is right and how "
+                        "similar it stays to its true partner")
     p.add_argument("--extract-scales", nargs="+", type=scales_arg, default=[],
                    metavar="SCALES",
                    help="also score each trained model with multi-scale extraction "
