@@ -45,13 +45,22 @@ def test_real_sources_load_and_sample(shared_data: Path) -> None:
 
 def test_tilt_power_default_is_the_stage1_distribution() -> None:
     """tilt_power 2 (the default) reproduces the homographies every shipped model was
-    trained and evaluated on, draw for draw."""
+    trained and evaluated on, draw for draw: the pre-option formula, tilt = max · √u, with the
+    draws in the same order."""
+    import math
+
     from training.data import random_homography
 
+    cfg = PairConfig()
     a, b = np.random.default_rng(3), np.random.default_rng(3)
-    for _ in range(50):
-        assert np.array_equal(random_homography(a, PairConfig()),
-                              random_homography(b, PairConfig(tilt_power=2.0)))
+    for _ in range(2000):
+        tilt = cfg.max_tilt_deg * math.sqrt(b.uniform())
+        scale = math.exp(b.uniform(*np.log(cfg.scale_range)))
+        shift = b.uniform(-cfg.size / 10, cfg.size / 10, 2)
+        expected = tilt_homography(cfg.size, tilt, b.uniform(0, 360),
+                                   b.uniform(-cfg.max_rotation_deg, cfg.max_rotation_deg),
+                                   scale, (float(shift[0]), float(shift[1])))
+        assert np.array_equal(random_homography(a, cfg), expected)
 
 
 def test_tilt_power_draws_more_strongly_tilted_pairs() -> None:

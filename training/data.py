@@ -186,6 +186,8 @@ def random_homography(rng: np.random.Generator, cfg: PairConfig) -> NDArray[np.f
     puts more mass at large tilts (2, the default: the density grows linearly with the tilt,
     as the solid angle of a cone of view directions does)."""
     u = rng.uniform()
+    # sqrt for the default: u ** 0.5 differs from it in the last bit for about 1 draw in 1,000,
+    # and the evaluation pairs and every shipped model's training stream use these draws
     tilt = cfg.max_tilt_deg * (math.sqrt(u) if cfg.tilt_power == 2.0
                                else u ** (1.0 / cfg.tilt_power))
     scale = math.exp(rng.uniform(*np.log(cfg.scale_range)))

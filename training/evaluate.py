@@ -339,6 +339,22 @@ def _stretch_label(lo: float, hi: float) -> str:
     return f"{lo:g}–{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
 
 
+def _descriptor_neighbours(f1: Features, f2: Features, proj: NDArray[np.float64],
+                           ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float32]]:
+    """For each keypoint of ``f1`` (true positions ``proj`` in the second image): the distance
+    to the nearest detection of ``f2`` (inf when there is none), whether its descriptor's
+    nearest neighbour in ``f2`` lies within ``MATCH_PX`` of ``proj``, and its cosine
+    similarity to the nearest detection's descriptor."""
+    n = len(f1)
+    if len(f2) == 0:
+        return np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, np.float32)
+    dist = np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
+    sim = f1.descriptors.astype(np.float32) @ f2.descriptors.astype(np.float32).T
+    rows = np.arange(n)
+    return (dist.min(axis=1), dist[rows, sim.argmax(axis=1)] <= MATCH_PX,
+            sim[rows, dist.argmin(axis=1)])
+
+
 def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suite: int,
                       split: str = "validation", edges: Sequence[float] = STRETCH_BINS,
                       match_config: MatchConfig | None = None,
@@ -368,13 +384,7 @@ def stretch_breakdown(data_root: Path, methods: dict[str, Extractor], n_per_suit
                 continue
             proj = cv2.perspectiveTransform(f1.xy[None].astype(np.float64), pair.H)[0]
             inside = ((proj >= 4) & (proj < np.array([w - 4, h - 4]))).all(axis=1)
-            if len(f2) == 0:
-                continue
-            dist = np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
-            nearest = dist.min(axis=1)
-            sim = f1.descriptors.astype(np.float32) @ f2.descriptors.astype(np.float32).T
-            nn_ok = dist[np.arange(len(f1)), sim.argmax(axis=1)] <= MATCH_PX
-            true_sim = sim[np.arange(len(f1)), dist.argmin(axis=1)]
+            nearest, nn_ok, true_sim = _descriptor_neighbours(f1, f2, proj)
             m = match_features(f1, f2, match_config)
             good = np.zeros(len(f1), bool)
             err = np.linalg.norm(proj[m.index0] - f2.xy[m.index1], axis=1)
