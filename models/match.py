@@ -7,10 +7,19 @@ both: its twin is its rival, and the reverse nearest neighbour may be the query'
 ``duplicate_radius_px`` > 0, keypoints closer than that count as one place: the second best
 is taken only among reference keypoints farther than that from the best, and the mutual
 check accepts a reverse nearest neighbour within that distance of the query.
+
+Scale-set descriptors (``Features.scale_set``, ``models.multiscale``): when a side carries
+them, two keypoints are compared by the highest similarity over the pairs of their
+descriptions whose scales differ by at most ``max_relative_scale`` (√2 by default: the
+neighbouring copies of a 0.71/1/1.41 set, so a relative zoom of up to 2 is covered), and the
+mutual and ratio tests run on that similarity. A side without them counts as described at
+scale 1 only.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,13 +31,15 @@ from models.types import Features
 @dataclass(frozen=True)
 class MatchConfig:
     """Matching settings. ``ratio`` ≥ 1 disables the ratio test; ``duplicate_radius_px`` > 0
-    treats keypoints that close (image px) as one place (see the module docstring)."""
+    treats keypoints that close (image px) as one place; ``max_relative_scale`` bounds the
+    scale-set pairs compared (see the module docstring)."""
 
     mutual: bool = True
     ratio: float = 0.95
     min_similarity: float = 0.0
     chunk: int = 4096
     duplicate_radius_px: float = 0.0
+    max_relative_scale: float = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -49,26 +60,69 @@ class Matches:
         return int(self.index0.shape[0])
 
 
-def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
+Stack = Sequence[NDArray[np.float32]]
+
+
+def _stack(features: Features) -> tuple[tuple[float, ...], list[NDArray[np.float32]]]:
+    """A side's scales and per-scale (N, D) descriptors (scale 1 only without a scale set)."""
+    if features.scale_set is None:
+        return (1.0,), [features.descriptors.astype(np.float32, copy=False)]
+    values = features.scale_set.values.astype(np.float32, copy=False)
+    return features.scale_set.scales, [values[i] for i in range(values.shape[0])]
+
+
+def scale_pairs(scales0: Sequence[float], scales1: Sequence[float],
+                max_relative_scale: float) -> list[tuple[int, int]]:
+    """Index pairs (i, j) whose scales differ by at most ``max_relative_scale`` (either way);
+    ``ValueError`` when there is none."""
+    tol = math.log(max_relative_scale) + 1e-6
+    pairs = [(i, j) for i, a in enumerate(scales0) for j, b in enumerate(scales1)
+             if abs(math.log(a / b)) <= tol]
+    if not pairs:
+        raise ValueError(f"no descriptor scales of {list(scales0)} and {list(scales1)} are "
+                         f"within a factor {max_relative_scale:g} of each other")
+    return pairs
+
+
+def _similarities(a: Stack, b: Stack, pairs: Sequence[tuple[int, int]], start: int,
+                  stop: int) -> NDArray[np.float32]:
+    """Rows ``start:stop`` of the similarity matrix: the best over the scale ``pairs``."""
+    i, j = pairs[0]
+    sims = a[i][start:stop] @ b[j].T
+    for i, j in pairs[1:]:
+        np.maximum(sims, a[i][start:stop] @ b[j].T, out=sims)
+    return np.asarray(sims, np.float32)
+
+
+def similarity_matrix(query: Features, reference: Features,
+                      max_relative_scale: float = math.sqrt(2.0)) -> NDArray[np.float32]:
+    """(N, M) similarities that ``match_features`` compares: cosine, the best over the
+    scale-set pairs when a side has a scale set."""
+    scales0, a = _stack(query)
+    scales1, b = _stack(reference)
+    return _similarities(a, b, scale_pairs(scales0, scales1, max_relative_scale), 0, len(query))
+
+
+def _scan(a: Stack, b: Stack, pairs: Sequence[tuple[int, int]], chunk: int,
           b_xy: NDArray[np.floating] | None = None, radius_px: float = 0.0,
           ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]:
-    """One chunked pass over the similarity matrix a @ b.T.
+    """One chunked pass over the similarity matrix (``_similarities``; a @ b.T for one scale).
 
     Returns, per row of ``a``, the best column, its similarity and the second-best similarity
     (−inf when b has no other candidate), and per column of ``b`` its best row (for the
     mutual check). With ``b_xy`` (M, 2) the second best excludes the columns within
     ``radius_px`` of the best column's position.
     """
+    n, m = len(a[0]), len(b[0])
     if b_xy is not None:  # a (chunk, M) distance mask per chunk: keep it to ~16 M entries
-        chunk = max(1, min(chunk, (1 << 24) // max(len(b), 1)))
-    n, m = len(a), len(b)
+        chunk = max(1, min(chunk, (1 << 24) // max(m, 1)))
     best = np.zeros(n, np.intp)
     s1 = np.empty(n, np.float32)
     s2 = np.full(n, -np.inf, np.float32)
     col_best = np.full(m, -np.inf, np.float32)
     col_arg = np.zeros(m, np.intp)
     for start in range(0, n, chunk):
-        sims = a[start:start + chunk] @ b.T
+        sims = _similarities(a, b, pairs, start, start + chunk)
         rows = np.arange(sims.shape[0])
         j = np.argmax(sims, axis=1)
         top = sims[rows, j]
@@ -94,11 +148,13 @@ def match_features(query: Features, reference: Features,
     if len(query) == 0 or len(reference) == 0:
         empty = np.zeros(0, np.intp)
         return Matches(empty, empty, np.zeros(0, np.float32))
-    a = query.descriptors.astype(np.float32, copy=False)
-    b = reference.descriptors.astype(np.float32, copy=False)
+    scales0, a = _stack(query)
+    scales1, b = _stack(reference)
+    pairs = scale_pairs(scales0, scales1, config.max_relative_scale)
     radius = config.duplicate_radius_px
     spatial = radius > 0 and config.ratio < 1.0  # only the ratio test needs the positions
-    nn01, s1, s2, nn10 = _scan(a, b, config.chunk, reference.xy if spatial else None, radius)
+    nn01, s1, s2, nn10 = _scan(a, b, pairs, config.chunk, reference.xy if spatial else None,
+                               radius)
     keep = s1 >= config.min_similarity
     if config.ratio < 1.0:
         # ratio test on cosine distances: d1 < ratio · d2 with d = sqrt(2 − 2s)
@@ -107,7 +163,7 @@ def match_features(query: Features, reference: Features,
         keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
     if config.mutual:
         back = nn10[nn01]
-        mutual = back == np.arange(len(a))
+        mutual = back == np.arange(len(query))
         if radius > 0:  # the reverse nearest neighbour may be the query's twin
             gap = np.linalg.norm(query.xy[back] - query.xy, axis=1)
             mutual |= gap <= radius

@@ -6,6 +6,15 @@ grid and one network pass sees one scale. An upsampled copy (×√2, ×2) gives 
 positions; a downsampled one (×1/√2) lets a keypoint match its partner in an image that is
 magnified or tilted. Everything here is pure numpy/OpenCV; ``models.runtime`` calls it.
 
+Scale-set descriptors (``descriptor_scales`` of ``models.runtime.LLFEModel``) are the
+other way to use the copies: the
+keypoints come from one pass at the image's own size, and each is described again on the
+resized copies (``Features.scale_set``). The matcher compares two keypoints by their best
+pair of descriptions at neighbouring scales (``models.match``), so there is one keypoint per
+place — no twins for the ratio test — and a keypoint still matches its partner in an image
+zoomed by up to 2×. Chosen on the validation split over merged ``multi`` (docs/BENCHMARKS.md,
+session 13).
+
 Coordinates: pixel-corner convention (``models.types.Features``), so a point x in a copy
 resized from W to w px wide is x · W / w in the original.
 """
@@ -32,6 +41,14 @@ SCALE_PRESETS: dict[str, tuple[float, ...]] = {
 (training cities) among five sets as the best RGB↔RGB MMA@3 / homography accuracy for its
 cost; docs/BENCHMARKS.md has the accuracy and cost of each."""
 MIN_SCALE, MAX_SCALE = 0.25, 2.0  # above 2 the copy of a large image gets too big
+DESCRIPTOR_SCALE_PRESETS: dict[str, tuple[float, ...]] = {
+    "single": SINGLE_SCALE,
+    "set2": (0.71, 1.0),
+    "set3": (0.71, 1.0, 1.41),
+}
+"""Named descriptor-scale sets (``--descriptor-scales set3``): ``single`` is plain
+descriptors; ``set2`` describes every keypoint at 0.71 and 1 (relative zooms 0.71–1.41 when
+both images are so described), ``set3`` also at 1.41."""
 
 
 def check_scales(scales: Sequence[float]) -> tuple[float, ...]:
@@ -60,12 +77,35 @@ def parse_scales(text: str) -> tuple[float, ...]:
     return check_scales(values)
 
 
-def scales_label(scales: Sequence[float]) -> str:
-    """The preset name of ``scales``, else its factors joined by commas."""
-    for name, preset in SCALE_PRESETS.items():
+def scales_label(scales: Sequence[float],
+                 presets: dict[str, tuple[float, ...]] = SCALE_PRESETS) -> str:
+    """The name of ``scales`` in ``presets``, else its factors joined by commas."""
+    for name, preset in presets.items():
         if tuple(scales) == preset:
             return name
     return ",".join(f"{s:g}" for s in scales)
+
+
+def check_descriptor_scales(scales: Sequence[float]) -> tuple[float, ...]:
+    """Validated descriptor scales, sorted increasing; one must be 1 (the keypoints'
+    own pass). Raises ``ValueError`` naming the problem."""
+    out = tuple(sorted(check_scales(scales)))
+    if 1.0 not in out:
+        raise ValueError(f"descriptor scales must include 1 (the detection pass), got {list(out)}")
+    return out
+
+
+def parse_descriptor_scales(text: str) -> tuple[float, ...]:
+    """A preset name (``DESCRIPTOR_SCALE_PRESETS``) or comma-separated factors including 1."""
+    name = text.strip().lower()
+    if name in DESCRIPTOR_SCALE_PRESETS:
+        return DESCRIPTOR_SCALE_PRESETS[name]
+    try:
+        values = [float(v) for v in name.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"descriptor scales must be one of {sorted(DESCRIPTOR_SCALE_PRESETS)} "
+                         f"or comma-separated numbers, got {text!r}") from None
+    return check_descriptor_scales(values)
 
 
 def resize_input(image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -150,8 +150,7 @@ def _within(features: Features, box: tuple[int, int, int, int]) -> Features:
     x0, y0, x1, y1 = box
     xy = features.xy
     keep = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
-    return Features(xy[keep], features.scores[keep], features.descriptors[keep],
-                    features.image_size)
+    return replace(features.subset(keep), dense=None)
 
 
 def refine_homography(extract: MaskedExtract, image: NDArray[np.generic], reference: Features,

@@ -165,7 +165,8 @@ class RotationMatch:
 def _to_original(features: Features, from_original: Matrix, size: tuple[int, int]) -> Features:
     back = np.asarray(np.linalg.inv(from_original), np.float64)
     xy = features.transformed(back).astype(np.float32)
-    return Features(xy, features.scores, features.descriptors, size)
+    return Features(xy, features.scores, features.descriptors, size,
+                    scale_set=features.scale_set)
 
 
 def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features],

@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -22,9 +22,10 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundError
-from models.keypoints import DetectorConfig, detect, keep_valid
+from models.keypoints import DetectorConfig, detect, keep_valid, sample_descriptors
 from models.multiscale import (
     SINGLE_SCALE,
+    check_descriptor_scales,
     check_scales,
     merge,
     resize_input,
@@ -33,7 +34,7 @@ from models.multiscale import (
 from models.preprocess import DEFAULT_PERCENTILES, normalize
 from models.registry import DEFAULT_MODEL, MODELS
 from models.tta import NO_TTA, TTA_KEY, average_heatmap, check_tta
-from models.types import DenseDescriptors, Features
+from models.types import DenseDescriptors, Features, ScaleDescriptors
 
 log = logging.getLogger(__name__)
 MIN_SIDE_PX = 16
@@ -52,18 +53,42 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _window_boxes(height: int, width: int) -> Iterator[tuple[int, int, int, int, int, int]]:
+    """Windows of a large (H, W) image: (y0, x0) the core's origin (cores of ``WINDOW_PX``
+    tile the image) and (ya, yb, xa, xb) the extent with its ``MARGIN_PX`` context."""
+    for y0 in range(0, height, WINDOW_PX):
+        for x0 in range(0, width, WINDOW_PX):
+            yield (y0, x0, max(0, y0 - MARGIN_PX), min(height, y0 + WINDOW_PX + MARGIN_PX),
+                   max(0, x0 - MARGIN_PX), min(width, x0 + WINDOW_PX + MARGIN_PX))
+
+
+def _pad_even(image01: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``image01`` with its last row/column replicated to sides that are multiples of
+    ``PAD_MULTIPLE`` (see ``LLFEModel._detect``)."""
+    height, width = image01.shape
+    pad_y, pad_x = (-height) % PAD_MULTIPLE, (-width) % PAD_MULTIPLE
+    if not (pad_y or pad_x):
+        return image01
+    return np.pad(image01, ((0, pad_y), (0, pad_x)), mode="edge")
+
+
 class LLFEModel:
     """An LLFE network on onnxruntime plus the NMS/softargmax post-processing."""
 
     def __init__(self, session: ort.InferenceSession, name: str, sha256: str,
                  detector: DetectorConfig | None = None,
-                 scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA) -> None:
+                 scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA,
+                 descriptor_scales: Sequence[float] = SINGLE_SCALE) -> None:
         self._session = session
         self.name = name
         self.sha256 = sha256
         self.detector = detector or DetectorConfig()
         self.scales = check_scales(scales)
         self.heatmap_tta = check_tta(heatmap_tta)
+        self.descriptor_scales = check_descriptor_scales(descriptor_scales)
+        if self.scales != SINGLE_SCALE and self.descriptor_scales != SINGLE_SCALE:
+            raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
+                             "choose one")
         self._input = session.get_inputs()[0].name
         desc, _ = self.dense(np.zeros((MIN_SIDE_PX, MIN_SIDE_PX), np.float32))
         self.descriptor_dim = int(desc.shape[0])
@@ -71,8 +96,9 @@ class LLFEModel:
 
     @property
     def preprocessing(self) -> dict[str, object]:
-        """Settings that change the features: part of any feature-cache key (``scales`` and
-        ``heatmap_tta`` only when not their defaults, so older caches keep their key)."""
+        """Settings that change the features: part of any feature-cache key (``scales``,
+        ``heatmap_tta`` and ``descriptor_scales`` only when not their defaults, so older
+        caches keep their key)."""
         out: dict[str, object] = {"grey": "rec601", "percentiles": list(DEFAULT_PERCENTILES),
                                   "detector": asdict(self.detector),
                                   "pad_multiple": PAD_MULTIPLE}
@@ -80,6 +106,8 @@ class LLFEModel:
             out["scales"] = list(self.scales)
         if self.heatmap_tta != NO_TTA:
             out[TTA_KEY] = self.heatmap_tta
+        if self.descriptor_scales != SINGLE_SCALE:
+            out["descriptor_scales"] = list(self.descriptor_scales)
         return out
 
     def dense(self, image01: NDArray[np.float32]) -> tuple[NDArray[np.float32],
@@ -92,7 +120,8 @@ class LLFEModel:
     def extract(self, image: NDArray[np.generic], *, valid: NDArray[np.bool_] | None = None,
                 max_keypoints: int | None = None,
                 score_threshold: float | None = None, keep_dense: bool = False,
-                scales: Sequence[float] | None = None) -> Features:
+                scales: Sequence[float] | None = None,
+                descriptor_scales: Sequence[float] | None = None) -> Features:
         """Keypoints and descriptors of a raw image (H, W) or (H, W, C), any numeric dtype.
 
         ``valid`` (H, W) marks pixels with data: no keypoint is placed on or next to nodata.
@@ -100,6 +129,8 @@ class LLFEModel:
         ``models.subpixel``; not when it would exceed ``MAX_DENSE_BYTES``, nor with
         multi-scale ``scales`` (default: the model's ``scales``), which run the network on
         each resized copy and merge the keypoints (``models.multiscale``).
+        ``descriptor_scales`` (default: the model's) other than (1,) also describe every
+        keypoint on resized copies (``Features.scale_set``; not with multi-scale ``scales``).
         """
         arr = np.asarray(image)
         if arr.ndim not in (2, 3) or min(arr.shape[:2]) < MIN_SIDE_PX:
@@ -111,10 +142,57 @@ class LLFEModel:
         if score_threshold is not None:
             config = replace(config, score_threshold=float(score_threshold))
         use = self.scales if scales is None else check_scales(scales)
+        described = (self.descriptor_scales if descriptor_scales is None
+                     else check_descriptor_scales(descriptor_scales))
+        if use != SINGLE_SCALE and described != SINGLE_SCALE:
+            raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
+                             "choose one")
         image01 = normalize(arr, valid)
-        if use == SINGLE_SCALE:
-            return self._extract_one(image01, valid, config, keep_dense)
-        return self._extract_scales(image01, valid, config, use)
+        if use != SINGLE_SCALE:
+            return self._extract_scales(image01, valid, config, use)
+        features = self._extract_one(image01, valid, config, keep_dense)
+        if described == SINGLE_SCALE:
+            return features
+        return self._with_scale_set(image01, features, described)
+
+    def _with_scale_set(self, image01: NDArray[np.float32], features: Features,
+                        scales: tuple[float, ...]) -> Features:
+        """``features`` with each keypoint described on ``image01`` resized by each of
+        ``scales`` (the block at 1 is ``features.descriptors``; a copy smaller than
+        ``MIN_SIDE_PX`` reuses it too)."""
+        height, width = image01.shape
+        blocks = []
+        for s in scales:
+            img = image01 if s == 1.0 else resize_input(image01, None, s)[0]
+            if s == 1.0 or min(img.shape) < MIN_SIDE_PX:
+                blocks.append(features.descriptors.astype(np.float32))
+                continue
+            factor = np.array([img.shape[1] / width, img.shape[0] / height], np.float32)
+            blocks.append(self._describe(img, features.xy * factor))
+        values = np.stack(blocks) if blocks[0].size else np.zeros(
+            (len(scales), 0, self.descriptor_dim), np.float32)
+        return replace(features, scale_set=ScaleDescriptors(scales, values))
+
+    def _describe(self, image01: NDArray[np.float32],
+                  xy: NDArray[np.float32]) -> NDArray[np.float32]:
+        """(N, D) descriptors of a normalised (H, W) image at (N, 2) pixel-corner points,
+        one network pass per window when the image is large (memory stays bounded)."""
+        height, width = image01.shape
+        out = np.zeros((len(xy), self.descriptor_dim), np.float32)
+        whole = max(height, width) <= WINDOW_PX + 2 * MARGIN_PX
+        boxes = [(0, 0, 0, height, 0, width)] if whole else list(_window_boxes(height, width))
+        for y0, x0, ya, yb, xa, xb in boxes:
+            core = np.ones(len(xy), bool) if whole else (
+                (xy[:, 0] >= x0) & (xy[:, 1] >= y0)
+                & (xy[:, 0] < x0 + WINDOW_PX) & (xy[:, 1] < y0 + WINDOW_PX))
+            if not core.any():
+                continue
+            piece = _pad_even(image01[ya:yb, xa:xb])
+            desc = self.dense(piece)[0]
+            scale = (desc.shape[2] / piece.shape[1], desc.shape[1] / piece.shape[0])
+            out[core] = sample_descriptors(desc, xy[core] - np.array([xa, ya], np.float32),
+                                           scale)
+        return out
 
     def _extract_one(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
                      config: DetectorConfig, keep_dense: bool) -> Features:
@@ -165,9 +243,9 @@ class LLFEModel:
         upsampling stretch the output by (⌈W/2⌉·2)/W, misplacing keypoints by up to ½ px
         across the image. The padding (edge replicated) is masked out of detection."""
         height, width = image01.shape
-        pad_y, pad_x = (-height) % PAD_MULTIPLE, (-width) % PAD_MULTIPLE
+        image01 = _pad_even(image01)
+        pad_y, pad_x = image01.shape[0] - height, image01.shape[1] - width
         if pad_y or pad_x:
-            image01 = np.pad(image01, ((0, pad_y), (0, pad_x)), mode="edge")
             inside = np.ones((height, width), bool) if valid is None else valid
             valid = np.pad(inside, ((0, pad_y), (0, pad_x)), constant_values=False)
         desc, heat = self.dense(image01)
@@ -190,26 +268,22 @@ class LLFEModel:
             stitched = np.zeros((self.descriptor_dim, -(-height // st), -(-width // st)),
                                 np.float32)
         parts: list[Features] = []
-        for y0 in range(0, height, WINDOW_PX):
-            for x0 in range(0, width, WINDOW_PX):
-                ya, xa = max(0, y0 - MARGIN_PX), max(0, x0 - MARGIN_PX)
-                yb = min(height, y0 + WINDOW_PX + MARGIN_PX)
-                xb = min(width, x0 + WINDOW_PX + MARGIN_PX)
-                if min(yb - ya, xb - xa) < MIN_SIDE_PX:
-                    continue
-                win_valid = None if valid is None else valid[ya:yb, xa:xb]
-                f = self._detect(image01[ya:yb, xa:xb], win_valid, config, keep_dense)
-                if stitched is not None and f.dense is not None:
-                    r0, c0 = y0 // st, x0 // st
-                    r1 = min(stitched.shape[1], -(-(y0 + WINDOW_PX) // st))
-                    c1 = min(stitched.shape[2], -(-(x0 + WINDOW_PX) // st))
-                    stitched[:, r0:r1, c0:c1] = f.dense.values[
-                        :, r0 - ya // st:r1 - ya // st, c0 - xa // st:c1 - xa // st]
-                xy = f.xy + np.array([xa, ya], np.float32)
-                core = ((xy[:, 0] >= x0) & (xy[:, 0] < x0 + WINDOW_PX)
-                        & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + WINDOW_PX))
-                parts.append(Features(xy[core], f.scores[core], f.descriptors[core],
-                                      (width, height)))
+        for y0, x0, ya, yb, xa, xb in _window_boxes(height, width):
+            if min(yb - ya, xb - xa) < MIN_SIDE_PX:
+                continue
+            win_valid = None if valid is None else valid[ya:yb, xa:xb]
+            f = self._detect(image01[ya:yb, xa:xb], win_valid, config, keep_dense)
+            if stitched is not None and f.dense is not None:
+                r0, c0 = y0 // st, x0 // st
+                r1 = min(stitched.shape[1], -(-(y0 + WINDOW_PX) // st))
+                c1 = min(stitched.shape[2], -(-(x0 + WINDOW_PX) // st))
+                stitched[:, r0:r1, c0:c1] = f.dense.values[
+                    :, r0 - ya // st:r1 - ya // st, c0 - xa // st:c1 - xa // st]
+            xy = f.xy + np.array([xa, ya], np.float32)
+            core = ((xy[:, 0] >= x0) & (xy[:, 0] < x0 + WINDOW_PX)
+                    & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + WINDOW_PX))
+            parts.append(Features(xy[core], f.scores[core], f.descriptors[core],
+                                  (width, height)))
         dense = None
         if stitched is not None:
             dense = DenseDescriptors(stitched, (stitched.shape[2] * st, stitched.shape[1] * st))
@@ -235,16 +309,22 @@ def _session(path: Path, threads: int | None) -> ort.InferenceSession:
 def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None = None,
                threads: int | None = None, detector: DetectorConfig | None = None,
                scales: Sequence[float] = SINGLE_SCALE,
-               heatmap_tta: int = NO_TTA) -> LLFEModel:
+               heatmap_tta: int = NO_TTA,
+               descriptor_scales: Sequence[float] = SINGLE_SCALE) -> LLFEModel:
     """Load a shipped model by name, or an ONNX file by path, after checking its sha256.
 
     A registry name is checked against the registry's sha256; a path is checked against
     ``expected_sha256`` when given. ``scales`` (``models.multiscale``) are the model's
     default extraction scales and ``heatmap_tta`` its heatmap augmentation
-    (``models.tta``); invalid ones raise ``ValueError`` before anything is read.
+    (``models.tta``), ``descriptor_scales`` its scale-set descriptors (``models.multiscale``);
+    invalid ones raise ``ValueError`` before anything is read.
     """
     scales = check_scales(scales)
     heatmap_tta = check_tta(heatmap_tta)
+    descriptor_scales = check_descriptor_scales(descriptor_scales)
+    if scales != SINGLE_SCALE and descriptor_scales != SINGLE_SCALE:
+        raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
+                         "choose one")
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
         path, name = spec.path, spec.name
@@ -264,4 +344,5 @@ def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None
             f"sha256 of {path} is {digest}, expected {expected}: the file is corrupt or "
             "was replaced")
     log.info("loading %s (%s) sha256=%s", name, path, digest[:12])
-    return LLFEModel(_session(path, threads), name, digest, detector, scales, heatmap_tta)
+    return LLFEModel(_session(path, threads), name, digest, detector, scales, heatmap_tta,
+                     descriptor_scales)

@@ -30,6 +30,26 @@ class DenseDescriptors:
 
 
 @dataclass(frozen=True)
+class ScaleDescriptors:
+    """Each keypoint described again on resized copies of its image (``models.multiscale``'s
+    scale-set descriptors): the matcher compares two keypoints by their most similar pair of
+    descriptions at nearby scales, so a keypoint matches its partner in a magnified image.
+
+    Attributes:
+        scales: (S,) distinct resize factors, in increasing order; one of them is 1 (that
+            block equals ``Features.descriptors``).
+        values: (S, N, D) float32 L2-normalised descriptors, block ``i`` at ``scales[i]``.
+    """
+
+    scales: tuple[float, ...]
+    values: NDArray[np.float32]
+
+    def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> ScaleDescriptors:
+        """The same scales for the keypoints selected by ``index``."""
+        return ScaleDescriptors(self.scales, self.values[:, index])
+
+
+@dataclass(frozen=True)
 class Features:
     """Sparse local features of one image.
 
@@ -41,6 +61,8 @@ class Features:
         image_size: (width, height) of the image the features come from.
         dense: the dense descriptor map they were sampled from, when the extractor was asked
             to keep it (never cached or serialised; None otherwise).
+        scale_set: the keypoints' descriptors at several scales, when the extractor was
+            asked for them (``ScaleDescriptors``; never cached or serialised; None otherwise).
     """
 
     xy: NDArray[np.float32]
@@ -48,14 +70,16 @@ class Features:
     descriptors: NDArray[np.float32]
     image_size: tuple[int, int]
     dense: DenseDescriptors | None = field(default=None, compare=False, repr=False)
+    scale_set: ScaleDescriptors | None = field(default=None, compare=False, repr=False)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> Features:
         """Features selected by an index array or boolean mask."""
+        scale_set = None if self.scale_set is None else self.scale_set.subset(index)
         return Features(self.xy[index], self.scores[index], self.descriptors[index],
-                        self.image_size, self.dense)
+                        self.image_size, self.dense, scale_set)
 
     def transformed(self, matrix: NDArray[np.float64]) -> NDArray[np.float64]:
         """Keypoints mapped through a 3×3 homography, shape (N, 2)."""

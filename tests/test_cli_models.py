@@ -87,6 +87,32 @@ def test_heatmap_tta_option(weights: str, aerial_pair: tuple[Path, Path, np.ndar
     assert not (tmp_path / "c").exists()
 
 
+def test_descriptor_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
+                                  tmp_path: Path) -> None:
+    ref, frame, H = aerial_pair
+    out = tmp_path / "d.npz"
+    r = irfix("extract", str(frame), "--max-keypoints", "200", "--out", str(out),
+              "--descriptor-scales", "set3")
+    assert r.returncode == 0, r.stderr
+    data = np.load(out)
+    assert list(data["descriptor_scales"]) == [0.71, 1.0, 1.41]
+    assert data["scale_descriptors"].shape == (3, len(data["x"]), 128)
+    np.testing.assert_array_equal(data["scale_descriptors"][1], data["descriptors"])
+    r = irfix("match", str(ref), str(frame), "--json", "--descriptor-scales", "set2")
+    assert r.returncode == 0, r.stderr
+    est = json.loads(r.stdout)["homography"]
+    c = np.array([[[0, 0], [512, 0], [512, 512], [0, 512]]], np.float64)
+    assert est is not None and np.linalg.norm(
+        cv2.perspectiveTransform(c, np.array(est)) - cv2.perspectiveTransform(c, H),
+        axis=2).mean() < 4.0
+    for extra, message in ((("--descriptor-scales", "0.71,1.41"), "include 1"),
+                           (("--descriptor-scales", "set3", "--extract-scales", "multi"),
+                            "do not combine")):
+        bad = irfix("extract", str(frame), "--out", str(tmp_path / "b.npz"), *extra)
+        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+        assert "Traceback" not in bad.stderr and not (tmp_path / "b.npz").exists()
+
+
 def test_match_recovers_known_homography(weights: str,
                                          aerial_pair: tuple[Path, Path, np.ndarray]) -> None:
     ref, frame, H = aerial_pair

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography, jacobian
-from models.match import MatchConfig, match_features
+from models.match import MatchConfig, match_features, similarity_matrix
 from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
@@ -254,13 +254,16 @@ def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
 
 def onnx_masked_extractors(path: Path, max_keypoints: int,
                            scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA,
+                           descriptor_scales: Sequence[float] = SINGLE_SCALE,
                            ) -> tuple[MaskedExtractor, MaskedExtractor]:
     """``onnx_masked_extractor`` and the same model keeping its dense map
     (``Features.dense``, for the subpixel step of the refinement), sharing one session;
-    ``scales`` as in ``models.multiscale``, ``heatmap_tta`` as in ``models.tta``."""
+    ``scales`` and ``descriptor_scales`` as in ``models.multiscale``, ``heatmap_tta`` as in
+    ``models.tta``."""
     from models.runtime import load_model
 
-    model = load_model(str(path), scales=scales, heatmap_tta=heatmap_tta)
+    model = load_model(str(path), scales=scales, heatmap_tta=heatmap_tta,
+                       descriptor_scales=descriptor_scales)
 
     def plain(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=max_keypoints)
@@ -344,12 +347,13 @@ def _descriptor_neighbours(f1: Features, f2: Features, proj: NDArray[np.float64]
     """For each keypoint of ``f1`` (true positions ``proj`` in the second image): the distance
     to the nearest detection of ``f2`` (inf when there is none), whether its descriptor's
     nearest neighbour in ``f2`` lies within ``MATCH_PX`` of ``proj``, and its cosine
-    similarity to the nearest detection's descriptor."""
+    similarity to the nearest detection's descriptor (their best pair of descriptions when
+    the features have scale sets)."""
     n = len(f1)
     if len(f2) == 0:
         return np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, np.float32)
     dist = np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
-    sim = f1.descriptors.astype(np.float32) @ f2.descriptors.astype(np.float32).T
+    sim = similarity_matrix(f1, f2)  # the best pair of descriptions for scale sets
     rows = np.arange(n)
     return (dist.min(axis=1), dist[rows, sim.argmax(axis=1)] <= MATCH_PX,
             sim[rows, dist.argmin(axis=1)])

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from models.errors import ModelError
 from models.keypoints import keep_valid as on_valid
 from models.match import MatchConfig, Matches, match_features
-from models.multiscale import SINGLE_SCALE, scales_label
+from models.multiscale import DESCRIPTOR_SCALE_PRESETS, SINGLE_SCALE, scales_label
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
@@ -193,22 +193,31 @@ class LLFEMethod(SharedMatcher):
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
                  threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                 heatmap_tta: int = NO_TTA) -> tuple[list[Method], list[Skipped]]:
+                 heatmap_tta: int = NO_TTA,
+                 descriptor_scales: Sequence[float] = SINGLE_SCALE,
+                 ) -> tuple[list[Method], list[Skipped]]:
     """Registered models whose weights exist and load, plus extra ONNX files; with
     multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``, with
-    ``heatmap_tta`` (``models.tta``) in ``+tta<n>``."""
+    ``heatmap_tta`` (``models.tta``) in ``+tta<n>``, with scale-set ``descriptor_scales`` in
+    ``+desc-<scales>``."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
     tag = "" if tuple(scales) == SINGLE_SCALE else f"@{scales_label(scales)}"
     tag += "" if heatmap_tta == NO_TTA else f"+tta{heatmap_tta}"
+    if tuple(descriptor_scales) != SINGLE_SCALE:
+        tag += f"+desc-{scales_label(descriptor_scales, DESCRIPTOR_SCALE_PRESETS)}"
+
+    def load(what: str) -> LLFEModel:
+        return load_model(what, threads=threads, scales=scales, heatmap_tta=heatmap_tta,
+                          descriptor_scales=descriptor_scales)
+
     for name in names:
         spec = MODELS[name]
         if not spec.path.is_file():
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            methods.append(LLFEMethod(name + tag, load_model(
-                name, threads=threads, scales=scales, heatmap_tta=heatmap_tta)))
+            methods.append(LLFEMethod(name + tag, load(name)))
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
@@ -217,8 +226,7 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
         while label in used:
             label += "'"
         try:
-            methods.append(LLFEMethod(label, load_model(
-                str(path), threads=threads, scales=scales, heatmap_tta=heatmap_tta)))
+            methods.append(LLFEMethod(label, load(str(path))))
             used.add(label)
         except ModelError as exc:
             skipped.append(Skipped(label, f"cannot load {path}: {exc}"))
@@ -233,7 +241,8 @@ def known_method_names() -> tuple[str, ...]:
 
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
                   threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                  heatmap_tta: int = NO_TTA) -> tuple[list[Method], list[Skipped]]:
+                  heatmap_tta: int = NO_TTA, descriptor_scales: Sequence[float] = SINGLE_SCALE,
+                  ) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 
     "llfe" means every registered model plus the ``--model`` files. Peers that are not
@@ -249,7 +258,8 @@ def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] =
     skipped: list[Skipped] = []
     llfe_names = [n for n in MODELS if n in names or "llfe" in names]
     if llfe_names or model_paths:
-        m, s = llfe_methods(llfe_names, model_paths, threads, scales, heatmap_tta)
+        m, s = llfe_methods(llfe_names, model_paths, threads, scales, heatmap_tta,
+                            descriptor_scales)
         methods += m
         skipped += s
     for n in OPENCV_METHODS:

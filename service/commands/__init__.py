@@ -2,7 +2,13 @@
 
 import argparse
 
-from models.multiscale import SCALE_PRESETS, SINGLE_SCALE, parse_scales
+from models.multiscale import (
+    DESCRIPTOR_SCALE_PRESETS,
+    SCALE_PRESETS,
+    SINGLE_SCALE,
+    parse_descriptor_scales,
+    parse_scales,
+)
 from models.tta import NO_TTA, TTA_CHOICES
 
 
@@ -10,6 +16,14 @@ def scales_arg(text: str) -> tuple[float, ...]:
     """argparse ``type`` for ``--extract-scales``: a preset or comma-separated factors."""
     try:
         return parse_scales(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def descriptor_scales_arg(text: str) -> tuple[float, ...]:
+    """argparse ``type`` for ``--descriptor-scales``: a preset or factors that include 1."""
+    try:
+        return parse_descriptor_scales(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -31,3 +45,14 @@ def add_heatmap_tta(p: argparse.ArgumentParser, default: int | None = NO_TTA,
                    help=f"{what}average the detector heatmap over N flipped/transposed copies "
                         f"({', '.join(map(str, TTA_CHOICES))}; default 1 = off); each copy "
                         "costs one more network pass (docs/BENCHMARKS.md, session 9)")
+
+
+def add_descriptor_scales(p: argparse.ArgumentParser) -> None:
+    """The ``--descriptor-scales`` option (scale-set descriptors, ``models.multiscale``)."""
+    p.add_argument("--descriptor-scales", type=descriptor_scales_arg, default=SINGLE_SCALE,
+                   metavar="SCALES",
+                   help="also describe every keypoint on resized copies and match by the best "
+                        "pair at neighbouring scales: a preset "
+                        f"({', '.join(DESCRIPTOR_SCALE_PRESETS)}; set3 = 0.71,1,1.41) or "
+                        "factors including 1 (default: single; set3 costs about 3.5× the "
+                        "network time, docs/BENCHMARKS.md)")

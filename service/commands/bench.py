@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from service.commands import add_extract_scales, add_heatmap_tta
+from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 
 log = logging.getLogger("irfix.bench")
 
@@ -57,6 +57,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_extract_scales(p)  # LLFE methods only; their names get an @<scales> suffix
     add_heatmap_tta(p)  # LLFE methods only; their names get a +tta<n> suffix
+    add_descriptor_scales(p)  # LLFE methods only; their names get a +desc-<scales> suffix
 
 
 def _matching_flags(p: argparse.ArgumentParser) -> None:
@@ -351,7 +352,8 @@ def run(args: argparse.Namespace) -> int:
             return _err(f"data folder not found: {args.data}")
         try:
             methods, skipped = build_methods(args.methods, args.model, args.threads,
-                                             args.extract_scales, args.heatmap_tta)
+                                             args.extract_scales, args.heatmap_tta,
+                                             args.descriptor_scales)
         except ValueError as exc:
             return _err(str(exc))
         if not methods:

@@ -17,10 +17,10 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from models.multiscale import SINGLE_SCALE, scales_label
+from models.multiscale import DESCRIPTOR_SCALE_PRESETS, SINGLE_SCALE, scales_label
 from models.registry import MODELS
 from models.tta import TTA_CHOICES
-from service.commands import scales_arg
+from service.commands import descriptor_scales_arg, scales_arg
 
 if TYPE_CHECKING:
     from training.evaluate import MaskedExtractor, Method, SearchRow
@@ -82,6 +82,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "(the reference, which the service indexes offline) extracted at these "
                         "scales with twice the keypoints, and the first (the frame) at one "
                         "scale; one row per value, e.g. 1.41,1,0.71")
+    p.add_argument("--descriptor-scales", nargs="+", type=descriptor_scales_arg, default=[],
+                   metavar="SCALES",
+                   help="also score each trained model with scale-set descriptors (every "
+                        "keypoint described on resized copies, matched by its best pair at "
+                        "neighbouring scales; models.multiscale): a preset (set3 = "
+                        "0.71,1,1.41) or factors including 1; two rows per value, both images "
+                        "so described, and the first (the frame) only"),
     p.add_argument("--heatmap-tta", nargs="+", type=int, choices=TTA_CHOICES[1:], default=[],
                    metavar="N",
                    help="also score each trained model with its heatmap averaged over N "
@@ -134,6 +141,12 @@ def _methods(args: argparse.Namespace, tmp: Path,
             second = onnx_masked_extractors(path, 2 * args.max_keypoints, scales)[0]
             methods[f"{name} reference {scales_label(scales)}"] = TwoSided(plain,
                                                                            unmasked(second))
+        for described in args.descriptor_scales:
+            row_name = f"{name} descriptors {scales_label(described, DESCRIPTOR_SCALE_PRESETS)}"
+            sets = unmasked(onnx_masked_extractors(path, args.max_keypoints,
+                                                   descriptor_scales=described)[0])
+            methods[row_name] = sets
+            methods[f"{row_name}, frame only"] = TwoSided(sets, plain)
         for scales in [SINGLE_SCALE, *args.extract_scales]:
             for tta in args.heatmap_tta:
                 label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"

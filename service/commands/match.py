@@ -15,7 +15,7 @@ from models.errors import ModelError
 from models.homography import HomographyConfig
 from models.registry import DEFAULT_MODEL
 from models.types import Features
-from service.commands import add_extract_scales, add_heatmap_tta
+from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from service.imageio import ImageReadError, read_image
 
 
@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
     add_extract_scales(p)
     add_heatmap_tta(p)
+    add_descriptor_scales(p)
     p.add_argument("--rotation-step", type=int, default=0, metavar="DEG",
                    help="frame heading unknown: also try the frame turned by multiples of DEG "
                         "(e.g. 45; must divide 360) and keep the hypothesis with the most "
@@ -77,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
         reference = read_image(args.reference)
         frame = read_image(args.frame)
         model = load_model(args.model, scales=args.extract_scales,
-                           heatmap_tta=args.heatmap_tta)
-    except (ImageReadError, ModelError) as exc:
+                           heatmap_tta=args.heatmap_tta,
+                           descriptor_scales=args.descriptor_scales)
+    except (ImageReadError, ModelError, ValueError) as exc:
         print(f"irfix match: error: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()

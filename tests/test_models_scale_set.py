@@ -1,0 +1,216 @@
+"""Scale-set descriptors (``LLFEModel(descriptor_scales=...)``, ``Features.scale_set``) and
+the matcher's best-pair similarity over them (``models.match``)."""
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from models.homography import HomographyConfig, estimate_homography
+from models.keypoints import sample_descriptors
+from models.match import MatchConfig, match_features, scale_pairs, similarity_matrix
+from models.multiscale import (
+    DESCRIPTOR_SCALE_PRESETS,
+    parse_descriptor_scales,
+    scales_label,
+)
+from models.registry import DEFAULT_MODEL
+from models.runtime import LLFEModel, load_model
+from models.types import Features, ScaleDescriptors
+from tests.conftest import load_shipped
+
+SET3 = DESCRIPTOR_SCALE_PRESETS["set3"]
+
+
+@pytest.fixture(scope="module")
+def model() -> LLFEModel:
+    return load_shipped(descriptor_scales=SET3)
+
+
+def _unit(rng: np.random.Generator, n: int, dim: int = 16) -> np.ndarray:
+    d = rng.normal(size=(n, dim)).astype(np.float32)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _features(desc: np.ndarray, scale_set: ScaleDescriptors | None = None) -> Features:
+    n = len(desc)
+    xy = np.stack([np.arange(n) * 10.0, np.zeros(n)], axis=1).astype(np.float32)
+    return Features(xy, np.linspace(1, 0.5, n).astype(np.float32), desc, (10 * n, 10),
+                    scale_set=scale_set)
+
+
+def _texture(height: int, width: int, seed: int = 0) -> np.ndarray:
+    """Smoothed noise at three octaves, uint8 (deterministic)."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((height, width), np.float32)
+    for sigma in (1.5, 4.0, 10.0):
+        img += cv2.GaussianBlur(rng.normal(size=(height, width)).astype(np.float32), (0, 0),
+                                sigma) * sigma
+    img -= img.min()
+    return (255 * img / img.max()).astype(np.uint8)
+
+
+def test_presets_parse_and_sort() -> None:
+    assert parse_descriptor_scales("set3") == SET3 == (0.71, 1.0, 1.41)
+    assert parse_descriptor_scales(" Single ") == (1.0,)
+    assert parse_descriptor_scales("1.41,1") == (1.0, 1.41)  # sorted increasing
+    assert scales_label(SET3, DESCRIPTOR_SCALE_PRESETS) == "set3"
+    assert scales_label((1.0, 2.0), DESCRIPTOR_SCALE_PRESETS) == "1,2"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("0.71,1.41", "include 1"), ("1,1", "distinct"), ("9", "lie in"), ("wide", "comma")])
+def test_bad_descriptor_scales_are_named(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_descriptor_scales(text)
+
+
+def test_scale_pairs_keep_neighbouring_scales() -> None:
+    pairs = scale_pairs(SET3, SET3, math.sqrt(2.0))
+    assert sorted(pairs) == [(0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 1), (2, 2)]
+    assert scale_pairs(SET3, (1.0,), math.sqrt(2.0)) == [(0, 0), (1, 0), (2, 0)]
+    assert scale_pairs(SET3, SET3, 1.0) == [(0, 0), (1, 1), (2, 2)]
+    with pytest.raises(ValueError, match="within a factor"):
+        scale_pairs((0.5,), (2.0,), math.sqrt(2.0))
+
+
+def test_matcher_finds_partners_described_only_at_another_scale() -> None:
+    """The reference descriptors equal the query's descriptions at ×1.41, shuffled: plain
+    matching of the ×1 blocks finds none of them, the scale set finds every one."""
+    rng = np.random.default_rng(3)
+    n = 40
+    blocks = np.stack([_unit(rng, n) for _ in SET3])
+    perm = rng.permutation(n)
+    query = _features(blocks[1], ScaleDescriptors(SET3, blocks))
+    reference = _features(blocks[2][perm])
+    plain = match_features(_features(blocks[1]), reference)
+    assert (perm[plain.index1] == plain.index0).sum() <= 2
+    m = match_features(query, reference)
+    assert len(m) == n and (perm[m.index1] == m.index0).all()
+    np.testing.assert_allclose(m.similarity, 1.0, atol=1e-5)
+    # only the same scales compared: back to the plain result
+    same = match_features(query, reference, MatchConfig(max_relative_scale=1.0))
+    np.testing.assert_array_equal(same.index0, plain.index0)
+    np.testing.assert_array_equal(same.index1, plain.index1)
+    sims = similarity_matrix(query, reference)
+    assert sims.shape == (n, n) and np.allclose(sims[perm, np.arange(n)], 1.0, atol=1e-5)
+
+
+def test_subset_carries_the_scale_set() -> None:
+    rng = np.random.default_rng(0)
+    blocks = np.stack([_unit(rng, 5) for _ in SET3])
+    f = _features(blocks[1], ScaleDescriptors(SET3, blocks)).subset(np.array([4, 1]))
+    assert f.scale_set is not None and f.scale_set.scales == SET3
+    np.testing.assert_array_equal(f.scale_set.values, blocks[:, [4, 1]])
+
+
+def test_extraction_describes_each_keypoint_at_every_scale(model: LLFEModel) -> None:
+    img = _texture(200, 260)
+    f = model.extract(img, max_keypoints=300)
+    assert f.scale_set is not None and f.scale_set.scales == SET3
+    values = f.scale_set.values
+    assert values.shape == (3, len(f), model.descriptor_dim) and len(f) > 50
+    np.testing.assert_array_equal(values[1], f.descriptors)  # the block at 1 is the plain one
+    np.testing.assert_allclose(np.linalg.norm(values, axis=2), 1.0, atol=1e-4)
+    assert not np.allclose(values[0], values[2], atol=0.05)  # the copies describe differently
+    plain = model.extract(img, max_keypoints=300, descriptor_scales=(1.0,))
+    assert plain.scale_set is None
+    np.testing.assert_array_equal(plain.xy, f.xy)  # same keypoints, only extra descriptions
+    assert model.preprocessing["descriptor_scales"] == [0.71, 1.0, 1.41]
+    assert "descriptor_scales" not in load_shipped().preprocessing  # old cache keys stay
+
+
+def test_windowed_description_equals_one_pass(model: LLFEModel) -> None:
+    """A copy larger than one window is described window by window; the cores see their full
+    context, so the descriptors equal those of one pass over the whole copy."""
+    img = _texture(240, 700, seed=5)  # ×1.41 → 987 px wide: windowed
+    f = model.extract(img, max_keypoints=400)
+    assert f.scale_set is not None
+    from models.multiscale import resize_input
+    from models.preprocess import normalize
+
+    copy = resize_input(normalize(img), None, 1.41)[0]
+    copy = np.pad(copy, ((0, copy.shape[0] % 2), (0, copy.shape[1] % 2)), mode="edge")
+    desc = model.dense(copy)[0]
+    factor = np.array([round(700 * 1.41) / 700, round(240 * 1.41) / 240], np.float32)
+    whole = sample_descriptors(desc, f.xy * factor,
+                               (desc.shape[2] / copy.shape[1], desc.shape[1] / copy.shape[0]))
+    assert np.abs(whole - f.scale_set.values[2]).max() < 1e-3
+
+
+def test_empty_image_gives_an_empty_scale_set(model: LLFEModel) -> None:
+    f = model.extract(np.zeros((64, 64), np.uint8), valid=np.zeros((64, 64), bool))
+    assert len(f) == 0
+    assert f.scale_set is not None and f.scale_set.values.shape == (3, 0, model.descriptor_dim)
+
+
+def test_scale_sets_do_not_combine_with_multiscale_extraction() -> None:
+    with pytest.raises(ValueError, match="include 1"):
+        load_model(DEFAULT_MODEL, descriptor_scales=(0.71, 1.41))
+    with pytest.raises(ValueError, match="do not combine"):
+        load_model(DEFAULT_MODEL, scales=(1.41, 1.0), descriptor_scales=SET3)
+    plain = load_shipped()
+    with pytest.raises(ValueError, match="do not combine"):
+        plain.extract(_texture(64, 64), scales=(1.41, 1.0), descriptor_scales=SET3)
+
+
+def test_scale_sets_match_a_strongly_zoomed_real_image(model: LLFEModel,
+                                                       shared_data: Path) -> None:
+    """A real aerial crop against itself zoomed 1.9× and turned 20°: one scale finds about
+    no inliers; scale sets on both sides verify the homography within 3 px."""
+    import rasterio
+
+    with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
+        rgb = np.transpose(src.read([1, 2, 3], window=((300, 556), (300, 556))), (1, 2, 0))
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    a, zoom, c = np.radians(20), 1.9, 128.0
+    H = np.array([[zoom * np.cos(a), -zoom * np.sin(a), 0],
+                  [zoom * np.sin(a), zoom * np.cos(a), 0], [0, 0, 1]])
+    H[:2, 2] = np.array([c, c]) - H[:2, :2] @ np.array([c, c])
+    frame = cv2.warpPerspective(grey, H, (256, 256))
+    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    H = t @ H @ np.linalg.inv(t)
+    inliers = {}
+    for scales in ((1.0,), SET3):
+        f_ref = model.extract(grey, max_keypoints=1024, descriptor_scales=scales)
+        f_frame = model.extract(frame, max_keypoints=1024, descriptor_scales=scales)
+        m = match_features(f_ref, f_frame)
+        res = estimate_homography(f_ref.xy[m.index0], f_frame.xy[m.index1], HomographyConfig())
+        inliers[scales] = res.n_inliers
+    assert inliers[SET3] > inliers[(1.0,)] + 15, inliers
+    assert res.matrix is not None, res.reason
+    inner = np.array([[96, 96], [160, 96], [160, 160], [96, 160]], np.float64)[None]
+    err = np.linalg.norm(cv2.perspectiveTransform(inner, res.matrix)[0]
+                         - cv2.perspectiveTransform(inner, H)[0], axis=1)
+    assert err.max() < 3.0, err
+
+
+def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> None:
+    from service.bench.methods import build_methods
+
+    methods, _ = build_methods([DEFAULT_MODEL, "sift"], descriptor_scales=SET3)
+    names = {m.name: m for m in methods}
+    assert set(names) == {f"{DEFAULT_MODEL}+desc-set3", "sift"}
+    assert names[f"{DEFAULT_MODEL}+desc-set3"].model.descriptor_scales == SET3  # type: ignore[attr-defined]
+
+
+def test_bench_custom_runs_scale_sets_and_rejects_bad_ones(tmp_path: Path, capsys,
+                                                           model: LLFEModel) -> None:
+    import json
+
+    from service.cli import main
+    from tests.test_bench_helpers import write_pairs
+
+    folder = write_pairs(tmp_path / "pairs", n_scenes=1)
+    out = tmp_path / "out"
+    assert main(["bench", "custom", "--pairs", str(folder), "--methods", DEFAULT_MODEL,
+                 "--descriptor-scales", "set3", "--keypoints", "256", "--viewpoints", "0",
+                 "--out", str(out), "--no-progress"]) == 0
+    doc = json.loads((out / "matching.json").read_text())
+    assert {r["method"] for r in doc["records"]} == {f"{DEFAULT_MODEL}+desc-set3"}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "custom", "--pairs", str(folder), "--descriptor-scales", "0.71,1.41"])
+    assert exc.value.code == 2 and "include 1" in capsys.readouterr().err
