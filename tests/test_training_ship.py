@@ -67,3 +67,15 @@ def test_missing_model_is_a_clear_error(tmp_path: Path,
     assert "no 'naip-rgb' row for 'new'" in capsys.readouterr().err
     (tmp_path / "e.json").write_text("{not json")
     assert main(args) == 2
+
+
+def test_candidate_may_have_another_name_in_the_benchmark(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """An inference setting is named differently by the two commands (``new`` in the
+    evaluation, ``new+desc-set3`` in the benchmark): ``--bench-candidate`` maps it."""
+    args = _write(tmp_path, _evaluation(0.76, 0.74),
+                  _bench({"new+desc": 0.30, "llfe-fast-fr": 0.49, "sift": 0.385}))
+    assert main(args) == 2 and "no rows for 'new'" in capsys.readouterr().err
+    assert main([*args, "--bench-candidate", "new+desc"]) == 1  # its F1 is below SIFT's
+    out = capsys.readouterr().out
+    assert "| new | 0.7600 | 0.300 |" in out and "verdict: do not ship new" in out

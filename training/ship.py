@@ -77,22 +77,26 @@ def _matching_cell(matching: dict[str, Any], suite: str, model: str) -> dict[str
 
 
 def decide(evaluation: dict[str, Any], bench_rows: dict[str, list[dict[str, Any]]],
-           candidate: str, default: str, margin: float = 0.01) -> Verdict:
+           candidate: str, default: str, margin: float = 0.01,
+           bench_candidate: str | None = None) -> Verdict:
     """The rule applied to an ``irfix evaluate --json`` document and test-split rows
-    (``training.report.load_rows``); raises ``ValueError`` naming what is missing."""
+    (``training.report.load_rows``); ``bench_candidate`` is the candidate's name in the
+    benchmark when it differs (e.g. ``llfe-fast-fr+desc-set3`` for the evaluation row
+    ``llfe-fast-fr descriptors set3``). Raises ``ValueError`` naming what is missing."""
     matching = evaluation.get("matching")
     if not isinstance(matching, dict):
         raise ValueError("the evaluation JSON has no 'matching' table (irfix evaluate --json)")
     models = (candidate, default)
     cells = {m: {s: _matching_cell(matching, s, m) for s in SUITES} for m in models}
-    for name in (*models, BASELINE):
+    in_bench = {candidate: bench_candidate or candidate, default: default, BASELINE: BASELINE}
+    for name in in_bench.values():
         if name not in bench_rows:
             raise ValueError(f"the benchmark has no rows for {name!r}; known: "
                              f"{sorted(bench_rows)}")
     return Verdict(
         mma3={m: sum(float(c["mma@3"]) for c in cells[m].values()) / len(SUITES)
               for m in models},
-        f1={n: score(bench_rows[n]) for n in (*models, BASELINE)},
+        f1={n: score(bench_rows[b]) for n, b in in_bench.items()},
         hacc3={m: {s: float(c["hacc@3"]) for s, c in cells[m].items()} for m in models},
         corner_px={m: {s: _finite(c.get("corner_median_px")) for s, c in cells[m].items()}
                    for m in models},
@@ -134,6 +138,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="matching.json files of irfix bench matching (test split) holding "
                         "both models and sift (the first file naming a method wins)")
     p.add_argument("--candidate", required=True, help="the candidate's method name in both")
+    p.add_argument("--bench-candidate", default=None, metavar="NAME",
+                   help="the candidate's name in the benchmark, when it differs from "
+                        "--candidate (e.g. llfe-fast-fr+desc-set3)")
     p.add_argument("--default", default="llfe-fast-fr", help="the shipped model's name")
     p.add_argument("--margin", type=float, default=0.01,
                    help="how much the candidate's mean MMA@3 must exceed the default's")
@@ -141,7 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         evaluation = json.loads(args.evaluate.read_text())
         rows = load_rows(args.bench)
-        verdict = decide(evaluation, rows, args.candidate, args.default, args.margin)
+        verdict = decide(evaluation, rows, args.candidate, args.default, args.margin,
+                         args.bench_candidate)
     except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError) as exc:
         sys.stderr.write(f"training.ship: error: {exc}\n")
         return 2
