@@ -38,11 +38,12 @@ class ScaleDescriptors:
     Attributes:
         scales: (S,) distinct resize factors, in increasing order; one of them is 1 (that
             block equals ``Features.descriptors``).
-        values: (S, N, D) float32 L2-normalised descriptors, block ``i`` at ``scales[i]``.
+        values: (S, N, D) L2-normalised descriptors, block ``i`` at ``scales[i]`` (float32;
+            float16 inside a tile cache).
     """
 
     scales: tuple[float, ...]
-    values: NDArray[np.float32]
+    values: NDArray[np.floating]
 
     def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> ScaleDescriptors:
         """The same scales for the keypoints selected by ``index``."""

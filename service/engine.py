@@ -50,7 +50,7 @@ from models.homography import (
 from models.match import MatchConfig, match_features
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
-from models.types import Features
+from models.types import Features, ScaleDescriptors
 from tiles.extract import DenseFeatureExtractor, FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
     haversine_m,
@@ -279,6 +279,12 @@ def candidate_tiles(reference: Reference, prior: Prior, radius_m: float,
     return keys[: config.max_candidate_tiles]
 
 
+def _renormalised(desc: NDArray[np.floating]) -> NDArray[np.float32]:
+    """float16 descriptors (…, N, D) back to float32 unit vectors (float16 rounding)."""
+    out = np.asarray(desc, np.float32)
+    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
+
+
 def gather_reference(reference: Reference, keys: Sequence[TileKey],
                      within: tuple[float, float, float] | None = None) -> ReferenceFeatures:
     """Union of the tiles' features in working-frame pixels, each point kept by one tile only
@@ -304,9 +310,15 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
         u, v, r = within
         keep &= np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
     scores = np.concatenate([t.scores for t in tiles])[keep]
-    desc = np.concatenate([t.descriptors for t in tiles])[keep].astype(np.float32)
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)  # float16 rounding
-    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size)
+    desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[keep])
+    scale_set = None
+    if all(t.scale_set is not None for t in tiles):
+        values = np.concatenate([t.scale_set.values for t in tiles  # type: ignore[union-attr]
+                                 ], axis=1)[:, keep]
+        scale_set = ScaleDescriptors(tiles[0].scale_set.scales,  # type: ignore[union-attr]
+                                     _renormalised(values))
+    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size,
+                     scale_set=scale_set)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
 
 

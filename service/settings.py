@@ -11,7 +11,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from models.multiscale import parse_scales
+from models.multiscale import parse_descriptor_scales, parse_scales
 from models.registry import DEFAULT_MODEL
 from models.rotation import rotation_hypotheses
 from models.tta import check_tta
@@ -76,6 +76,13 @@ class Settings(BaseSettings):
         description="multi-scale extraction (models.multiscale): a preset (single, multi, fine) "
                     "or comma-separated factors; frames and caches alike, so it must be what "
                     "`irfix index --extract-scales` used (LLFE models only)")
+    descriptor_scales: str = Field(
+        default="single",
+        description="scale-set descriptors (models.multiscale): every keypoint also described "
+                    "on resized copies, matched by its best pair at neighbouring scales; a "
+                    "preset (single, set2, set3) or factors including 1; frames and caches "
+                    "alike, so it must be what `irfix index --descriptor-scales` used; set3 "
+                    "costs about 3.5× the extraction time (LLFE models only)")
     heatmap_tta: int = Field(
         default=1,
         description="frames only: average the detector heatmap over this many flipped / "
@@ -118,6 +125,17 @@ class Settings(BaseSettings):
     @classmethod
     def _valid_scales(cls, v: str) -> str:
         parse_scales(v)  # raises ValueError naming the problem
+        return v
+
+    @property
+    def descriptor_scale_factors(self) -> tuple[float, ...]:
+        """``descriptor_scales`` as factors."""
+        return parse_descriptor_scales(self.descriptor_scales)
+
+    @field_validator("descriptor_scales")
+    @classmethod
+    def _valid_descriptor_scales(cls, v: str) -> str:
+        parse_descriptor_scales(v)  # raises ValueError naming the problem
         return v
 
     @field_validator("heatmap_tta")

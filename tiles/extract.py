@@ -129,19 +129,23 @@ class SiftExtractor:
 
 
 def load_extractor(name: str, threads: int = 0, scales: Sequence[float] = SINGLE_SCALE,
-                   heatmap_tta: int = NO_TTA) -> FeatureExtractor:
+                   heatmap_tta: int = NO_TTA,
+                   descriptor_scales: Sequence[float] = SINGLE_SCALE) -> FeatureExtractor:
     """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
-    with ``threads`` (0: all cores), multi-scale ``scales`` (``models.multiscale``) and
-    ``heatmap_tta`` (``models.tta``). SIFT has its own scale space and no heatmap, so it
-    takes neither: ``ValueError``."""
+    with ``threads`` (0: all cores), multi-scale ``scales`` and scale-set
+    ``descriptor_scales`` (``models.multiscale``) and ``heatmap_tta`` (``models.tta``). SIFT
+    has its own scale space and no heatmap, so it takes none of them: ``ValueError``."""
     if name.lower() == "sift":
         if tuple(scales) != SINGLE_SCALE:
             raise ValueError("extract scales apply to LLFE models only, not to 'sift'")
         if heatmap_tta != NO_TTA:
             raise ValueError("heatmap TTA applies to LLFE models only, not to 'sift'")
+        if tuple(descriptor_scales) != SINGLE_SCALE:
+            raise ValueError("descriptor scales apply to LLFE models only, not to 'sift'")
         return SiftExtractor()
     from models.runtime import load_model
 
     model: FeatureExtractor = load_model(name, threads=threads or None, scales=scales,
-                                         heatmap_tta=heatmap_tta)
+                                         heatmap_tta=heatmap_tta,
+                                         descriptor_scales=descriptor_scales)
     return model

@@ -4,7 +4,9 @@ Layout of a cache directory::
 
     manifest.json              the finished index (written atomically: temp file + os.replace)
     tiles-<key16>.sqlite       one row per processed tile: bounds, keypoints (tile pixels and
-                               map coordinates), scores, float16 descriptors
+                               map coordinates), scores, float16 descriptors (for a model with
+                               scale-set descriptors, the blob holds the block at scale 1 and
+                               then the other scales' blocks, in the preprocessing's order)
 
 While a build runs, its SQLite file is in WAL mode and ``manifest.json`` still describes the
 previous index (if any); each tile is one transaction, so an interrupted build resumes where
@@ -35,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.tta import comparable_preprocessing
-from models.types import Features
+from models.types import Features, ScaleDescriptors
 from tiles.errors import CacheError, IncompleteCacheError, StaleCacheError
 from tiles.grid import Bounds, TileGrid, TileKey, pixel_to_map
 from tiles.lookup import SpatialIndex
@@ -60,7 +62,9 @@ class TileFeatures:
     """Stored features of one tile.
 
     ``xy`` are tile pixels (corner origin), ``map_xy`` the same points in the working CRS;
-    ``descriptors`` are float16 (use ``to_features`` for float32 ``models`` features).
+    ``descriptors`` are float16 (use ``to_features`` for float32 ``models`` features);
+    ``scale_set`` the scale-set descriptors (``models.types.ScaleDescriptors``, float16
+    values), when the cache's model makes them.
     """
 
     key: TileKey
@@ -70,18 +74,30 @@ class TileFeatures:
     scores: NDArray[np.float32]
     descriptors: NDArray[np.float16]
     valid_fraction: float
+    scale_set: ScaleDescriptors | None = None
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     @property
     def nbytes(self) -> int:
+        extra = 0 if self.scale_set is None else self.scale_set.values.nbytes
         return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes
-                   + self.descriptors.nbytes)
+                   + self.descriptors.nbytes + extra)
 
     def to_features(self, tile_px: int) -> Features:
+        scale_set = None if self.scale_set is None else ScaleDescriptors(
+            self.scale_set.scales, self.scale_set.values.astype(np.float32))
         return Features(self.xy, self.scores, self.descriptors.astype(np.float32),
-                        (tile_px, tile_px))
+                        (tile_px, tile_px), scale_set=scale_set)
+
+    def descriptor_blob(self) -> bytes:
+        """The stored descriptors: the block at scale 1, then the scale set's other blocks."""
+        if self.scale_set is None:
+            return self.descriptors.tobytes()
+        others = [v for s, v in zip(self.scale_set.scales, self.scale_set.values, strict=True)
+                  if s != 1.0]
+        return b"".join([self.descriptors.tobytes(), *(v.tobytes() for v in others)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -94,11 +110,25 @@ def make_tile_features(grid: TileGrid, key: TileKey, features: Features,
     xy = np.ascontiguousarray(features.xy, np.float32).reshape(-1, 2)
     mx, my = pixel_to_map(grid.transform(key), xy[:, 0], xy[:, 1])
     dim = features.descriptors.shape[1] if features.descriptors.ndim == 2 else 0
+    scale_set = None if features.scale_set is None else ScaleDescriptors(
+        features.scale_set.scales,
+        np.ascontiguousarray(features.scale_set.values, np.float16).reshape(
+            len(features.scale_set.scales), -1, dim))
     return TileFeatures(
         key=key, bounds=grid.bounds(key), xy=xy, map_xy=np.stack([mx, my], axis=1),
         scores=np.ascontiguousarray(features.scores, np.float32).reshape(-1),
         descriptors=np.ascontiguousarray(features.descriptors, np.float16).reshape(-1, dim),
-        valid_fraction=float(valid_fraction))
+        valid_fraction=float(valid_fraction), scale_set=scale_set)
+
+
+def descriptor_scales_of(preprocessing: Mapping[str, object]) -> tuple[float, ...] | None:
+    """The scale-set scales a cache's tiles carry, from its manifest's preprocessing (the
+    extractor's ``descriptor_scales``; None for plain descriptors)."""
+    extractor = preprocessing.get("extractor")
+    scales = extractor.get("descriptor_scales") if isinstance(extractor, Mapping) else None
+    if not isinstance(scales, (list, tuple)) or len(scales) < 2:
+        return None
+    return tuple(float(v) for v in scales)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -146,14 +176,26 @@ CREATE TABLE IF NOT EXISTS tiles (
 """
 
 
-def _tile_from_row(row: tuple[Any, ...], dim: int) -> TileFeatures:
+def _tile_from_row(row: tuple[Any, ...], dim: int,
+                   scales: tuple[float, ...] | None = None) -> TileFeatures:
     col, r, west, south, east, north, n, vf, xy, mxy, sc, de = row
+    count = 1 if scales is None else len(scales)
+    blocks = (np.frombuffer(de, np.float16).reshape(-1, n, dim) if n
+              else np.zeros((count, 0, dim), np.float16))
+    if len(blocks) != count:
+        raise CacheError(f"tile ({col}, {r}) holds {len(blocks)} descriptor blocks, the cache's "
+                         f"model makes {count}")
+    scale_set = None
+    if scales is not None:  # stored: the block at 1 first, then the others in order
+        others = iter(blocks[1:])
+        scale_set = ScaleDescriptors(scales, np.stack(
+            [blocks[0] if s == 1.0 else next(others) for s in scales]))
     return TileFeatures(
         key=TileKey(col, r), bounds=Bounds(west, south, east, north),
         xy=np.frombuffer(xy, np.float32).reshape(n, 2),
         map_xy=np.frombuffer(mxy, np.float64).reshape(n, 2),
-        scores=np.frombuffer(sc, np.float32), descriptors=np.frombuffer(de, np.float16)
-        .reshape(n, dim), valid_fraction=vf)
+        scores=np.frombuffer(sc, np.float32), descriptors=blocks[0], valid_fraction=vf,
+        scale_set=scale_set)
 
 
 class TileWriter:
@@ -196,7 +238,7 @@ class TileWriter:
         b = tile.bounds
         values = (tile.key.col, tile.key.row, b.west, b.south, b.east, b.north, len(tile),
                   tile.valid_fraction, tile.xy.tobytes(), tile.map_xy.tobytes(),
-                  tile.scores.tobytes(), tile.descriptors.tobytes())
+                  tile.scores.tobytes(), tile.descriptor_blob())
         try:
             with self._db:
                 self._db.execute("BEGIN")
@@ -304,7 +346,8 @@ class TileStore:
                                    (key.col, key.row)).fetchone()
             if row is None:
                 return None
-            tile = _tile_from_row(row, self.manifest.model.descriptor_dim)
+            tile = _tile_from_row(row, self.manifest.model.descriptor_dim,
+                                  descriptor_scales_of(self.manifest.preprocessing))
             self._remember(tile)
             return tile
 

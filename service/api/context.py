@@ -62,7 +62,8 @@ class ServiceContext:
         self._slots = threading.Semaphore(s.concurrency)
         try:
             self.extractor = extractor or load_extractor(s.model, s.threads, s.scales,
-                                                         s.heatmap_tta)
+                                                         s.heatmap_tta,
+                                                         s.descriptor_scale_factors)
         except ValueError as exc:
             raise ConfigurationError(f"model {s.model!r}: {exc}") from exc
         names: set[str] = set()

@@ -12,14 +12,14 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
-from models.multiscale import scales_label
+from models.multiscale import DESCRIPTOR_SCALE_PRESETS, scales_label
 from models.registry import DEFAULT_MODEL
 from models.tta import NO_TTA, TTA_KEY
-from service.commands import add_extract_scales, add_heatmap_tta
+from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from tiles.errors import TilesError
 from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
 from tiles.index import IndexProgress, IndexReport, IndexSettings, build_index
-from tiles.store import CacheInfo, describe_cache
+from tiles.store import CacheInfo, describe_cache, descriptor_scales_of
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,7 @@ def register(subparsers: Any) -> None:
                    help="keypoints per tile (default 2048)")
     add_extract_scales(p)
     add_heatmap_tta(p)  # tiles only: the service's frames need not use it
+    add_descriptor_scales(p)  # tiles and frames alike: IRFIX_DESCRIPTOR_SCALES must agree
     p.add_argument("--checksum", action="store_true",
                    help="identify the reference by sha256 instead of path + size + mtime")
     p.set_defaults(handler=run)
@@ -68,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
             checksum=args.checksum)
         _check_settings(settings)
         extractor = load_extractor(args.model, scales=args.extract_scales,
-                                   heatmap_tta=args.heatmap_tta)
+                                   heatmap_tta=args.heatmap_tta,
+                                   descriptor_scales=args.descriptor_scales)
         report = _build(args.reference, args.cache, extractor, settings)
     except TilesError as exc:
         return _fail(str(exc))
@@ -160,7 +162,8 @@ def format_info(info: CacheInfo) -> str:
         f"keypoints:  {s.keypoints}",
         f"size:       {_human_bytes(s.size_bytes)}",
         f"model:      {m.model.name} sha256 {m.model.sha256}, extract scales "
-        f"{_scales(m.preprocessing)}, heatmap TTA {_tta(m.preprocessing)}",
+        f"{_scales(m.preprocessing)}, heatmap TTA {_tta(m.preprocessing)}, descriptor scales "
+        f"{_descriptor_scales(m.preprocessing)}",
         f"schema:     {m.schema_version}, created {m.created_utc}",
     ]
     return "\n".join(lines)
@@ -178,6 +181,12 @@ def _scales(preprocessing: Mapping[str, object]) -> str:
     if not isinstance(scales, list):
         return "single"
     return scales_label([float(v) for v in scales])
+
+
+def _descriptor_scales(preprocessing: Mapping[str, object]) -> str:
+    """The scale-set descriptors of a cache (what IRFIX_DESCRIPTOR_SCALES must be)."""
+    scales = descriptor_scales_of(preprocessing)
+    return "single" if scales is None else scales_label(scales, DESCRIPTOR_SCALE_PRESETS)
 
 
 def _tta(preprocessing: Mapping[str, object]) -> int:

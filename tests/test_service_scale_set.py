@@ -1,0 +1,124 @@
+"""Scale-set descriptors in the tile cache and the service (``irfix index --descriptor-scales``,
+``IRFIX_DESCRIPTOR_SCALES``): stored, gathered, checked against the model, used to localize."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from models.multiscale import DESCRIPTOR_SCALE_PRESETS
+from models.runtime import LLFEModel
+from service.engine import EngineConfig, Prior, Reference, gather_reference, localize
+from tests.conftest import load_shipped
+from tests.conftest_tiles import utm_geotiff
+from tiles.errors import StaleCacheError
+from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
+from tiles.index import IndexSettings, build_index
+from tiles.raster import open_reference
+from tiles.store import open_store
+
+SET3 = DESCRIPTOR_SCALE_PRESETS["set3"]
+
+
+@pytest.fixture(scope="module")
+def model() -> LLFEModel:
+    return load_shipped(descriptor_scales=SET3)
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory, model: LLFEModel) -> Iterator[Path]:
+    tmp = tmp_path_factory.mktemp("scale-set-cache")
+    tif = utm_geotiff(tmp / "ref.tif", height=420, width=500, nodata_corner=True, seed=2)
+    build_index(tif, tmp / "cache", model, IndexSettings(tile_px=256, overlap_px=32))
+    yield tmp
+
+
+def test_tiles_store_every_scale_and_gather_them(synthetic: Path, model: LLFEModel) -> None:
+    with open_store(synthetic / "cache", model_sha256=model.sha256,
+                    preprocessing=model.preprocessing) as store:
+        keys = store.tile_keys()
+        tile = store.get(keys[0])
+        assert tile is not None and tile.scale_set is not None
+        assert tile.scale_set.scales == SET3
+        values = tile.scale_set.values
+        assert values.shape == (3, len(tile), model.descriptor_dim)
+        assert values.dtype == np.float16
+        np.testing.assert_array_equal(values[1], tile.descriptors)  # block at 1 = the plain one
+        assert not np.array_equal(values[0], values[2])
+        union = gather_reference(Reference("r", store), keys).features
+        assert union.scale_set is not None and union.scale_set.values.shape == (
+            3, len(union), model.descriptor_dim)
+        np.testing.assert_allclose(np.linalg.norm(union.scale_set.values, axis=2), 1, atol=1e-5)
+        np.testing.assert_allclose(union.scale_set.values[1], union.descriptors, atol=1e-6)
+        # what the cache holds equals a fresh extraction of the tile (float16 rounding)
+        from tiles.extract import ExtractionSettings, extract_patch
+
+        with open_reference(synthetic / "ref.tif") as reader:
+            patch = reader.read_tile(store.grid, keys[0])
+        fresh = extract_patch(model, patch, ExtractionSettings())
+        assert fresh.scale_set is not None and len(fresh) == len(tile)
+        np.testing.assert_allclose(tile.scale_set.values.astype(np.float32),
+                                   fresh.scale_set.values, atol=2e-3)
+
+
+def test_a_plain_model_refuses_a_scale_set_cache_and_info_names_it(synthetic: Path) -> None:
+    from service.commands.index import format_info
+    from tiles.store import describe_cache
+
+    plain = load_shipped()
+    with pytest.raises(StaleCacheError, match="preprocessing"), \
+            open_store(synthetic / "cache", model_sha256=plain.sha256,
+                       preprocessing=plain.preprocessing):
+        pass
+    assert "descriptor scales set3" in format_info(describe_cache(synthetic / "cache"))
+
+
+def test_settings_validate_the_descriptor_scales() -> None:
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    assert Settings(descriptor_scales="set3").descriptor_scale_factors == SET3
+    assert Settings().descriptor_scale_factors == (1.0,)
+    with pytest.raises(ValidationError, match="include 1"):
+        Settings(descriptor_scales="0.71,1.41")
+    from tiles.extract import load_extractor
+
+    with pytest.raises(ValueError, match="not to 'sift'"):
+        load_extractor("sift", descriptor_scales=SET3)
+
+
+def test_a_zoomed_real_frame_localizes_without_scale_hypotheses(
+        tmp_path: Path, model: LLFEModel, shared_data: Path) -> None:
+    """A real aerial reference and a frame cut from it at 1.8× its GSD, heading known, no
+    altitude, and no scale hypotheses: the scale sets bridge the zoom by themselves, plain
+    descriptors do not."""
+    src = shared_data / "geotiff" / "rasterio" / "cogeo.tif"
+    status = {}
+    for name, extractor in (("set3", model), ("plain", load_shipped())):
+        cache = tmp_path / name
+        build_index(src, cache, extractor, IndexSettings(tile_px=384, overlap_px=64))
+        with open_store(cache, model_sha256=extractor.sha256,
+                        preprocessing=extractor.preprocessing) as store:
+            with open_reference(src) as reader:
+                pixels = reader.read_bounds(reader.frame.bounds).pixels
+            f = store.grid.frame
+            col, row = f.width // 2, f.height // 2
+            half = 230
+            crop = pixels[row - half:row + half, col - half:col + half]
+            frame = cv2.resize(crop, (256, 256), interpolation=cv2.INTER_AREA)  # ×1.8 the GSD
+            lon, lat = map_to_lonlat(parse_crs(f.crs), f.west + col * f.gsd_m,
+                                     f.north - row * f.gsd_m)
+            prior = Prior(float(lat), float(lon), 60.0, heading_deg=0.0)
+            config = EngineConfig(scales_without_altitude=(1.0,))
+            fix: Any = localize(frame, prior, [Reference("r", store)], extractor, config)
+            status[name] = fix.status
+            if name == "set3":
+                assert fix.status == "ok", (fix.reason, fix.diagnostics)
+                assert haversine_m(float(lat), float(lon), fix.lat, fix.lon) < 3 * f.gsd_m
+    assert status["plain"] != "ok", status
