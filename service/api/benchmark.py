@@ -2,7 +2,7 @@
 
     python -m service.api.benchmark [--model llfe-fast-fr|llfe-fast|X.onnx] [--requests 20]
         [--reference ../shared/data/geotiff/rasterio/cogeo.tif] [--extract-scales multi]
-        [--heatmap-tta N] [--index-heatmap-tta N]
+        [--heatmap-tta N] [--index-heatmap-tta N] [--descriptor-scales set3]
 
 Indexes the reference (512 px tiles, 64 px overlap: a 1024² raster is a 3×3 grid) once with
 the LLFE model and once with SIFT, serves each with uvicorn on loopback, and sends a
@@ -31,7 +31,7 @@ from models.multiscale import SINGLE_SCALE
 from models.registry import DEFAULT_MODEL
 from models.tta import NO_TTA
 from service.api import create_app
-from service.commands import add_extract_scales, add_heatmap_tta
+from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from service.settings import Settings
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import map_to_lonlat, parse_crs
@@ -127,20 +127,23 @@ def main(argv: list[str] | None = None) -> int:
     add_extract_scales(p)  # the model's (index and frames); SIFT always runs as it is
     add_heatmap_tta(p, what="the model's frames: ")
     add_heatmap_tta(p, flag="--index-heatmap-tta", what="the model's tiles: ")
+    add_descriptor_scales(p)  # the model's (index and frames)
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        runs = ((args.model, args.extract_scales, args.heatmap_tta, args.index_heatmap_tta),
-                ("sift", SINGLE_SCALE, NO_TTA, NO_TTA))
-        for name, scales, tta, index_tta in runs:
-            index = None if index_tta == tta else load_extractor(name, scales=scales,
-                                                                  heatmap_tta=index_tta)
-            out = bench(load_extractor(name, scales=scales, heatmap_tta=tta), args.reference,
+        runs = ((args.model, args.extract_scales, args.heatmap_tta, args.index_heatmap_tta,
+                 args.descriptor_scales), ("sift", SINGLE_SCALE, NO_TTA, NO_TTA, SINGLE_SCALE))
+        for name, scales, tta, index_tta, described in runs:
+            index = None if index_tta == tta else load_extractor(
+                name, scales=scales, heatmap_tta=index_tta, descriptor_scales=described)
+            out = bench(load_extractor(name, scales=scales, heatmap_tta=tta,
+                                       descriptor_scales=described), args.reference,
                         args.requests, not args.no_heading, Path(tmp), index)
             print(json.dumps({**out, "extract_scales": list(scales), "heatmap_tta": tta,
-                              "index_heatmap_tta": index_tta}), flush=True)
+                              "index_heatmap_tta": index_tta,
+                              "descriptor_scales": list(described)}), flush=True)
     return 0
 
 
