@@ -22,7 +22,7 @@ resized from W to w px wide is x · W / w in the original.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,17 +64,23 @@ def check_scales(scales: Sequence[float]) -> tuple[float, ...]:
     return out
 
 
-def parse_scales(text: str) -> tuple[float, ...]:
-    """A preset name (``SCALE_PRESETS``) or comma-separated factors, e.g. ``"1.41,1,0.71"``."""
+def _parse(text: str, presets: dict[str, tuple[float, ...]], what: str,
+           check: Callable[[Sequence[float]], tuple[float, ...]]) -> tuple[float, ...]:
+    """A preset name in ``presets`` or comma-separated factors validated by ``check``."""
     name = text.strip().lower()
-    if name in SCALE_PRESETS:
-        return SCALE_PRESETS[name]
+    if name in presets:
+        return presets[name]
     try:
         values = [float(v) for v in name.split(",") if v.strip()]
     except ValueError:
-        raise ValueError(f"scales must be one of {sorted(SCALE_PRESETS)} or comma-separated "
+        raise ValueError(f"{what} must be one of {sorted(presets)} or comma-separated "
                          f"numbers, got {text!r}") from None
-    return check_scales(values)
+    return check(values)
+
+
+def parse_scales(text: str) -> tuple[float, ...]:
+    """A preset name (``SCALE_PRESETS``) or comma-separated factors, e.g. ``"1.41,1,0.71"``."""
+    return _parse(text, SCALE_PRESETS, "scales", check_scales)
 
 
 def scales_label(scales: Sequence[float],
@@ -97,15 +103,7 @@ def check_descriptor_scales(scales: Sequence[float]) -> tuple[float, ...]:
 
 def parse_descriptor_scales(text: str) -> tuple[float, ...]:
     """A preset name (``DESCRIPTOR_SCALE_PRESETS``) or comma-separated factors including 1."""
-    name = text.strip().lower()
-    if name in DESCRIPTOR_SCALE_PRESETS:
-        return DESCRIPTOR_SCALE_PRESETS[name]
-    try:
-        values = [float(v) for v in name.split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"descriptor scales must be one of {sorted(DESCRIPTOR_SCALE_PRESETS)} "
-                         f"or comma-separated numbers, got {text!r}") from None
-    return check_descriptor_scales(values)
+    return _parse(text, DESCRIPTOR_SCALE_PRESETS, "descriptor scales", check_descriptor_scales)
 
 
 def resize_input(image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.multiscale import parse_descriptor_scales, parse_scales
@@ -121,21 +121,16 @@ class Settings(BaseSettings):
         """``extract_scales`` as factors."""
         return parse_scales(self.extract_scales)
 
-    @field_validator("extract_scales")
-    @classmethod
-    def _valid_scales(cls, v: str) -> str:
-        parse_scales(v)  # raises ValueError naming the problem
-        return v
-
     @property
     def descriptor_scale_factors(self) -> tuple[float, ...]:
         """``descriptor_scales`` as factors."""
         return parse_descriptor_scales(self.descriptor_scales)
 
-    @field_validator("descriptor_scales")
+    @field_validator("extract_scales", "descriptor_scales")
     @classmethod
-    def _valid_descriptor_scales(cls, v: str) -> str:
-        parse_descriptor_scales(v)  # raises ValueError naming the problem
+    def _valid_scales(cls, v: str, info: ValidationInfo) -> str:
+        parse = parse_scales if info.field_name == "extract_scales" else parse_descriptor_scales
+        parse(v)  # raises ValueError naming the problem
         return v
 
     @field_validator("heatmap_tta")
