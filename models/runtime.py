@@ -10,6 +10,7 @@ Usage::
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import logging
 import os
@@ -219,6 +220,16 @@ class LLFEModel:
                                      (width, height)))
         merged = merge(parts, (width, height), config.max_keypoints, self.descriptor_dim)
         return merged if valid is None else keep_valid(merged, valid)
+
+    def without_scale_sets(self) -> LLFEModel:
+        """This model, on the same session, describing at scale 1 only: for an image already
+        brought to its partner's scale (the refinement pass' warped frame), where the other
+        scales only cost time (``tiles.extract.ScaleSetExtractor``)."""
+        if self.descriptor_scales == SINGLE_SCALE:
+            return self
+        twin = copy.copy(self)
+        twin.descriptor_scales = SINGLE_SCALE
+        return twin
 
     def extract_dense(self, image: NDArray[np.generic], *,
                       valid: NDArray[np.bool_] | None = None,

@@ -51,7 +51,13 @@ from models.match import MatchConfig, match_features
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
 from models.types import Features, ScaleDescriptors
-from tiles.extract import DenseFeatureExtractor, FeatureExtractor, erode_mask, keep_valid
+from tiles.extract import (
+    DenseFeatureExtractor,
+    FeatureExtractor,
+    ScaleSetExtractor,
+    erode_mask,
+    keep_valid,
+)
 from tiles.geodesy import (
     haversine_m,
     lonlat_to_map,
@@ -400,14 +406,18 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     """``first`` after the warp-and-rematch passes (``models.refine.RefineConfig``) when they
     verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
     assert first.matrix is not None  # only accepted estimates are refined
+    # the warped frame has the reference's scale: scale sets would only cost time there
+    plain = (extractor.without_scale_sets() if isinstance(extractor, ScaleSetExtractor)
+             else extractor)
+    match = dataclasses.replace(config.match, max_relative_scale=1.0)
 
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
-        return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
+        return extract_frame(plain, dataclasses.replace(frame, image=image, valid=valid),
                              config, keep_dense=config.subpixel)
 
     hconfig = homography_config(config)
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
-    out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
+    out = refine_homography(extract, frame.image, ref.features, seed, match, hconfig,
                             RefineConfig(passes=config.refine_passes), valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
                             "inliers_after": out.homography.n_inliers, "passes": out.passes,

@@ -121,4 +121,23 @@ def test_a_zoomed_real_frame_localizes_without_scale_hypotheses(
             if name == "set3":
                 assert fix.status == "ok", (fix.reason, fix.diagnostics)
                 assert haversine_m(float(lat), float(lon), fix.lat, fix.lon) < 3 * f.gsd_m
+                # the refinement pass (frame warped to the reference's scale) runs plain
+                assert fix.diagnostics["refinement"]["accepted"], fix.diagnostics
     assert status["plain"] != "ok", status
+
+
+def test_the_refinement_twin_describes_at_one_scale_on_the_same_session(model: LLFEModel) -> None:
+    from tiles.extract import ScaleSetExtractor, SiftExtractor
+
+    assert isinstance(model, ScaleSetExtractor)
+    assert not isinstance(SiftExtractor(), ScaleSetExtractor)
+    twin = model.without_scale_sets()
+    assert twin is not model and twin.descriptor_scales == (1.0,)
+    assert model.descriptor_scales == SET3  # the original is untouched
+    assert twin._session is model._session and twin.sha256 == model.sha256
+    img = (np.random.default_rng(1).random((96, 96)) * 255).astype(np.uint8)
+    a, b = model.extract(img), twin.extract(img)
+    assert a.scale_set is not None and b.scale_set is None
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    plain = load_shipped()
+    assert plain.without_scale_sets() is plain

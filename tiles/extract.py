@@ -52,6 +52,17 @@ class DenseFeatureExtractor(FeatureExtractor, Protocol):
                       max_keypoints: int = 2048) -> Features: ...
 
 
+@runtime_checkable
+class ScaleSetExtractor(FeatureExtractor, Protocol):
+    """An extractor that can describe keypoints at several scales (``Features.scale_set``)
+    and make a twin that describes at scale 1 only."""
+
+    @property
+    def descriptor_scales(self) -> tuple[float, ...]: ...
+
+    def without_scale_sets(self) -> FeatureExtractor: ...
+
+
 @dataclass(frozen=True)
 class ExtractionSettings:
     """Per-tile extraction parameters (part of the cache key)."""

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from models.errors import ModelError
 from models.homography import HomographyConfig
+from models.match import MatchConfig
 from models.registry import DEFAULT_MODEL
 from models.types import Features
 from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
@@ -95,14 +96,16 @@ def run(args: argparse.Namespace) -> int:
     result, n_matches = best.homography, len(best.matches)
     refined = False
 
+    plain = model.without_scale_sets()  # the warped frame already has the reference's scale
+
     def refine_extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         """The refinement pass' extractor: keeps the dense map for the subpixel step."""
-        return model.extract(img, valid=valid, max_keypoints=args.max_keypoints,
+        return plain.extract(img, valid=valid, max_keypoints=args.max_keypoints,
                              keep_dense=args.subpixel)
 
     if args.refine and result.ok:
         second = refine_homography(refine_extract, frame, f_ref, result,
-                                   homography_config=hconfig)
+                                   MatchConfig(max_relative_scale=1.0), hconfig)
         if second.accepted:
             result, n_matches, refined = second.homography, len(second.points0), True
     elapsed = (time.perf_counter() - t0) * 1000
