@@ -141,3 +141,45 @@ def test_the_refinement_twin_describes_at_one_scale_on_the_same_session(model: L
     np.testing.assert_array_equal(a.descriptors, b.descriptors)
     plain = load_shipped()
     assert plain.without_scale_sets() is plain
+
+
+def test_the_service_setting_picks_the_model_and_must_match_the_cache(
+        synthetic: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``IRFIX_DESCRIPTOR_SCALES`` builds the frames' model: with the cache's scales the app
+    starts and localizes; with other ones it refuses to start, naming the cache."""
+    from fastapi.testclient import TestClient
+
+    from service.api import create_app
+    from service.errors import ConfigurationError
+    from service.settings import Settings
+
+    monkeypatch.setenv("IRFIX_DESCRIPTOR_SCALES", "set3")
+    settings = Settings(caches=(synthetic / "cache",), db=tmp_path / "db.sqlite")
+    assert settings.descriptor_scale_factors == SET3
+    with open_reference(synthetic / "ref.tif") as reader:
+        pixels = reader.read_bounds(reader.frame.bounds).pixels
+        f = reader.frame
+    col, row = 300, 250
+    crop = np.ascontiguousarray(pixels[row - 96:row + 96, col - 96:col + 96])
+    ok, png = cv2.imencode(".png", cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY))
+    assert ok
+    lon, lat = map_to_lonlat(parse_crs(f.crs), f.west + col * f.gsd_m, f.north - row * f.gsd_m)
+    with TestClient(create_app(settings)) as client:
+        r = client.post("/localize", files={"frame": ("f.png", png.tobytes(), "image/png")},
+                        data={"lat": str(lat), "lon": str(lon), "prior_sigma_m": "30",
+                              "heading_deg": "0"})
+        assert r.status_code == 200, r.text
+        fix = r.json()
+        assert fix["status"] == "ok", fix
+        assert haversine_m(float(lat), float(lon), fix["lat"], fix["lon"]) < 2.0
+    monkeypatch.setenv("IRFIX_DESCRIPTOR_SCALES", "single")
+    plain = Settings(caches=(synthetic / "cache",), db=tmp_path / "db2.sqlite")
+    with pytest.raises(ConfigurationError, match="reference cache"), \
+            TestClient(create_app(plain)):
+        pass
+    monkeypatch.setenv("IRFIX_EXTRACT_SCALES", "multi")
+    monkeypatch.setenv("IRFIX_DESCRIPTOR_SCALES", "set3")
+    both = Settings(caches=(synthetic / "cache",), db=tmp_path / "db3.sqlite")
+    with pytest.raises(ConfigurationError, match="do not combine"), \
+            TestClient(create_app(both)):
+        pass
