@@ -116,9 +116,13 @@ def test_train_head_changes_only_the_head_then_exports(tmp_path: Path) -> None:
     base = _fast_checkpoint(tmp_path / "base.pt")
     common = ["train", "head", "--from", str(tmp_path / "base.pt"), "--data", str(data),
               "--out", str(out), "--crop", "48", "--batch-pairs", "2"]
-    assert main([*common, "--steps", "2"]) == 0
-    assert main([*common, "--steps", "3", "--resume"]) == 0
     import json
+
+    assert main([*common, "--steps", "2", "--max-tilt-deg", "50", "--tilt-power", "3"]) == 0
+    config = json.loads((out / "config.json").read_text())  # the run records its tilt
+    assert (config["max_tilt_deg"], config["tilt_power"]) == (50.0, 3.0)
+    assert main([*common, "--steps", "3", "--resume", "--max-tilt-deg", "50",
+                 "--tilt-power", "3"]) == 0
 
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3]
@@ -140,6 +144,8 @@ def test_train_head_changes_only_the_head_then_exports(tmp_path: Path) -> None:
     (["--steps", "0"], "--steps and --batch-pairs must be >= 1"),
     (["--crop", "16"], "--crop must be >= 32 px"),
     (["--from", "missing.pt"], "is not a file"),
+    (["--max-tilt-deg", "85"], "--max-tilt-deg must be in 0..80"),
+    (["--tilt-power", "0"], "--tilt-power must be > 0"),
 ])
 def test_train_head_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                           extra: list[str], message: str) -> None:

@@ -55,6 +55,8 @@ class HeadConfig:
     seed: int = 0
     checkpoint_every: int = 50
     max_minutes: float = 0.0  # 0 = no wall-time limit
+    max_tilt_deg: float = 45.0  # the generated homographies' tilt (training.data.PairConfig)
+    tilt_power: float = 2.0
 
 
 def build_from(base: Path, net_name: str, device: torch.device) -> LLFENet:
@@ -105,7 +107,8 @@ def train_head(data_root: Path, base: Path, out_dir: Path, cfg: HeadConfig,
     if resume and ckpt_path.exists():
         step, elapsed = restore(ckpt_path, net, opt, device)
     stream_cfg = TrainConfig(steps=cfg.steps, batch_pairs=cfg.batch_pairs, crop_px=cfg.crop_px,
-                             seed=cfg.seed)
+                             seed=cfg.seed, max_tilt_deg=cfg.max_tilt_deg,
+                             tilt_power=cfg.tilt_power)
     sampler = make_sampler(data_root, stream_cfg)  # Algorithm 1's pair stream
     (out_dir / "config.json").write_text(json.dumps({**asdict(cfg), "base": str(base)},
                                                     indent=2))
