@@ -101,6 +101,17 @@ def check_descriptor_scales(scales: Sequence[float]) -> tuple[float, ...]:
     return out
 
 
+def check_extraction(scales: Sequence[float], descriptor_scales: Sequence[float],
+                     ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Validated extraction ``scales`` and ``descriptor_scales``; ``ValueError`` when either is
+    invalid or both are multi-scale (merged copies and scale sets do not combine)."""
+    out = check_scales(scales), check_descriptor_scales(descriptor_scales)
+    if out[0] != SINGLE_SCALE and out[1] != SINGLE_SCALE:
+        raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
+                         "choose one")
+    return out
+
+
 def parse_descriptor_scales(text: str) -> tuple[float, ...]:
     """A preset name (``DESCRIPTOR_SCALE_PRESETS``) or comma-separated factors including 1."""
     return _parse(text, DESCRIPTOR_SCALE_PRESETS, "descriptor scales", check_descriptor_scales)

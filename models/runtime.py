@@ -26,8 +26,7 @@ from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundErr
 from models.keypoints import DetectorConfig, detect, keep_valid, sample_descriptors
 from models.multiscale import (
     SINGLE_SCALE,
-    check_descriptor_scales,
-    check_scales,
+    check_extraction,
     merge,
     resize_input,
     to_original,
@@ -84,12 +83,8 @@ class LLFEModel:
         self.name = name
         self.sha256 = sha256
         self.detector = detector or DetectorConfig()
-        self.scales = check_scales(scales)
+        self.scales, self.descriptor_scales = check_extraction(scales, descriptor_scales)
         self.heatmap_tta = check_tta(heatmap_tta)
-        self.descriptor_scales = check_descriptor_scales(descriptor_scales)
-        if self.scales != SINGLE_SCALE and self.descriptor_scales != SINGLE_SCALE:
-            raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
-                             "choose one")
         self._input = session.get_inputs()[0].name
         desc, _ = self.dense(np.zeros((MIN_SIDE_PX, MIN_SIDE_PX), np.float32))
         self.descriptor_dim = int(desc.shape[0])
@@ -142,12 +137,9 @@ class LLFEModel:
             config = replace(config, max_keypoints=int(max_keypoints))
         if score_threshold is not None:
             config = replace(config, score_threshold=float(score_threshold))
-        use = self.scales if scales is None else check_scales(scales)
-        described = (self.descriptor_scales if descriptor_scales is None
-                     else check_descriptor_scales(descriptor_scales))
-        if use != SINGLE_SCALE and described != SINGLE_SCALE:
-            raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
-                             "choose one")
+        use, described = check_extraction(
+            self.scales if scales is None else scales,
+            self.descriptor_scales if descriptor_scales is None else descriptor_scales)
         image01 = normalize(arr, valid)
         if use != SINGLE_SCALE:
             return self._extract_scales(image01, valid, config, use)
@@ -170,9 +162,7 @@ class LLFEModel:
                 continue
             factor = np.array([img.shape[1] / width, img.shape[0] / height], np.float32)
             blocks.append(self._describe(img, features.xy * factor))
-        values = np.stack(blocks) if blocks[0].size else np.zeros(
-            (len(scales), 0, self.descriptor_dim), np.float32)
-        return replace(features, scale_set=ScaleDescriptors(scales, values))
+        return replace(features, scale_set=ScaleDescriptors(scales, np.stack(blocks)))
 
     def _describe(self, image01: NDArray[np.float32],
                   xy: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -330,12 +320,8 @@ def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None
     (``models.tta``), ``descriptor_scales`` its scale-set descriptors (``models.multiscale``);
     invalid ones raise ``ValueError`` before anything is read.
     """
-    scales = check_scales(scales)
+    scales, descriptor_scales = check_extraction(scales, descriptor_scales)
     heatmap_tta = check_tta(heatmap_tta)
-    descriptor_scales = check_descriptor_scales(descriptor_scales)
-    if scales != SINGLE_SCALE and descriptor_scales != SINGLE_SCALE:
-        raise ValueError("multi-scale extraction and scale-set descriptors do not combine: "
-                         "choose one")
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
         path, name = spec.path, spec.name

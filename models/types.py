@@ -63,7 +63,8 @@ class Features:
         dense: the dense descriptor map they were sampled from, when the extractor was asked
             to keep it (never cached or serialised; None otherwise).
         scale_set: the keypoints' descriptors at several scales, when the extractor was
-            asked for them (``ScaleDescriptors``; never cached or serialised; None otherwise).
+            asked for them (``ScaleDescriptors``; the tile cache and ``irfix extract``'s npz
+            store them; None otherwise).
     """
 
     xy: NDArray[np.float32]

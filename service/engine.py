@@ -317,12 +317,11 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
         keep &= np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
     scores = np.concatenate([t.scores for t in tiles])[keep]
     desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[keep])
+    sets = [t.scale_set for t in tiles if t.scale_set is not None]
     scale_set = None
-    if all(t.scale_set is not None for t in tiles):
-        values = np.concatenate([t.scale_set.values for t in tiles  # type: ignore[union-attr]
-                                 ], axis=1)[:, keep]
-        scale_set = ScaleDescriptors(tiles[0].scale_set.scales,  # type: ignore[union-attr]
-                                     _renormalised(values))
+    if len(sets) == len(tiles):  # a cache's tiles all have them, or none does
+        values = np.concatenate([s.values for s in sets], axis=1)[:, keep]
+        scale_set = ScaleDescriptors(sets[0].scales, _renormalised(values))
     feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size,
                      scale_set=scale_set)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)

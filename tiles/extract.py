@@ -54,11 +54,8 @@ class DenseFeatureExtractor(FeatureExtractor, Protocol):
 
 @runtime_checkable
 class ScaleSetExtractor(FeatureExtractor, Protocol):
-    """An extractor that can describe keypoints at several scales (``Features.scale_set``)
-    and make a twin that describes at scale 1 only."""
-
-    @property
-    def descriptor_scales(self) -> tuple[float, ...]: ...
+    """An extractor that may describe keypoints at several scales (``Features.scale_set``)
+    and can make a twin that describes at scale 1 only."""
 
     def without_scale_sets(self) -> FeatureExtractor: ...
 

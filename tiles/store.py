@@ -5,8 +5,8 @@ Layout of a cache directory::
     manifest.json              the finished index (written atomically: temp file + os.replace)
     tiles-<key16>.sqlite       one row per processed tile: bounds, keypoints (tile pixels and
                                map coordinates), scores, float16 descriptors (for a model with
-                               scale-set descriptors, the blob holds the block at scale 1 and
-                               then the other scales' blocks, in the preprocessing's order)
+                               scale-set descriptors, the blob holds every scale's block, in
+                               the order of the preprocessing's ``descriptor_scales``)
 
 While a build runs, its SQLite file is in WAL mode and ``manifest.json`` still describes the
 previous index (if any); each tile is one transaction, so an interrupted build resumes where
@@ -81,9 +81,8 @@ class TileFeatures:
 
     @property
     def nbytes(self) -> int:
-        extra = 0 if self.scale_set is None else self.scale_set.values.nbytes
-        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes
-                   + self.descriptors.nbytes + extra)
+        stored = self.descriptors if self.scale_set is None else self.scale_set.values
+        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes + stored.nbytes)
 
     def to_features(self, tile_px: int) -> Features:
         scale_set = None if self.scale_set is None else ScaleDescriptors(
@@ -92,12 +91,10 @@ class TileFeatures:
                         (tile_px, tile_px), scale_set=scale_set)
 
     def descriptor_blob(self) -> bytes:
-        """The stored descriptors: the block at scale 1, then the scale set's other blocks."""
-        if self.scale_set is None:
-            return self.descriptors.tobytes()
-        others = [v for s, v in zip(self.scale_set.scales, self.scale_set.values, strict=True)
-                  if s != 1.0]
-        return b"".join([self.descriptors.tobytes(), *(v.tobytes() for v in others)])
+        """The stored descriptors: every scale's block when there is a scale set (its block
+        at 1 is ``descriptors``), else ``descriptors``."""
+        stored = self.descriptors if self.scale_set is None else self.scale_set.values
+        return np.ascontiguousarray(stored, np.float16).tobytes()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,17 +182,14 @@ def _tile_from_row(row: tuple[Any, ...], dim: int,
     if len(blocks) != count:
         raise CacheError(f"tile ({col}, {r}) holds {len(blocks)} descriptor blocks, the cache's "
                          f"model makes {count}")
-    scale_set = None
-    if scales is not None:  # stored: the block at 1 first, then the others in order
-        others = iter(blocks[1:])
-        scale_set = ScaleDescriptors(scales, np.stack(
-            [blocks[0] if s == 1.0 else next(others) for s in scales]))
+    scale_set = None if scales is None else ScaleDescriptors(scales, blocks)
     return TileFeatures(
         key=TileKey(col, r), bounds=Bounds(west, south, east, north),
         xy=np.frombuffer(xy, np.float32).reshape(n, 2),
         map_xy=np.frombuffer(mxy, np.float64).reshape(n, 2),
-        scores=np.frombuffer(sc, np.float32), descriptors=blocks[0], valid_fraction=vf,
-        scale_set=scale_set)
+        scores=np.frombuffer(sc, np.float32),
+        descriptors=blocks[0 if scales is None else scales.index(1.0)],  # a view: no copy
+        valid_fraction=vf, scale_set=scale_set)
 
 
 class TileWriter:

@@ -1,6 +1,7 @@
 """CLI sub-commands, one module each."""
 
 import argparse
+from collections.abc import Callable
 
 from models.multiscale import (
     DESCRIPTOR_SCALE_PRESETS,
@@ -12,20 +13,21 @@ from models.multiscale import (
 from models.tta import NO_TTA, TTA_CHOICES
 
 
-def scales_arg(text: str) -> tuple[float, ...]:
-    """argparse ``type`` for ``--extract-scales``: a preset or comma-separated factors."""
-    try:
-        return parse_scales(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+def _argument_type(parse: Callable[[str], tuple[float, ...]],
+                   ) -> Callable[[str], tuple[float, ...]]:
+    """An argparse ``type`` from a parser that raises ``ValueError`` naming the problem."""
+    def convert(text: str) -> tuple[float, ...]:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return convert
 
 
-def descriptor_scales_arg(text: str) -> tuple[float, ...]:
-    """argparse ``type`` for ``--descriptor-scales``: a preset or factors that include 1."""
-    try:
-        return parse_descriptor_scales(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+scales_arg = _argument_type(parse_scales)
+"""argparse ``type`` for ``--extract-scales``: a preset or comma-separated factors."""
+descriptor_scales_arg = _argument_type(parse_descriptor_scales)
+"""argparse ``type`` for ``--descriptor-scales``: a preset or factors that include 1."""
 
 
 def add_extract_scales(p: argparse.ArgumentParser,
