@@ -27,6 +27,9 @@ from numpy.typing import NDArray
 
 from models.types import Features
 
+RELATIVE_SCALE_TOLERANCE = math.log(1.05)
+"""Relative scales this close (log) count as one in ``matched_points``."""
+
 
 @dataclass(frozen=True)
 class MatchConfig:
@@ -170,3 +173,45 @@ def match_features(query: Features, reference: Features,
         keep &= mutual
     idx0 = np.nonzero(keep)[0]
     return Matches(idx0, nn01[idx0], s1[idx0].astype(np.float32))
+
+
+def _positions(features: Features) -> NDArray[np.float32]:
+    """A side's (S, N, 2) per-scale keypoint positions (``Features.xy`` at every scale
+    when its scale set has none, or without a scale set: (1, N, 2))."""
+    sset = features.scale_set
+    if sset is None:
+        return features.xy[None]
+    if sset.xy is None:
+        return np.broadcast_to(features.xy, (len(sset.scales), *features.xy.shape))
+    return sset.xy
+
+
+def matched_points(query: Features, reference: Features, matches: Matches,
+                   config: MatchConfig | None = None,
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(M, 2) and (M, 2) image positions of the matched keypoints, query and reference.
+
+    Without scale sets these are ``Features.xy``. With them, each match takes the relative
+    scale of its most similar pair of descriptions (the scale-set pairs of the module
+    docstring) and, among the pairs at that relative scale, the positions relocalised on
+    the largest copies (``ScaleDescriptors.xy``): the two keypoints are then placed by
+    heatmaps that saw the ground at about one size, and on the finest grid available, as
+    SIFT places a keypoint at its own scale (docs/BENCHMARKS.md, session 14).
+    """
+    config = config or MatchConfig()
+    a, b = matches.index0, matches.index1
+    if query.scale_set is None and reference.scale_set is None:
+        return query.xy[a].astype(np.float64), reference.xy[b].astype(np.float64)
+    scales0, d0 = _stack(query)
+    scales1, d1 = _stack(reference)
+    pairs = scale_pairs(scales0, scales1, config.max_relative_scale)
+    sims = np.stack([(d0[i][a] * d1[j][b]).sum(axis=1) for i, j in pairs], axis=1)
+    rel = np.array([math.log(scales1[j] / scales0[i]) for i, j in pairs])
+    size = np.array([scales0[i] + scales1[j] for i, j in pairs])
+    # per pair: the pair of the largest copies at about its relative scale (0.71 ≈ 1/1.41)
+    alike = np.abs(rel[:, None] - rel[None, :]) <= RELATIVE_SCALE_TOLERANCE
+    finest = np.argmax(np.where(alike, size[None, :], -np.inf), axis=1)
+    chosen = finest[np.argmax(sims, axis=1)] if len(a) else np.zeros(0, np.intp)
+    pick = np.array(pairs, np.intp).reshape(-1, 2)[chosen]
+    p0, p1 = _positions(query), _positions(reference)
+    return (p0[pick[:, 0], a].astype(np.float64), p1[pick[:, 1], b].astype(np.float64))

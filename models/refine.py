@@ -40,7 +40,7 @@ from models.homography import (
     estimate_homography,
     jacobian,
 )
-from models.match import MatchConfig, match_features
+from models.match import MatchConfig, match_features, matched_points
 from models.subpixel import SubpixelConfig, refine_points
 from models.types import Features
 
@@ -201,14 +201,13 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
     if len(feats) == 0 or len(ref) == 0:
         return refused("no keypoints to refine with")
     m = match_features(feats, ref, match_config)
-    canvas = feats.xy[m.index0].astype(np.float64)
+    canvas, p1 = matched_points(feats, ref, m, match_config)
     subpixel = False
     if config.subpixel is not None and feats.dense is not None and len(m):
         canvas = refine_points(feats.dense, canvas, ref.descriptors[m.index1], config.subpixel)
         subpixel = True
     back = np.linalg.inv(warped.to_canvas)
     p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
-    p1 = ref.xy[m.index1].astype(np.float64)
     res = estimate_homography(p0, p1, homography_config)
     if not res.ok:
         return Refinement(res, p0, p1, False, res.reason, subpixel=subpixel)

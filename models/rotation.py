@@ -28,7 +28,7 @@ from models.homography import (
     corner_to_index,
     estimate_homography,
 )
-from models.match import MatchConfig, Matches, match_features
+from models.match import MatchConfig, Matches, match_features, matched_points
 from models.types import Features
 
 Matrix = NDArray[np.float64]
@@ -165,8 +165,15 @@ class RotationMatch:
 def _to_original(features: Features, from_original: Matrix, size: tuple[int, int]) -> Features:
     back = np.asarray(np.linalg.inv(from_original), np.float64)
     xy = features.transformed(back).astype(np.float32)
-    return Features(xy, features.scores, features.descriptors, size,
-                    scale_set=features.scale_set)
+    scale_set = None if features.scale_set is None else features.scale_set.mapped(
+        lambda pts: _apply(back, pts))
+    return Features(xy, features.scores, features.descriptors, size, scale_set=scale_set)
+
+
+def _apply(matrix: Matrix, pts: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(N, 2) points through a 3×3 homography (pixel-corner coordinates)."""
+    out = np.c_[pts.astype(np.float64), np.ones(len(pts))] @ matrix.T
+    return (out[:, :2] / out[:, 2:3]).astype(np.float32)
 
 
 def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features],
@@ -193,7 +200,7 @@ def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | 
             feats = _to_original(extract(turned.image, turned.valid), turned.from_original,
                                  (width, height))
             m = match_features(feats, reference, match_config)
-            res = estimate_homography(feats.xy[m.index0], reference.xy[m.index1],
+            res = estimate_homography(*matched_points(feats, reference, m, match_config),
                                       homography_config)
             tried.append(Hypothesis(turned.rotation_deg, len(m), res.n_inliers, scale))
             if best is None or res.n_inliers > best.homography.n_inliers:

@@ -23,7 +23,13 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundError
-from models.keypoints import DetectorConfig, detect, keep_valid, sample_descriptors
+from models.keypoints import (
+    DetectorConfig,
+    detect,
+    keep_valid,
+    relocalise,
+    sample_descriptors,
+)
 from models.multiscale import (
     SINGLE_SCALE,
     check_extraction,
@@ -42,6 +48,8 @@ WINDOW_PX = 768  # larger images are processed in windows (bounded memory)
 MARGIN_PX = 48  # ≥ half the receptive field: window cores see full context
 PAD_MULTIPLE = 2  # the strided configuration's stem: inputs are padded to even sides
 MAX_DENSE_BYTES = 256 << 20  # a kept dense map (float32) larger than this is not kept
+RELOCALISE_PX = 1  # scale sets: a keypoint moves to the best heatmap pixel this near on a copy
+# (copy px; chosen on the validation split over 2 px, docs/BENCHMARKS.md session 14)
 
 
 def file_sha256(path: Path) -> str:
@@ -151,25 +159,32 @@ class LLFEModel:
     def _with_scale_set(self, image01: NDArray[np.float32], features: Features,
                         scales: tuple[float, ...]) -> Features:
         """``features`` with each keypoint described on ``image01`` resized by each of
-        ``scales`` (the block at 1 is ``features.descriptors``; a copy smaller than
-        ``MIN_SIDE_PX`` reuses it too)."""
+        ``scales``, and relocalised on that copy's heatmap (the block at 1 is
+        ``features.descriptors`` and ``features.xy``; a copy smaller than ``MIN_SIDE_PX``
+        reuses them too)."""
         height, width = image01.shape
-        blocks = []
+        blocks, places = [], []
         for s in scales:
             img = image01 if s == 1.0 else resize_input(image01, None, s)[0]
             if s == 1.0 or min(img.shape) < MIN_SIDE_PX:
                 blocks.append(features.descriptors.astype(np.float32))
+                places.append(features.xy.astype(np.float32))
                 continue
             factor = np.array([img.shape[1] / width, img.shape[0] / height], np.float32)
-            blocks.append(self._describe(img, features.xy * factor))
-        return replace(features, scale_set=ScaleDescriptors(scales, np.stack(blocks)))
+            desc, xy = self._describe(img, features.xy * factor)
+            blocks.append(desc)
+            places.append(xy / factor)
+        return replace(features, scale_set=ScaleDescriptors(scales, np.stack(blocks),
+                                                            np.stack(places)))
 
-    def _describe(self, image01: NDArray[np.float32],
-                  xy: NDArray[np.float32]) -> NDArray[np.float32]:
-        """(N, D) descriptors of a normalised (H, W) image at (N, 2) pixel-corner points,
-        one network pass per window when the image is large (memory stays bounded)."""
+    def _describe(self, image01: NDArray[np.float32], xy: NDArray[np.float32],
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """(N, D) descriptors of a normalised (H, W) image at (N, 2) pixel-corner points, and
+        the points relocalised on its heatmap (``models.keypoints.relocalise``); one network
+        pass per window when the image is large (memory stays bounded)."""
         height, width = image01.shape
         out = np.zeros((len(xy), self.descriptor_dim), np.float32)
+        moved = np.array(xy, np.float32).reshape(-1, 2)
         whole = max(height, width) <= WINDOW_PX + 2 * MARGIN_PX
         boxes = [(0, 0, 0, height, 0, width)] if whole else list(_window_boxes(height, width))
         for y0, x0, ya, yb, xa, xb in boxes:
@@ -178,12 +193,16 @@ class LLFEModel:
                 & (xy[:, 0] < x0 + WINDOW_PX) & (xy[:, 1] < y0 + WINDOW_PX))
             if not core.any():
                 continue
-            piece = _pad_even(image01[ya:yb, xa:xb])
-            desc = self.dense(piece)[0]
-            scale = (desc.shape[2] / piece.shape[1], desc.shape[1] / piece.shape[0])
-            out[core] = sample_descriptors(desc, xy[core] - np.array([xa, ya], np.float32),
-                                           scale)
-        return out
+            piece = image01[ya:yb, xa:xb]
+            padded = _pad_even(piece)
+            desc, heat = self.dense(padded)
+            scale = (desc.shape[2] / padded.shape[1], desc.shape[1] / padded.shape[0])
+            origin = np.array([xa, ya], np.float32)
+            local = xy[core] - origin
+            out[core] = sample_descriptors(desc, local, scale)
+            moved[core] = relocalise(heat[:piece.shape[0], :piece.shape[1]], local,
+                                     RELOCALISE_PX, self.detector) + origin
+        return out, moved
 
     def _extract_one(self, image01: NDArray[np.float32], valid: NDArray[np.bool_] | None,
                      config: DetectorConfig, keep_dense: bool) -> Features:

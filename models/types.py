@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,14 +41,28 @@ class ScaleDescriptors:
             block equals ``Features.descriptors``).
         values: (S, N, D) L2-normalised descriptors, block ``i`` at ``scales[i]`` (float32;
             float16 inside a tile cache).
+        xy: (S, N, 2) float32 positions of the same keypoints relocalised on each copy's
+            heatmap (the nearest peak, subpixel), in the image's pixels; block ``i`` at
+            ``scales[i]``, the block at 1 equals ``Features.xy``. None when not computed
+            (caches written before session 14): the matcher then uses ``Features.xy``.
     """
 
     scales: tuple[float, ...]
     values: NDArray[np.floating]
+    xy: NDArray[np.float32] | None = None
 
     def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> ScaleDescriptors:
         """The same scales for the keypoints selected by ``index``."""
-        return ScaleDescriptors(self.scales, self.values[:, index])
+        return ScaleDescriptors(self.scales, self.values[:, index],
+                                None if self.xy is None else self.xy[:, index])
+
+    def mapped(self, fn: Callable[[NDArray[np.float32]], NDArray[np.float32]],
+               ) -> ScaleDescriptors:
+        """The same descriptors with every block of positions passed through ``fn``
+        ((N, 2) → (N, 2), e.g. a change of pixel frame)."""
+        if self.xy is None:
+            return self
+        return ScaleDescriptors(self.scales, self.values, np.stack([fn(b) for b in self.xy]))
 
 
 @dataclass(frozen=True)

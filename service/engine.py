@@ -47,7 +47,7 @@ from models.homography import (
     estimate_homography,
     jacobian,
 )
-from models.match import MatchConfig, match_features
+from models.match import MatchConfig, match_features, matched_points
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
 from models.types import Features, ScaleDescriptors
@@ -321,7 +321,12 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     scale_set = None
     if len(sets) == len(tiles):  # a cache's tiles all have them, or none does
         values = np.concatenate([s.values for s in sets], axis=1)[:, keep]
-        scale_set = ScaleDescriptors(sets[0].scales, _renormalised(values))
+        places = None
+        if all(s.xy is not None for s in sets):  # relocalised positions, in the working frame
+            places = np.concatenate([np.asarray(s.xy, np.float64) + origins[i]
+                                     for i, s in enumerate(sets)], axis=1)[:, keep]
+        scale_set = ScaleDescriptors(sets[0].scales, _renormalised(values),
+                                     None if places is None else places.astype(np.float32))
     feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size,
                      scale_set=scale_set)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
@@ -379,8 +384,7 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
     t0 = time.perf_counter()
     m = match_features(feats, ref.features, config.match)
     t1 = time.perf_counter()
-    src = feats.xy[m.index0].astype(np.float64)
-    dst = ref.features.xy[m.index1].astype(np.float64)
+    src, dst = matched_points(feats, ref.features, m, config.match)
     res = estimate_homography(src, dst, homography_config(config))
     if timings is not None:
         timings["match"] = timings.get("match", 0.0) + round((t1 - t0) * 1000, 2)

@@ -2,6 +2,7 @@
 the matcher's best-pair similarity over them (``models.match``)."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -9,8 +10,15 @@ import numpy as np
 import pytest
 
 from models.homography import HomographyConfig, estimate_homography
-from models.keypoints import sample_descriptors
-from models.match import MatchConfig, match_features, scale_pairs, similarity_matrix
+from models.keypoints import DetectorConfig, relocalise, sample_descriptors
+from models.match import (
+    MatchConfig,
+    Matches,
+    match_features,
+    matched_points,
+    scale_pairs,
+    similarity_matrix,
+)
 from models.multiscale import (
     DESCRIPTOR_SCALE_PRESETS,
     parse_descriptor_scales,
@@ -101,9 +109,73 @@ def test_matcher_finds_partners_described_only_at_another_scale() -> None:
 def test_subset_carries_the_scale_set() -> None:
     rng = np.random.default_rng(0)
     blocks = np.stack([_unit(rng, 5) for _ in SET3])
-    f = _features(blocks[1], ScaleDescriptors(SET3, blocks)).subset(np.array([4, 1]))
+    places = rng.uniform(0, 50, size=(3, 5, 2)).astype(np.float32)
+    f = _features(blocks[1], ScaleDescriptors(SET3, blocks, places)).subset(np.array([4, 1]))
     assert f.scale_set is not None and f.scale_set.scales == SET3
     np.testing.assert_array_equal(f.scale_set.values, blocks[:, [4, 1]])
+    assert f.scale_set.xy is not None
+    np.testing.assert_array_equal(f.scale_set.xy, places[:, [4, 1]])
+
+
+def _peak(height: int, width: int, x: float, y: float, sigma: float = 1.2) -> np.ndarray:
+    """A heatmap with one Gaussian peak at pixel-corner point (x, y)."""
+    cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return np.exp(-((cols - x) ** 2 + (rows - y) ** 2) / (2 * sigma ** 2)).astype(np.float32)
+
+
+def test_relocalise_moves_points_to_the_nearby_peak() -> None:
+    heat = _peak(40, 50, 20.3, 17.6)
+    config = DetectorConfig(temperature=0.05)
+    moved = relocalise(heat, np.array([[21.4, 18.2], [20.1, 16.9], [35.0, 30.0]]), 1, config)
+    for got in moved[:2]:  # within 1 px of the peak's pixel: onto the peak, subpixel
+        assert np.hypot(got[0] - 20.3, got[1] - 17.6) < 0.25, got
+    assert np.hypot(moved[2, 0] - 20.3, moved[2, 1] - 17.6) > 10  # far away: stays local
+    assert relocalise(heat, np.zeros((0, 2)), 1, config).shape == (0, 2)
+    assert relocalise(heat[:5, :5], np.array([[2.0, 2.0]]), 1, config).tolist() == [[2.0, 2.0]]
+
+
+def test_rotation_maps_the_relocalised_positions_back_too() -> None:
+    from models.rotation import _to_original
+
+    rng = np.random.default_rng(1)
+    blocks = np.stack([_unit(rng, 3) for _ in SET3])
+    places = rng.uniform(0, 30, size=(3, 3, 2)).astype(np.float32)
+    f = replace(_features(blocks[1], ScaleDescriptors(SET3, blocks, places)), xy=places[1])
+    shift = np.array([[0, -1, 40], [1, 0, 5], [0, 0, 1]], np.float64)  # a turn and a shift
+    back = _to_original(f, shift, (50, 50))
+    assert back.scale_set is not None and back.scale_set.xy is not None
+    np.testing.assert_allclose(back.scale_set.xy[1], back.xy, atol=1e-4)
+    inv = np.linalg.inv(shift)
+    expect = places[2] @ inv[:2, :2].T + inv[:2, 2]
+    np.testing.assert_allclose(back.scale_set.xy[2], expect, atol=1e-4)
+
+
+def test_matched_points_take_the_finest_copies_at_the_matched_relative_scale() -> None:
+    """The best pair is (query 1, reference 0.71): the positions come from the pair at the
+    same relative scale on the larger copies, (query 1.41, reference 1)."""
+    rng = np.random.default_rng(3)
+    d = _unit(rng, 4)
+    query = np.stack([_unit(rng, 4), d, _unit(rng, 4)])
+    reference = np.stack([d, _unit(rng, 4), _unit(rng, 4)])
+    q_xy = np.stack([np.full((4, 2), 10.0 * (k + 1), np.float32) for k in range(3)])
+    r_xy = np.stack([np.full((4, 2), 100.0 * (k + 1), np.float32) for k in range(3)])
+    fq = _features(query[1], ScaleDescriptors(SET3, query, q_xy))
+    fr = _features(reference[1], ScaleDescriptors(SET3, reference, r_xy))
+    m = match_features(fq, fr)
+    np.testing.assert_array_equal(m.index0, m.index1)
+    p0, p1 = matched_points(fq, fr, m)
+    np.testing.assert_array_equal(p0, np.full((4, 2), 30.0))  # query at 1.41
+    np.testing.assert_array_equal(p1, np.full((4, 2), 200.0))  # reference at 1
+    # no positions in the sets (an older cache), or no sets: the keypoints themselves
+    old = _features(reference[1], ScaleDescriptors(SET3, reference))
+    np.testing.assert_array_equal(matched_points(fq, old, m)[1], old.xy[m.index1])
+    plain = Matches(np.array([2, 0]), np.array([1, 3]), np.ones(2, np.float32))
+    a, b = _features(query[1]), _features(reference[1])
+    np.testing.assert_array_equal(matched_points(a, b, plain)[0], a.xy[[2, 0]])
+    # a matcher limited to equal scales takes the largest copies at relative scale 1
+    same = matched_points(fq, fr, plain, MatchConfig(max_relative_scale=1.0))
+    np.testing.assert_array_equal(same[0], np.full((2, 2), 30.0))
+    np.testing.assert_array_equal(same[1], np.full((2, 2), 300.0))
 
 
 def test_extraction_describes_each_keypoint_at_every_scale(model: LLFEModel) -> None:
@@ -113,6 +185,13 @@ def test_extraction_describes_each_keypoint_at_every_scale(model: LLFEModel) -> 
     values = f.scale_set.values
     assert values.shape == (3, len(f), model.descriptor_dim) and len(f) > 50
     np.testing.assert_array_equal(values[1], f.descriptors)  # the block at 1 is the plain one
+    places = f.scale_set.xy
+    assert places is not None and places.shape == (3, len(f), 2)
+    np.testing.assert_array_equal(places[1], f.xy)
+    for k, s in enumerate(SET3):  # each copy moves a keypoint by at most its window, in copy px
+        step = np.abs(places[k] - f.xy).max(axis=1) * s
+        assert step.max() <= 1 + 2 + 1.01, (s, step.max())
+    assert np.abs(places[2] - f.xy).max(axis=1).mean() > 0.05  # they do move
     np.testing.assert_allclose(np.linalg.norm(values, axis=2), 1.0, atol=1e-4)
     assert not np.allclose(values[0], values[2], atol=0.05)  # the copies describe differently
     plain = model.extract(img, max_keypoints=300, descriptor_scales=(1.0,))
@@ -185,6 +264,39 @@ def test_scale_sets_match_a_strongly_zoomed_real_image(model: LLFEModel,
     err = np.linalg.norm(cv2.perspectiveTransform(inner, res.matrix)[0]
                          - cv2.perspectiveTransform(inner, H)[0], axis=1)
     assert err.max() < 3.0, err
+
+
+@pytest.mark.parametrize("angle_deg, zoom", [(20, 1.9), (35, 1.6), (0, 1.7)])
+def test_relocalised_positions_place_zoomed_matches_better(model: LLFEModel, shared_data: Path,
+                                                           angle_deg: float, zoom: float) -> None:
+    """A real aerial crop against itself zoomed and turned: the same matches placed by the
+    copies at their relative scale (``matched_points``) sit about twice as close to the truth
+    as the single-pass keypoints (measured: inlier rms 1.59 → 0.98 px at 1.9×)."""
+    import rasterio
+
+    with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
+        rgb = np.transpose(src.read([1, 2, 3], window=((300, 556), (300, 556))), (1, 2, 0))
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    a, c = np.radians(angle_deg), 128.0
+    H = np.array([[zoom * np.cos(a), -zoom * np.sin(a), 0],
+                  [zoom * np.sin(a), zoom * np.cos(a), 0], [0, 0, 1]])
+    H[:2, 2] = np.array([c, c]) - H[:2, :2] @ np.array([c, c])
+    frame = cv2.warpPerspective(grey, H, (256, 256))
+    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    H = t @ H @ np.linalg.inv(t)
+    f_ref = model.extract(grey, max_keypoints=1024)
+    f_frame = model.extract(frame, max_keypoints=1024)
+    m = match_features(f_ref, f_frame)
+    stats = {}
+    for name, (p0, p1) in (("keypoints", (f_ref.xy[m.index0].astype(np.float64),
+                                          f_frame.xy[m.index1].astype(np.float64))),
+                           ("relocalised", matched_points(f_ref, f_frame, m))):
+        res = estimate_homography(p0, p1, HomographyConfig())
+        assert res.ok, (name, res.reason)
+        err = np.linalg.norm(cv2.perspectiveTransform(p0[None], H)[0] - p1, axis=1)
+        stats[name] = (float(np.sqrt((err[res.inliers] ** 2).mean())), float((err <= 1).mean()))
+    assert stats["relocalised"][0] < 0.75 * stats["keypoints"][0], stats
+    assert stats["relocalised"][1] > stats["keypoints"][1] + 0.15, stats
 
 
 def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> None:

@@ -64,6 +64,41 @@ def test_tiles_store_every_scale_and_gather_them(synthetic: Path, model: LLFEMod
         assert fresh.scale_set is not None and len(fresh) == len(tile)
         np.testing.assert_allclose(tile.scale_set.values.astype(np.float32),
                                    fresh.scale_set.values, atol=2e-3)
+        # with every keypoint's position relocalised on each copy, exactly
+        assert tile.scale_set.xy is not None and fresh.scale_set.xy is not None
+        np.testing.assert_array_equal(tile.scale_set.xy, fresh.scale_set.xy)
+        np.testing.assert_array_equal(tile.scale_set.xy[1], tile.xy)
+        # gathered into working-frame pixels like the keypoints themselves
+        assert union.scale_set.xy is not None
+        np.testing.assert_allclose(union.scale_set.xy[1], union.xy, atol=1e-3)
+        step = np.abs(union.scale_set.xy - union.xy[None]).max(axis=2)
+        assert step.max() < 6 and step[2].mean() > 0.05
+
+
+def test_a_cache_blob_without_positions_still_reads(synthetic: Path, model: LLFEModel) -> None:
+    """Scale-set caches written before session 14 hold no relocalised positions: they read,
+    and the matcher falls back to the keypoints."""
+    from dataclasses import replace
+
+    from models.types import ScaleDescriptors
+    from tiles.errors import CacheError
+    from tiles.store import _tile_from_row
+
+    with open_store(synthetic / "cache", model_sha256=model.sha256,
+                    preprocessing=model.preprocessing) as store:
+        tile = store.get(store.tile_keys()[0])
+    assert tile is not None and tile.scale_set is not None
+    old = replace(tile, scale_set=ScaleDescriptors(SET3, tile.scale_set.values))
+    row = (tile.key.col, tile.key.row, *tile.bounds, len(tile), tile.valid_fraction,
+           tile.xy.tobytes(), tile.map_xy.tobytes(), tile.scores.tobytes())
+    dim = model.descriptor_dim
+    back = _tile_from_row((*row, old.descriptor_blob()), dim, SET3)
+    assert back.scale_set is not None and back.scale_set.xy is None
+    np.testing.assert_array_equal(back.scale_set.values, tile.scale_set.values)
+    full = _tile_from_row((*row, tile.descriptor_blob()), dim, SET3)
+    assert full.scale_set is not None and full.scale_set.xy is not None
+    with pytest.raises(CacheError, match="descriptor bytes"):
+        _tile_from_row((*row, tile.descriptor_blob()[:-3]), dim, SET3)
 
 
 def test_a_plain_model_refuses_a_scale_set_cache_and_info_names_it(synthetic: Path) -> None:

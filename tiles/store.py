@@ -82,19 +82,27 @@ class TileFeatures:
     @property
     def nbytes(self) -> int:
         stored = self.descriptors if self.scale_set is None else self.scale_set.values
-        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes + stored.nbytes)
+        places = 0 if self.scale_set is None or self.scale_set.xy is None \
+            else self.scale_set.xy.nbytes
+        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes + stored.nbytes
+                   + places)
 
     def to_features(self, tile_px: int) -> Features:
         scale_set = None if self.scale_set is None else ScaleDescriptors(
-            self.scale_set.scales, self.scale_set.values.astype(np.float32))
+            self.scale_set.scales, self.scale_set.values.astype(np.float32), self.scale_set.xy)
         return Features(self.xy, self.scores, self.descriptors.astype(np.float32),
                         (tile_px, tile_px), scale_set=scale_set)
 
     def descriptor_blob(self) -> bytes:
         """The stored descriptors: every scale's block when there is a scale set (its block
-        at 1 is ``descriptors``), else ``descriptors``."""
-        stored = self.descriptors if self.scale_set is None else self.scale_set.values
-        return np.ascontiguousarray(stored, np.float16).tobytes()
+        at 1 is ``descriptors``), then the set's float32 relocalised positions (S × N × 2)
+        when it has them; else ``descriptors``."""
+        if self.scale_set is None:
+            return np.ascontiguousarray(self.descriptors, np.float16).tobytes()
+        blob = np.ascontiguousarray(self.scale_set.values, np.float16).tobytes()
+        if self.scale_set.xy is not None:
+            blob += np.ascontiguousarray(self.scale_set.xy, np.float32).tobytes()
+        return blob
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,10 +115,12 @@ def make_tile_features(grid: TileGrid, key: TileKey, features: Features,
     xy = np.ascontiguousarray(features.xy, np.float32).reshape(-1, 2)
     mx, my = pixel_to_map(grid.transform(key), xy[:, 0], xy[:, 1])
     dim = features.descriptors.shape[1] if features.descriptors.ndim == 2 else 0
-    scale_set = None if features.scale_set is None else ScaleDescriptors(
-        features.scale_set.scales,
-        np.ascontiguousarray(features.scale_set.values, np.float16).reshape(
-            len(features.scale_set.scales), -1, dim))
+    sset = features.scale_set
+    scale_set = None if sset is None else ScaleDescriptors(
+        sset.scales,
+        np.ascontiguousarray(sset.values, np.float16).reshape(len(sset.scales), -1, dim),
+        None if sset.xy is None else np.ascontiguousarray(sset.xy, np.float32).reshape(
+            len(sset.scales), -1, 2))
     return TileFeatures(
         key=key, bounds=grid.bounds(key), xy=xy, map_xy=np.stack([mx, my], axis=1),
         scores=np.ascontiguousarray(features.scores, np.float32).reshape(-1),
@@ -177,12 +187,15 @@ def _tile_from_row(row: tuple[Any, ...], dim: int,
                    scales: tuple[float, ...] | None = None) -> TileFeatures:
     col, r, west, south, east, north, n, vf, xy, mxy, sc, de = row
     count = 1 if scales is None else len(scales)
-    blocks = (np.frombuffer(de, np.float16).reshape(-1, n, dim) if n
-              else np.zeros((count, 0, dim), np.float16))
-    if len(blocks) != count:
-        raise CacheError(f"tile ({col}, {r}) holds {len(blocks)} descriptor blocks, the cache's "
-                         f"model makes {count}")
-    scale_set = None if scales is None else ScaleDescriptors(scales, blocks)
+    size = count * n * dim * 2  # float16 descriptor blocks
+    places = None
+    if scales is not None and len(de) == size + count * n * 2 * 4:  # + relocalised positions
+        places = np.frombuffer(de, np.float32, offset=size).reshape(count, n, 2)
+    elif len(de) != size:
+        raise CacheError(f"tile ({col}, {r}) holds {len(de)} descriptor bytes, the cache's "
+                         f"model makes {count} blocks of {n} × {dim}")
+    blocks = np.frombuffer(de, np.float16, count=count * n * dim).reshape(count, n, dim)
+    scale_set = None if scales is None else ScaleDescriptors(scales, blocks, places)
     return TileFeatures(
         key=TileKey(col, r), bounds=Bounds(west, south, east, north),
         xy=np.frombuffer(xy, np.float32).reshape(n, 2),

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography, jacobian
-from models.match import MatchConfig, match_features, similarity_matrix
+from models.match import MatchConfig, match_features, matched_points, similarity_matrix
 from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize, to_grey
 from models.refine import RefineConfig, refine_homography
@@ -187,8 +187,7 @@ def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[n
 def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
                hconfig: HomographyConfig, match_config: MatchConfig | None = None) -> PairResult:
     m = match_features(f1, f2, match_config)
-    return score_matches(f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64),
-                         H, size, hconfig)
+    return score_matches(*matched_points(f1, f2, m, match_config), H, size, hconfig)
 
 
 def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
@@ -204,8 +203,7 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
     best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
                            scales=scales, match_config=match_config)
     m = best.matches
-    p1 = best.features.xy[m.index0].astype(np.float64)
-    p2 = f2.xy[m.index1].astype(np.float64)
+    p1, p2 = matched_points(best.features, f2, m, match_config)
     if refine and best.homography.ok:
         second = refine_homography(refine_extract or extract, img1, f2, best.homography,
                                    homography_config=hconfig, config=refine_config,

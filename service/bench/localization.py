@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography
+from models.match import matched_points
 from models.types import Features
 from service.bench import geometry as geo
 from service.bench.datasets import STGL_WINDOW, BenchDataError, ImageSource, read_image
@@ -221,7 +222,8 @@ def locate_frame(flight: Flight, k: int, frame: Features, ref: Features, method:
     t0 = time.perf_counter()
     matches = method.match(frame, ref)
     cv2.setRNGSeed(config.seed)
-    result = estimate_homography(frame.xy[matches.index0], ref.xy[matches.index1],
+    result = estimate_homography(*matched_points(frame, ref, matches,
+                                                       getattr(method, "match_config", None)),
                                  config.homography)
     latency = t_extract + time.perf_counter() - t0
     h_true = geo.normalized(np.array(flight.h_map_to_ref) @ flight.frame_to_map(k))

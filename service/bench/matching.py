@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, estimate_homography
+from models.match import matched_points
 from models.refine import RefineConfig, refine_homography
 from models.types import Features
 from service.bench import geometry as geo
@@ -147,7 +148,8 @@ def _estimate(method: Method, frame: Features, ref: Features, config: MatchingCo
     t0 = time.perf_counter()
     matches = method.match(frame, ref)
     cv2.setRNGSeed(config.seed)
-    result = estimate_homography(frame.xy[matches.index0], ref.xy[matches.index1],
+    result = estimate_homography(*matched_points(frame, ref, matches,
+                                                       getattr(method, "match_config", None)),
                                  config.homography)
     if config.refine_passes > 0 and result.ok:
         extract = getattr(method, "extract_dense", None) if config.subpixel else None

@@ -52,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         extra: dict[str, Any] = {} if feats.scale_set is None else {
             "descriptor_scales": np.array(feats.scale_set.scales),
-            "scale_descriptors": feats.scale_set.values}  # (S, N, D)
+            "scale_descriptors": feats.scale_set.values,  # (S, N, D)
+            "scale_xy": feats.scale_set.xy}  # (S, N, 2) relocalised on each copy
         np.savez_compressed(tmp, x=feats.xy[:, 0], y=feats.xy[:, 1], scores=feats.scores,
                             descriptors=feats.descriptors,
                             image_size=np.array(feats.image_size), model=model.name,
