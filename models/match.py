@@ -13,7 +13,9 @@ them, two keypoints are compared by the highest similarity over the pairs of the
 descriptions whose scales differ by at most ``max_relative_scale`` (√2 by default: the
 neighbouring copies of a 0.71/1/1.41 set, so a relative zoom of up to 2 is covered), and the
 mutual and ratio tests run on that similarity. A side without them counts as described at
-scale 1 only.
+scale 1 only. ``matched_points`` then places each match by the copies at its relative scale
+(the keypoints relocalised on those copies' heatmaps, ``ScaleDescriptors.xy``): use it, not
+``Features.xy[index]``, wherever matches become point pairs.
 """
 
 from __future__ import annotations

@@ -13,7 +13,10 @@ resized copies (``Features.scale_set``). The matcher compares two keypoints by t
 pair of descriptions at neighbouring scales (``models.match``), so there is one keypoint per
 place — no twins for the ratio test — and a keypoint still matches its partner in an image
 zoomed by up to 2×. Chosen on the validation split over merged ``multi`` (docs/BENCHMARKS.md,
-session 13).
+session 13). Each copy's heatmap also relocalises the keypoints (``ScaleDescriptors.xy``), and
+``models.match.matched_points`` places a match by the largest copies at its relative scale:
+the detector's single pass is not scale covariant, this brings back the precision SIFT gets
+from its own scale (session 14).
 
 Coordinates: pixel-corner convention (``models.types.Features``), so a point x in a copy
 resized from W to w px wide is x · W / w in the original.

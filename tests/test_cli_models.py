@@ -98,6 +98,8 @@ def test_descriptor_scales_option(weights: str, aerial_pair: tuple[Path, Path, n
     assert list(data["descriptor_scales"]) == [0.71, 1.0, 1.41]
     assert data["scale_descriptors"].shape == (3, len(data["x"]), 128)
     np.testing.assert_array_equal(data["scale_descriptors"][1], data["descriptors"])
+    assert data["scale_xy"].shape == (3, len(data["x"]), 2)
+    np.testing.assert_array_equal(data["scale_xy"][1], np.stack([data["x"], data["y"]], axis=1))
     r = irfix("match", str(ref), str(frame), "--json", "--descriptor-scales", "set2")
     assert r.returncode == 0, r.stderr
     est = json.loads(r.stdout)["homography"]

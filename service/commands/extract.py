@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("image", type=Path)
     p.add_argument("--out", type=Path, required=True, help="output .npz (x, y, scores, "
                    "descriptors; with --descriptor-scales also descriptor_scales and "
-                   "scale_descriptors, shape S × N × D)")
+                   "scale_descriptors, shape S × N × D, and scale_xy, S × N × 2: each keypoint "
+                   "relocalised on each copy's heatmap)")
     p.add_argument("--max-keypoints", type=int, default=2048)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
     add_extract_scales(p)
