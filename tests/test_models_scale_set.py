@@ -235,22 +235,29 @@ def test_scale_sets_do_not_combine_with_multiscale_extraction() -> None:
         plain.extract(_texture(64, 64), scales=(1.41, 1.0), descriptor_scales=SET3)
 
 
-def test_scale_sets_match_a_strongly_zoomed_real_image(model: LLFEModel,
-                                                       shared_data: Path) -> None:
-    """A real aerial crop against itself zoomed 1.9× and turned 20°: one scale finds about
-    no inliers; scale sets on both sides verify the homography within 3 px."""
+def _zoomed_real_pair(shared_data: Path, angle_deg: float, zoom: float,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A real 256² aerial crop (grey), the same zoomed and turned about its centre, and the
+    homography crop → frame (pixel-corner convention)."""
     import rasterio
 
     with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
         rgb = np.transpose(src.read([1, 2, 3], window=((300, 556), (300, 556))), (1, 2, 0))
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    a, zoom, c = np.radians(20), 1.9, 128.0
+    a, c = np.radians(angle_deg), 128.0
     H = np.array([[zoom * np.cos(a), -zoom * np.sin(a), 0],
                   [zoom * np.sin(a), zoom * np.cos(a), 0], [0, 0, 1]])
     H[:2, 2] = np.array([c, c]) - H[:2, :2] @ np.array([c, c])
     frame = cv2.warpPerspective(grey, H, (256, 256))
     t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
-    H = t @ H @ np.linalg.inv(t)
+    return grey, frame, t @ H @ np.linalg.inv(t)
+
+
+def test_scale_sets_match_a_strongly_zoomed_real_image(model: LLFEModel,
+                                                       shared_data: Path) -> None:
+    """A real aerial crop against itself zoomed 1.9× and turned 20°: one scale finds about
+    no inliers; scale sets on both sides verify the homography within 3 px."""
+    grey, frame, H = _zoomed_real_pair(shared_data, 20, 1.9)
     inliers = {}
     for scales in ((1.0,), SET3):
         f_ref = model.extract(grey, max_keypoints=1024, descriptor_scales=scales)
@@ -272,18 +279,7 @@ def test_relocalised_positions_place_zoomed_matches_better(model: LLFEModel, sha
     """A real aerial crop against itself zoomed and turned: the same matches placed by the
     copies at their relative scale (``matched_points``) sit about twice as close to the truth
     as the single-pass keypoints (measured: inlier rms 1.59 → 0.98 px at 1.9×)."""
-    import rasterio
-
-    with rasterio.open(shared_data / "geotiff" / "rasterio" / "cogeo.tif") as src:
-        rgb = np.transpose(src.read([1, 2, 3], window=((300, 556), (300, 556))), (1, 2, 0))
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    a, c = np.radians(angle_deg), 128.0
-    H = np.array([[zoom * np.cos(a), -zoom * np.sin(a), 0],
-                  [zoom * np.sin(a), zoom * np.cos(a), 0], [0, 0, 1]])
-    H[:2, 2] = np.array([c, c]) - H[:2, :2] @ np.array([c, c])
-    frame = cv2.warpPerspective(grey, H, (256, 256))
-    t = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
-    H = t @ H @ np.linalg.inv(t)
+    grey, frame, H = _zoomed_real_pair(shared_data, angle_deg, zoom)
     f_ref = model.extract(grey, max_keypoints=1024)
     f_frame = model.extract(frame, max_keypoints=1024)
     m = match_features(f_ref, f_frame)
