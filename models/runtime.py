@@ -234,10 +234,16 @@ class LLFEModel:
         """This model, on the same session, describing at scale 1 only: for an image already
         brought to its partner's scale (the refinement pass' warped frame), where the other
         scales only cost time (``tiles.extract.ScaleSetExtractor``)."""
-        if self.descriptor_scales == SINGLE_SCALE:
+        return self.with_descriptor_scales(SINGLE_SCALE)
+
+    def with_descriptor_scales(self, scales: Sequence[float]) -> LLFEModel:
+        """This model, on the same session, describing at ``scales`` instead (validated like
+        ``load_model``'s): e.g. frames described once against a scale-set tile cache."""
+        _, described = check_extraction(self.scales, scales)
+        if described == self.descriptor_scales:
             return self
         twin = copy.copy(self)
-        twin.descriptor_scales = SINGLE_SCALE
+        twin.descriptor_scales = described
         return twin
 
     def extract_dense(self, image: NDArray[np.generic], *,

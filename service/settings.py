@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, ValidationInfo, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from models.multiscale import parse_descriptor_scales, parse_scales
@@ -83,6 +83,13 @@ class Settings(BaseSettings):
                     "preset (single, set2, set3) or factors including 1; frames and caches "
                     "alike, so it must be what `irfix index --descriptor-scales` used; set3 "
                     "costs about 3.5× the extraction time (LLFE models only)")
+    frame_descriptor_scales: str | None = Field(
+        default=None,
+        description="frames only: describe each frame at these of `descriptor_scales` (a "
+                    "preset or factors, a subset including 1; default: all of them). `single` "
+                    "with a set3 cache describes a frame once, at the plain extraction time, "
+                    "and still matches it against the cache's three scales (relative zooms "
+                    "0.71–1.41 instead of 0.5–2; docs/BENCHMARKS.md, session 14)")
     heatmap_tta: int = Field(
         default=1,
         description="frames only: average the detector heatmap over this many flipped / "
@@ -126,12 +133,31 @@ class Settings(BaseSettings):
         """``descriptor_scales`` as factors."""
         return parse_descriptor_scales(self.descriptor_scales)
 
-    @field_validator("extract_scales", "descriptor_scales")
+    @property
+    def frame_descriptor_scale_factors(self) -> tuple[float, ...]:
+        """The scales frames are described at: ``frame_descriptor_scales``, else all of
+        ``descriptor_scales``."""
+        if self.frame_descriptor_scales is None:
+            return self.descriptor_scale_factors
+        return parse_descriptor_scales(self.frame_descriptor_scales)
+
+    @field_validator("extract_scales", "descriptor_scales", "frame_descriptor_scales")
     @classmethod
-    def _valid_scales(cls, v: str, info: ValidationInfo) -> str:
+    def _valid_scales(cls, v: str | None, info: ValidationInfo) -> str | None:
         parse = parse_scales if info.field_name == "extract_scales" else parse_descriptor_scales
-        parse(v)  # raises ValueError naming the problem
+        if v is not None:
+            parse(v)  # raises ValueError naming the problem
         return v
+
+    @model_validator(mode="after")
+    def _frame_scales_within_the_caches(self) -> Settings:
+        extra = set(self.frame_descriptor_scale_factors) - set(self.descriptor_scale_factors)
+        if extra:
+            raise ValueError(
+                f"frame_descriptor_scales {self.frame_descriptor_scales!r} describes at "
+                f"{sorted(extra)}, which descriptor_scales {self.descriptor_scales!r} (the "
+                f"caches') does not have; give a subset of it that includes 1")
+        return self
 
     @field_validator("heatmap_tta")
     @classmethod

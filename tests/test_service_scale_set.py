@@ -122,6 +122,18 @@ def test_settings_validate_the_descriptor_scales() -> None:
     assert Settings().descriptor_scale_factors == (1.0,)
     with pytest.raises(ValidationError, match="include 1"):
         Settings(descriptor_scales="0.71,1.41")
+    both = Settings(descriptor_scales="set3")
+    assert both.frame_descriptor_scale_factors == SET3  # frames: the caches' scales
+    once = Settings(descriptor_scales="set3", frame_descriptor_scales="single")
+    assert once.frame_descriptor_scale_factors == (1.0,)
+    assert Settings(descriptor_scales="set3",
+                    frame_descriptor_scales="1,1.41").frame_descriptor_scale_factors == (1.0, 1.41)
+    with pytest.raises(ValidationError, match=r"does not have"):
+        Settings(descriptor_scales="set2", frame_descriptor_scales="set3")
+    with pytest.raises(ValidationError, match=r"does not have"):
+        Settings(frame_descriptor_scales="set2")
+    with pytest.raises(ValidationError, match="include 1"):
+        Settings(descriptor_scales="set3", frame_descriptor_scales="0.71")
     from tiles.extract import load_extractor
 
     with pytest.raises(ValueError, match="not to 'sift'"):
@@ -158,6 +170,11 @@ def test_a_zoomed_real_frame_localizes_without_scale_hypotheses(
                 assert haversine_m(float(lat), float(lon), fix.lat, fix.lon) < 3 * f.gsd_m
                 # the refinement pass (frame warped to the reference's scale) runs plain
                 assert fix.diagnostics["refinement"]["accepted"], fix.diagnostics
+                # a frame described once still matches the cache's three scales
+                once = localize(frame, prior, [Reference("r", store)],
+                                model.with_descriptor_scales((1.0,)), config)
+                assert once.status == "ok", (once.reason, once.diagnostics)
+                assert haversine_m(float(lat), float(lon), once.lat, once.lon) < 3 * f.gsd_m
     assert status["plain"] != "ok", status
 
 
@@ -176,6 +193,17 @@ def test_the_refinement_twin_describes_at_one_scale_on_the_same_session(model: L
     np.testing.assert_array_equal(a.descriptors, b.descriptors)
     plain = load_shipped()
     assert plain.without_scale_sets() is plain
+    other = model.with_descriptor_scales((1.0, 1.41))
+    assert other.descriptor_scales == (1.0, 1.41) and other._session is model._session
+    assert model.with_descriptor_scales(SET3) is model
+    with pytest.raises(ValueError, match="include 1"):
+        model.with_descriptor_scales((0.71,))
+    from tiles.extract import frame_extractor
+
+    assert frame_extractor(model, (1.0,)).descriptor_scales == (1.0,)
+    assert frame_extractor(SiftExtractor(), (1.0,)).name == "sift"
+    with pytest.raises(ValueError, match="not to 'sift'"):
+        frame_extractor(SiftExtractor(), SET3)
 
 
 def test_the_service_setting_picks_the_model_and_must_match_the_cache(
@@ -207,6 +235,19 @@ def test_the_service_setting_picks_the_model_and_must_match_the_cache(
         fix = r.json()
         assert fix["status"] == "ok", fix
         assert haversine_m(float(lat), float(lon), fix["lat"], fix["lon"]) < 2.0
+    # frames described once against the set3 cache: it starts (the cache is checked against
+    # the caches' scales) and localizes
+    monkeypatch.setenv("IRFIX_FRAME_DESCRIPTOR_SCALES", "single")
+    once = Settings(caches=(synthetic / "cache",), db=tmp_path / "db1.sqlite")
+    app = create_app(once)
+    with TestClient(app) as client:
+        assert app.state.ctx.extractor.descriptor_scales == (1.0,)
+        r = client.post("/localize", files={"frame": ("f.png", png.tobytes(), "image/png")},
+                        data={"lat": str(lat), "lon": str(lon), "prior_sigma_m": "30",
+                              "heading_deg": "0"})
+        assert r.status_code == 200 and r.json()["status"] == "ok", r.text
+        assert haversine_m(float(lat), float(lon), r.json()["lat"], r.json()["lon"]) < 2.0
+    monkeypatch.delenv("IRFIX_FRAME_DESCRIPTOR_SCALES")
     monkeypatch.setenv("IRFIX_DESCRIPTOR_SCALES", "single")
     plain = Settings(caches=(synthetic / "cache",), db=tmp_path / "db2.sqlite")
     with pytest.raises(ConfigurationError, match="reference cache"), \

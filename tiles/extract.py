@@ -55,9 +55,11 @@ class DenseFeatureExtractor(FeatureExtractor, Protocol):
 @runtime_checkable
 class ScaleSetExtractor(FeatureExtractor, Protocol):
     """An extractor that may describe keypoints at several scales (``Features.scale_set``)
-    and can make a twin that describes at scale 1 only."""
+    and can make twins that describe at scale 1 only, or at other scales."""
 
     def without_scale_sets(self) -> FeatureExtractor: ...
+
+    def with_descriptor_scales(self, scales: Sequence[float]) -> FeatureExtractor: ...
 
 
 @dataclass(frozen=True)
@@ -157,3 +159,15 @@ def load_extractor(name: str, threads: int = 0, scales: Sequence[float] = SINGLE
                                          heatmap_tta=heatmap_tta,
                                          descriptor_scales=descriptor_scales)
     return model
+
+
+def frame_extractor(indexed: FeatureExtractor, descriptor_scales: Sequence[float],
+                    ) -> FeatureExtractor:
+    """The extractor for frames matched against caches built by ``indexed``: its twin on the
+    same session describing at ``descriptor_scales`` (e.g. once, against a scale-set cache).
+    ``ValueError`` for other than (1,) when ``indexed`` has no scale sets (SIFT)."""
+    if isinstance(indexed, ScaleSetExtractor):
+        return indexed.with_descriptor_scales(descriptor_scales)
+    if tuple(descriptor_scales) != SINGLE_SCALE:
+        raise ValueError(f"descriptor scales apply to LLFE models only, not to {indexed.name!r}")
+    return indexed

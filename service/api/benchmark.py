@@ -21,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,12 @@ from models.multiscale import SINGLE_SCALE
 from models.registry import DEFAULT_MODEL
 from models.tta import NO_TTA
 from service.api import create_app
-from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
+from service.commands import (
+    add_descriptor_scales,
+    add_extract_scales,
+    add_heatmap_tta,
+    descriptor_scales_arg,
+)
 from service.settings import Settings
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import map_to_lonlat, parse_crs
@@ -56,9 +62,12 @@ def _serve(app: Any) -> tuple[Any, threading.Thread, socket.socket, str]:
 
 
 def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: bool,
-          work: Path, index_extractor: FeatureExtractor | None = None) -> dict[str, Any]:
+          work: Path, index_extractor: FeatureExtractor | None = None,
+          frame_scales: tuple[Sequence[float], Sequence[float]] | None = None,
+          ) -> dict[str, Any]:
     """Latency of ``extractor``'s frames against a cache built by ``index_extractor``
-    (default: the same extractor)."""
+    (default: the same extractor); ``frame_scales`` = (the extractor's descriptor scales, the
+    frames' subset of them) sets ``IRFIX_FRAME_DESCRIPTOR_SCALES``."""
     import httpx
 
     cache = work / f"cache-{extractor.name}"
@@ -80,7 +89,10 @@ def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: 
     form = {"lat": str(lat), "lon": str(lon), "prior_sigma_m": "30"}
     if heading:
         form["heading_deg"] = "0"
-    settings = Settings(caches=(cache,), db=work / f"db-{extractor.name}.sqlite")
+    scales: dict[str, Any] = {} if frame_scales is None else {
+        "descriptor_scales": ",".join(map(str, frame_scales[0])),
+        "frame_descriptor_scales": ",".join(map(str, frame_scales[1]))}
+    settings = Settings(caches=(cache,), db=work / f"db-{extractor.name}.sqlite", **scales)
     server, thread, sock, url = _serve(create_app(settings, extractor=extractor))
     latencies, stages, statuses, tiles = [], [], [], 0
     try:
@@ -128,22 +140,28 @@ def main(argv: list[str] | None = None) -> int:
     add_heatmap_tta(p, what="the model's frames: ")
     add_heatmap_tta(p, flag="--index-heatmap-tta", what="the model's tiles: ")
     add_descriptor_scales(p)  # the model's (index and frames)
+    p.add_argument("--frame-descriptor-scales", type=descriptor_scales_arg, default=None,
+                   metavar="SCALES", help="the model's frames only: describe them at these of "
+                   "--descriptor-scales (IRFIX_FRAME_DESCRIPTOR_SCALES; default: all of them)")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         runs = ((args.model, args.extract_scales, args.heatmap_tta, args.index_heatmap_tta,
-                 args.descriptor_scales), ("sift", SINGLE_SCALE, NO_TTA, NO_TTA, SINGLE_SCALE))
-        for name, scales, tta, index_tta, described in runs:
+                 args.descriptor_scales, args.frame_descriptor_scales),
+                ("sift", SINGLE_SCALE, NO_TTA, NO_TTA, SINGLE_SCALE, None))
+        for name, scales, tta, index_tta, described, frames in runs:
             index = None if index_tta == tta else load_extractor(
                 name, scales=scales, heatmap_tta=index_tta, descriptor_scales=described)
             out = bench(load_extractor(name, scales=scales, heatmap_tta=tta,
                                        descriptor_scales=described), args.reference,
-                        args.requests, not args.no_heading, Path(tmp), index)
+                        args.requests, not args.no_heading, Path(tmp), index,
+                        None if frames is None else (described, frames))
             print(json.dumps({**out, "extract_scales": list(scales), "heatmap_tta": tta,
-                              "index_heatmap_tta": index_tta,
-                              "descriptor_scales": list(described)}), flush=True)
+                              "index_heatmap_tta": index_tta, "descriptor_scales": list(described),
+                              "frame_descriptor_scales": list(frames or described)}),
+                  flush=True)
     return 0
 
 

@@ -19,7 +19,7 @@ from service.settings import Settings
 from service.store import Store
 from service.trajectory import iso
 from tiles.errors import TilesError
-from tiles.extract import FeatureExtractor, load_extractor
+from tiles.extract import FeatureExtractor, frame_extractor, load_extractor
 from tiles.store import open_store
 
 log = logging.getLogger(__name__)
@@ -61,9 +61,10 @@ class ServiceContext:
         self.config = engine_config(s)
         self._slots = threading.Semaphore(s.concurrency)
         try:
-            self.extractor = extractor or load_extractor(s.model, s.threads, s.scales,
-                                                         s.heatmap_tta,
-                                                         s.descriptor_scale_factors)
+            indexed = extractor or load_extractor(s.model, s.threads, s.scales, s.heatmap_tta,
+                                                  s.descriptor_scale_factors)
+            self.extractor = indexed if s.frame_descriptor_scales is None else \
+                frame_extractor(indexed, s.frame_descriptor_scale_factors)
         except ValueError as exc:
             raise ConfigurationError(f"model {s.model!r}: {exc}") from exc
         names: set[str] = set()
@@ -71,8 +72,7 @@ class ServiceContext:
             cache = given.expanduser().resolve()  # tiles' SQLite URIs need absolute paths
             try:
                 store = self._stack.enter_context(open_store(
-                    cache, model_sha256=self.extractor.sha256,
-                    preprocessing=self.extractor.preprocessing))
+                    cache, model_sha256=indexed.sha256, preprocessing=indexed.preprocessing))
             except TilesError as exc:
                 raise ConfigurationError(f"reference cache {cache}: {exc}") from exc
             name = cache.name or str(cache)

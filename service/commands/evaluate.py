@@ -147,6 +147,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
                                                    descriptor_scales=described)[0])
             methods[row_name] = sets
             methods[f"{row_name}, frame only"] = TwoSided(sets, plain)
+            methods[f"{row_name}, reference only"] = TwoSided(plain, sets)
         for scales in [SINGLE_SCALE, *args.extract_scales]:
             for tta in args.heatmap_tta:
                 label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"
