@@ -296,12 +296,26 @@ def test_relocalised_positions_place_zoomed_matches_better(model: LLFEModel, sha
 
 
 def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> None:
-    from service.bench.methods import build_methods
+    from service.bench.methods import OpenCVMethod, build_methods
 
     methods, _ = build_methods([DEFAULT_MODEL, "sift"], descriptor_scales=SET3)
     names = {m.name: m for m in methods}
     assert set(names) == {f"{DEFAULT_MODEL}+desc-set3", "sift"}
     assert names[f"{DEFAULT_MODEL}+desc-set3"].model.descriptor_scales == SET3  # type: ignore[attr-defined]
+    # frames described once, references at the whole set
+    methods, _ = build_methods([DEFAULT_MODEL], descriptor_scales=SET3,
+                               frame_descriptor_scales=(1.0,))
+    (once,) = methods
+    assert once.name == f"{DEFAULT_MODEL}+desc-set3+frame-single"
+    from service.bench.methods import extract_frame
+
+    img = _texture(96, 96)
+    assert once.extract(img, None, 64).scale_set is not None
+    assert extract_frame(once, img, None, 64).scale_set is None
+    assert extract_frame(OpenCVMethod("sift"), img, None, 64).scale_set is None
+    with pytest.raises(ValueError, match="not a subset"):
+        build_methods([DEFAULT_MODEL], descriptor_scales=(0.71, 1.0),
+                      frame_descriptor_scales=(1.0, 1.41))
 
 
 def test_bench_custom_runs_scale_sets_and_rejects_bad_ones(tmp_path: Path, capsys,
@@ -319,6 +333,16 @@ def test_bench_custom_runs_scale_sets_and_rejects_bad_ones(tmp_path: Path, capsy
     doc = json.loads((out / "matching.json").read_text())
     assert {r["method"] for r in doc["records"]} == {f"{DEFAULT_MODEL}+desc-set3"}
     capsys.readouterr()
+    assert main(["bench", "custom", "--pairs", str(folder), "--methods", DEFAULT_MODEL,
+                 "--descriptor-scales", "set3", "--frame-descriptor-scales", "1,1.41",
+                 "--keypoints", "256", "--viewpoints", "0", "--out", str(out),
+                 "--no-progress"]) == 0
+    doc = json.loads((out / "matching.json").read_text())
+    assert {r["method"] for r in doc["records"]} == {f"{DEFAULT_MODEL}+desc-set3+frame-1,1.41"}
+    assert main(["bench", "custom", "--pairs", str(folder), "--methods", DEFAULT_MODEL,
+                 "--descriptor-scales", "set2", "--frame-descriptor-scales", "set3",
+                 "--out", str(out), "--no-progress"]) == 2
+    assert "not a subset" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["bench", "custom", "--pairs", str(folder), "--descriptor-scales", "0.71,1.41"])
     assert exc.value.code == 2 and "include 1" in capsys.readouterr().err

@@ -47,7 +47,7 @@ from models.match import matched_points
 from models.types import Features
 from service.bench import geometry as geo
 from service.bench.datasets import STGL_WINDOW, BenchDataError, ImageSource, read_image
-from service.bench.methods import Method
+from service.bench.methods import Method, extract_frame
 from service.bench.metrics import ErrorStats, haversine_m, rmse
 
 log = logging.getLogger(__name__)
@@ -271,7 +271,7 @@ def run_localization(flights: Sequence[Flight], methods: Sequence[Method],
                     # reference features are precomputed in deployment: not in the latency
                     ref = group[0].extract(reference[y:y + h, x:x + w], None, budget)
                     t0 = time.perf_counter()
-                    feats = group[0].extract(img, None, budget)
+                    feats = extract_frame(group[0], img, None, budget)
                     t_ext = time.perf_counter() - t0
                     for method in group:
                         rec = locate_frame(flight, k, feats, ref, method, config, t_ext,

@@ -27,7 +27,7 @@ from models.refine import RefineConfig, refine_homography
 from models.types import Features
 from service.bench import geometry as geo
 from service.bench.datasets import LoadedPair, PairSpec
-from service.bench.methods import Method
+from service.bench.methods import Method, extract_frame
 from service.bench.metrics import (
     Counts,
     ErrorStats,
@@ -223,7 +223,7 @@ def run_matching(pairs: Sequence[LoadedPair], methods: Sequence[Method],
 
             for s in samples:
                 t0 = time.perf_counter()
-                frame = extractor.extract(s.image, s.valid, budget)
+                frame = extract_frame(extractor, s.image, s.valid, budget)
                 t_ext = time.perf_counter() - t0
                 ref = ref_features(s.pair_id)
                 partner = partners.get(s.pair_id)

@@ -176,13 +176,28 @@ class OpenCVMethod(SharedMatcher):
 class LLFEMethod(SharedMatcher):
     family = "irfix"
 
-    def __init__(self, name: str, model: LLFEModel) -> None:
+    def __init__(self, name: str, model: LLFEModel, frame_model: LLFEModel | None = None,
+                 ) -> None:
         self.name = name
         self.model = model
+        self.frame_model = frame_model or model  # frames may be described at fewer scales
 
     def extract(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
                 max_keypoints: int) -> Features:
         return self.model.extract(image, valid=valid, max_keypoints=max_keypoints)
+
+    def extract_frame(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
+                      max_keypoints: int) -> Features:
+        """A frame's (query's) features: ``extract`` with ``frame_model``."""
+        return self.frame_model.extract(image, valid=valid, max_keypoints=max_keypoints)
+
+
+def extract_frame(method: Method, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
+                  max_keypoints: int) -> Features:
+    """A frame's features: the method's ``extract_frame`` when it describes frames apart from
+    references (LLFE with frame descriptor scales), else its ``extract``."""
+    own = getattr(method, "extract_frame", None)
+    return (own or method.extract)(image, valid, max_keypoints)
 
     def extract_dense(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
                       max_keypoints: int) -> Features:
@@ -195,21 +210,31 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
                  threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
                  heatmap_tta: int = NO_TTA,
                  descriptor_scales: Sequence[float] = SINGLE_SCALE,
+                 frame_descriptor_scales: Sequence[float] | None = None,
                  ) -> tuple[list[Method], list[Skipped]]:
     """Registered models whose weights exist and load, plus extra ONNX files; with
     multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``, with
     ``heatmap_tta`` (``models.tta``) in ``+tta<n>``, with scale-set ``descriptor_scales`` in
-    ``+desc-<scales>``."""
+    ``+desc-<scales>``, and with frames described at a subset ``frame_descriptor_scales`` of
+    them (the references at all) in ``+frame-<scales>``; ``ValueError`` when not a subset."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
     tag = "" if tuple(scales) == SINGLE_SCALE else f"@{scales_label(scales)}"
     tag += "" if heatmap_tta == NO_TTA else f"+tta{heatmap_tta}"
     if tuple(descriptor_scales) != SINGLE_SCALE:
         tag += f"+desc-{scales_label(descriptor_scales, DESCRIPTOR_SCALE_PRESETS)}"
+    frames = None if frame_descriptor_scales is None else tuple(frame_descriptor_scales)
+    if frames is not None and frames != tuple(descriptor_scales):
+        if not set(frames) <= set(descriptor_scales):
+            raise ValueError(f"frame descriptor scales {list(frames)} are not a subset of the "
+                             f"descriptor scales {list(descriptor_scales)}")
+        tag += f"+frame-{scales_label(frames, DESCRIPTOR_SCALE_PRESETS)}"
 
-    def load(what: str) -> LLFEModel:
-        return load_model(what, threads=threads, scales=scales, heatmap_tta=heatmap_tta,
-                          descriptor_scales=descriptor_scales)
+    def load(what: str) -> LLFEMethod:
+        model = load_model(what, threads=threads, scales=scales, heatmap_tta=heatmap_tta,
+                           descriptor_scales=descriptor_scales)
+        return LLFEMethod(what, model, None if frames is None
+                          else model.with_descriptor_scales(frames))
 
     for name in names:
         spec = MODELS[name]
@@ -217,7 +242,9 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            methods.append(LLFEMethod(name + tag, load(name)))
+            method = load(name)
+            method.name = name + tag
+            methods.append(method)
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
@@ -226,7 +253,9 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
         while label in used:
             label += "'"
         try:
-            methods.append(LLFEMethod(label, load(str(path))))
+            method = load(str(path))
+            method.name = label
+            methods.append(method)
             used.add(label)
         except ModelError as exc:
             skipped.append(Skipped(label, f"cannot load {path}: {exc}"))
@@ -242,6 +271,7 @@ def known_method_names() -> tuple[str, ...]:
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
                   threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
                   heatmap_tta: int = NO_TTA, descriptor_scales: Sequence[float] = SINGLE_SCALE,
+                  frame_descriptor_scales: Sequence[float] | None = None,
                   ) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 
@@ -259,7 +289,7 @@ def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] =
     llfe_names = [n for n in MODELS if n in names or "llfe" in names]
     if llfe_names or model_paths:
         m, s = llfe_methods(llfe_names, model_paths, threads, scales, heatmap_tta,
-                            descriptor_scales)
+                            descriptor_scales, frame_descriptor_scales)
         methods += m
         skipped += s
     for n in OPENCV_METHODS:

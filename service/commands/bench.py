@@ -21,7 +21,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
+from service.commands import (
+    add_descriptor_scales,
+    add_extract_scales,
+    add_heatmap_tta,
+    descriptor_scales_arg,
+)
 
 log = logging.getLogger("irfix.bench")
 
@@ -58,6 +63,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_extract_scales(p)  # LLFE methods only; their names get an @<scales> suffix
     add_heatmap_tta(p)  # LLFE methods only; their names get a +tta<n> suffix
     add_descriptor_scales(p)  # LLFE methods only; their names get a +desc-<scales> suffix
+    p.add_argument("--frame-descriptor-scales", type=descriptor_scales_arg, default=None,
+                   metavar="SCALES", help="LLFE methods: describe the frames (queries) at "
+                   "these of --descriptor-scales only, the references at all of them (the "
+                   "service's IRFIX_FRAME_DESCRIPTOR_SCALES); names get +frame-<scales>")
 
 
 def _matching_flags(p: argparse.ArgumentParser) -> None:
@@ -353,7 +362,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             methods, skipped = build_methods(args.methods, args.model, args.threads,
                                              args.extract_scales, args.heatmap_tta,
-                                             args.descriptor_scales)
+                                             args.descriptor_scales,
+                                             args.frame_descriptor_scales)
         except ValueError as exc:
             return _err(str(exc))
         if not methods:
