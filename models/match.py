@@ -195,10 +195,12 @@ def matched_points(query: Features, reference: Features, matches: Matches,
 
     Without scale sets these are ``Features.xy``. With them, each match takes the relative
     scale of its most similar pair of descriptions (the scale-set pairs of the module
-    docstring) and, among the pairs at that relative scale, the positions relocalised on
-    the largest copies (``ScaleDescriptors.xy``): the two keypoints are then placed by
-    heatmaps that saw the ground at about one size, and on the finest grid available, as
-    SIFT places a keypoint at its own scale (docs/BENCHMARKS.md, session 14).
+    docstring). At relative scale 1 it keeps the keypoints' own positions; otherwise it
+    takes, among the pairs at that relative scale, the positions relocalised on the largest
+    copies (``ScaleDescriptors.xy``). The two keypoints are then placed by heatmaps that saw
+    the ground at about one size, on the finest grid available, as SIFT places a keypoint at
+    its own scale (docs/BENCHMARKS.md, session 14; keeping scale 1 at relative scale 1 was
+    chosen on the validation split over the (1.41, 1.41) copies).
     """
     config = config or MatchConfig()
     a, b = matches.index0, matches.index1
@@ -209,8 +211,10 @@ def matched_points(query: Features, reference: Features, matches: Matches,
     pairs = scale_pairs(scales0, scales1, config.max_relative_scale)
     sims = np.stack([(d0[i][a] * d1[j][b]).sum(axis=1) for i, j in pairs], axis=1)
     rel = np.array([math.log(scales1[j] / scales0[i]) for i, j in pairs])
-    size = np.array([scales0[i] + scales1[j] for i, j in pairs])
-    # per pair: the pair of the largest copies at about its relative scale (0.71 ≈ 1/1.41)
+    size = np.array([math.inf if scales0[i] == scales1[j] == 1.0 else scales0[i] + scales1[j]
+                     for i, j in pairs])
+    # per pair: the pair of the largest copies at about its relative scale (0.71 ≈ 1/1.41),
+    # the images themselves at relative scale 1
     alike = np.abs(rel[:, None] - rel[None, :]) <= RELATIVE_SCALE_TOLERANCE
     finest = np.argmax(np.where(alike, size[None, :], -np.inf), axis=1)
     chosen = finest[np.argmax(sims, axis=1)] if len(a) else np.zeros(0, np.intp)

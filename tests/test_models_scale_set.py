@@ -172,10 +172,14 @@ def test_matched_points_take_the_finest_copies_at_the_matched_relative_scale() -
     plain = Matches(np.array([2, 0]), np.array([1, 3]), np.ones(2, np.float32))
     a, b = _features(query[1]), _features(reference[1])
     np.testing.assert_array_equal(matched_points(a, b, plain)[0], a.xy[[2, 0]])
-    # a matcher limited to equal scales takes the largest copies at relative scale 1
+    # at relative scale 1 the keypoints keep their own positions (scale-1 blocks)
     same = matched_points(fq, fr, plain, MatchConfig(max_relative_scale=1.0))
-    np.testing.assert_array_equal(same[0], np.full((2, 2), 30.0))
-    np.testing.assert_array_equal(same[1], np.full((2, 2), 300.0))
+    np.testing.assert_array_equal(same[0], np.full((2, 2), 20.0))
+    np.testing.assert_array_equal(same[1], np.full((2, 2), 200.0))
+    # and the other way round: the best pair (query 0.71, reference 1) → (1, 1.41)
+    flipped = matched_points(fr, fq, Matches(m.index1, m.index0, m.similarity))
+    np.testing.assert_array_equal(flipped[0], np.full((4, 2), 200.0))
+    np.testing.assert_array_equal(flipped[1], np.full((4, 2), 30.0))
 
 
 def test_extraction_describes_each_keypoint_at_every_scale(model: LLFEModel) -> None:
