@@ -115,6 +115,20 @@ def check_extraction(scales: Sequence[float], descriptor_scales: Sequence[float]
     return out
 
 
+def check_frame_scales(frames: Sequence[float], described: Sequence[float],
+                       ) -> tuple[float, ...]:
+    """Validated frame descriptor scales: a scale set (``check_descriptor_scales``) within
+    ``described``, the scales the references are described at; ``ValueError`` naming the
+    scales that are not."""
+    out = check_descriptor_scales(frames)
+    extra = sorted(set(out) - set(described))
+    if extra:
+        raise ValueError(f"frame descriptor scales {list(out)} are not a subset of the "
+                         f"references' {list(described)}: that set does not have {extra}; "
+                         f"give a subset of it that includes 1")
+    return out
+
+
 def parse_descriptor_scales(text: str) -> tuple[float, ...]:
     """A preset name (``DESCRIPTOR_SCALE_PRESETS``) or comma-separated factors including 1."""
     return _parse(text, DESCRIPTOR_SCALE_PRESETS, "descriptor scales", check_descriptor_scales)

@@ -166,14 +166,8 @@ def _to_original(features: Features, from_original: Matrix, size: tuple[int, int
     back = np.asarray(np.linalg.inv(from_original), np.float64)
     xy = features.transformed(back).astype(np.float32)
     scale_set = None if features.scale_set is None else features.scale_set.mapped(
-        lambda pts: _apply(back, pts))
+        lambda pts: replace(features, xy=pts).transformed(back).astype(np.float32))
     return Features(xy, features.scores, features.descriptors, size, scale_set=scale_set)
-
-
-def _apply(matrix: Matrix, pts: NDArray[np.float32]) -> NDArray[np.float32]:
-    """(N, 2) points through a 3×3 homography (pixel-corner coordinates)."""
-    out = np.c_[pts.astype(np.float64), np.ones(len(pts))] @ matrix.T
-    return (out[:, :2] / out[:, 2:3]).astype(np.float32)
 
 
 def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features],

@@ -11,7 +11,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from models.multiscale import parse_descriptor_scales, parse_scales
+from models.multiscale import check_frame_scales, parse_descriptor_scales, parse_scales
 from models.registry import DEFAULT_MODEL
 from models.rotation import rotation_hypotheses
 from models.tta import check_tta
@@ -151,12 +151,11 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _frame_scales_within_the_caches(self) -> Settings:
-        extra = set(self.frame_descriptor_scale_factors) - set(self.descriptor_scale_factors)
-        if extra:
-            raise ValueError(
-                f"frame_descriptor_scales {self.frame_descriptor_scales!r} describes at "
-                f"{sorted(extra)}, which descriptor_scales {self.descriptor_scales!r} (the "
-                f"caches') does not have; give a subset of it that includes 1")
+        try:
+            check_frame_scales(self.frame_descriptor_scale_factors, self.descriptor_scale_factors)
+        except ValueError as exc:
+            raise ValueError(f"frame_descriptor_scales {self.frame_descriptor_scales!r} vs "
+                             f"descriptor_scales {self.descriptor_scales!r}: {exc}") from exc
         return self
 
     @field_validator("heatmap_tta")

@@ -317,6 +317,7 @@ def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> No
     assert once.extract(img, None, 64).scale_set is not None
     assert extract_frame(once, img, None, 64).scale_set is None
     assert extract_frame(OpenCVMethod("sift"), img, None, 64).scale_set is None
+    assert once.extract_dense(img, None, 64).dense is not None  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="not a subset"):
         build_methods([DEFAULT_MODEL], descriptor_scales=(0.71, 1.0),
                       frame_descriptor_scales=(1.0, 1.41))

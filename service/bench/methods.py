@@ -29,7 +29,12 @@ from numpy.typing import NDArray
 from models.errors import ModelError
 from models.keypoints import keep_valid as on_valid
 from models.match import MatchConfig, Matches, match_features
-from models.multiscale import DESCRIPTOR_SCALE_PRESETS, SINGLE_SCALE, scales_label
+from models.multiscale import (
+    DESCRIPTOR_SCALE_PRESETS,
+    SINGLE_SCALE,
+    check_frame_scales,
+    scales_label,
+)
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
@@ -191,6 +196,12 @@ class LLFEMethod(SharedMatcher):
         """A frame's (query's) features: ``extract`` with ``frame_model``."""
         return self.frame_model.extract(image, valid=valid, max_keypoints=max_keypoints)
 
+    def extract_dense(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
+                      max_keypoints: int) -> Features:
+        """``extract`` keeping the dense map, for the refinement's subpixel step."""
+        return self.model.extract(image, valid=valid, max_keypoints=max_keypoints,
+                                  keep_dense=True)
+
 
 def extract_frame(method: Method, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
                   max_keypoints: int) -> Features:
@@ -198,12 +209,6 @@ def extract_frame(method: Method, image: NDArray[np.generic], valid: NDArray[np.
     references (LLFE with frame descriptor scales), else its ``extract``."""
     own = getattr(method, "extract_frame", None)
     return (own or method.extract)(image, valid, max_keypoints)
-
-    def extract_dense(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
-                      max_keypoints: int) -> Features:
-        """``extract`` keeping the dense map, for the refinement's subpixel step."""
-        return self.model.extract(image, valid=valid, max_keypoints=max_keypoints,
-                                  keep_dense=True)
 
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
@@ -223,17 +228,15 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
     tag += "" if heatmap_tta == NO_TTA else f"+tta{heatmap_tta}"
     if tuple(descriptor_scales) != SINGLE_SCALE:
         tag += f"+desc-{scales_label(descriptor_scales, DESCRIPTOR_SCALE_PRESETS)}"
-    frames = None if frame_descriptor_scales is None else tuple(frame_descriptor_scales)
+    frames = None if frame_descriptor_scales is None else check_frame_scales(
+        frame_descriptor_scales, descriptor_scales)
     if frames is not None and frames != tuple(descriptor_scales):
-        if not set(frames) <= set(descriptor_scales):
-            raise ValueError(f"frame descriptor scales {list(frames)} are not a subset of the "
-                             f"descriptor scales {list(descriptor_scales)}")
         tag += f"+frame-{scales_label(frames, DESCRIPTOR_SCALE_PRESETS)}"
 
-    def load(what: str) -> LLFEMethod:
+    def load(label: str, what: str) -> LLFEMethod:
         model = load_model(what, threads=threads, scales=scales, heatmap_tta=heatmap_tta,
                            descriptor_scales=descriptor_scales)
-        return LLFEMethod(what, model, None if frames is None
+        return LLFEMethod(label, model, None if frames is None
                           else model.with_descriptor_scales(frames))
 
     for name in names:
@@ -242,9 +245,7 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            method = load(name)
-            method.name = name + tag
-            methods.append(method)
+            methods.append(load(name + tag, name))
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
@@ -253,9 +254,7 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
         while label in used:
             label += "'"
         try:
-            method = load(str(path))
-            method.name = label
-            methods.append(method)
+            methods.append(load(label, str(path)))
             used.add(label)
         except ModelError as exc:
             skipped.append(Skipped(label, f"cannot load {path}: {exc}"))
