@@ -179,3 +179,30 @@ def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> No
     assert all("corner_median_px" in r for r in rows.values())
     assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", "sift"}
     assert "llfe-fast-fr reference 1.41,1,0.71 onnxruntime" not in doc["timing_ms"]
+    versus = doc["compare"]
+    assert versus["baseline"] == "sift" and "sift" not in versus["rows"]["naip-rgb"]
+    assert versus["rows"]["naip-rgb"]["llfe-fast-fr"]["pairs"] == 1
+
+
+def test_draws_add_pairs_and_draw_zero_is_every_earlier_run() -> None:
+    """One draw from 0 is the default pairs; a later draw is new crops and homographies of
+    the same held-out images; two draws are both, in order."""
+    def key(pairs: list) -> list[tuple[str, float]]:
+        return [(p.suite, float(p.H.sum())) for p in pairs]
+
+    default = key(list(eval_pairs(DATA, 2)))
+    assert key(list(eval_pairs(DATA, 2, draws=1, first_draw=0))) == default
+    later = key(list(eval_pairs(DATA, 2, first_draw=1)))
+    assert [s for s, _ in later] == [s for s, _ in default]
+    assert all(a != b for (_, a), (_, b) in zip(later, default, strict=True))
+    assert key(list(eval_pairs(DATA, 2, draws=2))) == default + later
+    val = [float(p.H.sum()) for p in validation_pairs(DATA, 2, draws=2)]
+    assert len(val) == 8 and val[:4] == [float(p.H.sum()) for p in validation_pairs(DATA, 2)]
+    with pytest.raises(ValueError, match="draws"):
+        list(eval_pairs(DATA, 2, draws=0))
+
+
+def test_suites_keep_only_the_named_suites() -> None:
+    sift = sift_extractor(256)
+    rows = evaluate(DATA, {"sift": sift}, 1, suites=("geotiff-rgb",), first_draw=1)
+    assert list(rows) == ["geotiff-rgb"] and rows["geotiff-rgb"]["sift"]["pairs"] == 4

@@ -11,6 +11,7 @@ Held-out data (never sampled in training, see ``training.data``): NAIP cities
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -107,14 +108,25 @@ def _corner_h(H_centre: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def validation_pairs(data_root: Path, n_per_suite: int, size: int = 256,
-                     seed: int = 4321) -> Iterator[EvalPair]:
+                     seed: int = 4321, draws: int = 1, first_draw: int = 0,
+                     ) -> Iterator[EvalPair]:
     """Deterministic pairs from the *training* NAIP cities (RGB↔RGB, RGB↔NIR), for choosing
-    settings without looking at the held-out pairs; grounds evenly spread over the cities."""
+    settings without looking at the held-out pairs; grounds evenly spread over the cities.
+    ``draws`` / ``first_draw`` as in ``eval_pairs``."""
     cfg = PairConfig(size=size)
     groups = naip_groups(data_root / "train", holdout=False)
     picks = np.linspace(0, len(groups) - 1, num=min(n_per_suite, len(groups))).astype(int)
-    for i in picks:
-        yield from _naip_pairs(read_naip(groups[int(i)][0]), seed, int(i), cfg)
+    for draw in _draw_seeds(seed, draws, first_draw):
+        for i in picks:
+            yield from _naip_pairs(read_naip(groups[int(i)][0]), draw, int(i), cfg)
+
+
+def _draw_seeds(seed: int, draws: int, first_draw: int) -> range:
+    """The seeds of draws ``first_draw`` … ``first_draw + draws − 1`` (draw 0 is ``seed``
+    itself, so one draw from 0 gives the pairs every earlier run scored)."""
+    if draws < 1 or first_draw < 0:
+        raise ValueError(f"draws must be >= 1 and first_draw >= 0, got {draws}, {first_draw}")
+    return range(seed + first_draw, seed + first_draw + draws)
 
 
 def _naip_pairs(tile: NDArray[np.generic], seed: int, index: int,
@@ -129,27 +141,33 @@ def _naip_pairs(tile: NDArray[np.generic], seed: int, index: int,
 
 
 def eval_pairs(data_root: Path, n_per_suite: int, size: int = 256,
-               seed: int = 1234) -> Iterator[EvalPair]:
-    """Deterministic held-out pairs of every suite (``data_root`` = ``../shared/data``)."""
+               seed: int = 1234, draws: int = 1, first_draw: int = 0,
+               ) -> Iterator[EvalPair]:
+    """Deterministic held-out pairs of every suite (``data_root`` = ``../shared/data``).
+
+    Each held-out image gives one pair per draw (its own random crop and homography, seeded
+    by ``seed`` + the draw's number): ``draws`` > 1 scores more pairs of the same held-out
+    ground, and ``first_draw`` ≥ 1 skips the draw-0 pairs earlier runs already looked at.
+    """
     cfg = PairConfig(size=size)
     held: TrainingImages = load_images(data_root / "train", holdout=True)
-    for i, group in enumerate(held.naip[:n_per_suite]):
-        yield from _naip_pairs(group[0], seed, i, cfg)
     small = PairConfig(size=min(size, 256))
-    for j, (vis, ir, affine) in enumerate(held.srif[:n_per_suite]):
-        p = make_pair(normalize(to_grey(vis)), normalize(ir), affine,
-                      np.random.default_rng([seed, 10_000 + j]), small)
-        yield EvalPair("srif-vis-thermal", p.img1, p.img2, _corner_h(p.H))
-    k = 0
-    for name in GEOTIFFS:
-        path = data_root / "geotiff" / name
-        if not path.is_file():
-            continue
-        img = normalize(read_naip(path)[:, :, :3])
-        for _ in range(max(1, n_per_suite // len(GEOTIFFS))):
-            p = make_pair(img, img, np.eye(3), np.random.default_rng([seed, 20_000 + k]), cfg)
-            k += 1
-            yield EvalPair("geotiff-rgb", p.img1, p.img2, _corner_h(p.H))
+    geotiffs = [(name, normalize(read_naip(data_root / "geotiff" / name)[:, :, :3]))
+                for name in GEOTIFFS if (data_root / "geotiff" / name).is_file()]
+    for draw in _draw_seeds(seed, draws, first_draw):
+        for i, group in enumerate(held.naip[:n_per_suite]):
+            yield from _naip_pairs(group[0], draw, i, cfg)
+        for j, (vis, ir, affine) in enumerate(held.srif[:n_per_suite]):
+            p = make_pair(normalize(to_grey(vis)), normalize(ir), affine,
+                          np.random.default_rng([draw, 10_000 + j]), small)
+            yield EvalPair("srif-vis-thermal", p.img1, p.img2, _corner_h(p.H))
+        k = 0
+        for _, img in geotiffs:
+            for _ in range(max(1, n_per_suite // len(GEOTIFFS))):
+                p = make_pair(img, img, np.eye(3), np.random.default_rng([draw, 20_000 + k]),
+                              cfg)
+                k += 1
+                yield EvalPair("geotiff-rgb", p.img1, p.img2, _corner_h(p.H))
 
 
 def local_stretch(H: NDArray[np.float64], x: float, y: float) -> float:
@@ -284,33 +302,32 @@ def summarise(results: list[PairResult]) -> dict[str, float]:
     return out
 
 
-def evaluate(data_root: Path, methods: dict[str, Method], n_per_suite: int,
-             hconfig: HomographyConfig | None = None,
-             rotation_methods: dict[str, SearchRow] | None = None,
-             stretch_threshold: float | None = None, split: str = "holdout",
-             match_config: MatchConfig | None = None,
-             ) -> dict[str, dict[str, dict[str, float]]]:
-    """{suite: {method: metrics}} over the held-out pairs (``split`` "holdout"), or over
-    ``validation_pairs`` from the training cities (``split`` "validation"). A ``TwoSided``
-    method extracts the two images of a pair differently.
+Scored = dict[str, dict[str, list[PairResult]]]
+"""{suite: {method: the pairs' results, in pair order}} (``score_all``)."""
 
-    ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
-    ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
-    much their homography stretches the image centre (``local_stretch``). ``match_config``
-    is the matcher of every row (default ``MatchConfig()``).
-    """
+
+def score_all(data_root: Path, methods: dict[str, Method], n_per_suite: int,
+              hconfig: HomographyConfig | None = None,
+              rotation_methods: dict[str, SearchRow] | None = None,
+              stretch_threshold: float | None = None, split: str = "holdout",
+              match_config: MatchConfig | None = None, draws: int = 1, first_draw: int = 0,
+              suites: Sequence[str] | None = None) -> Scored:
+    """Every pair's result for every method: ``evaluate`` before its summaries (the same
+    arguments); pairs come in one order, so two methods' lists pair up."""
     hconfig = hconfig or HomographyConfig()
-    per: dict[str, dict[str, list[PairResult]]] = {}
+    per: Scored = {}
     base_of: dict[str, str] = {}  # suite → the suite it is a group of (itself for a base)
     if split not in ("holdout", "validation"):
         raise ValueError(f"split must be 'holdout' or 'validation', got {split!r}")
     pairs = eval_pairs if split == "holdout" else validation_pairs
-    for pair in pairs(data_root, n_per_suite):
+    for pair in pairs(data_root, n_per_suite, draws=draws, first_draw=first_draw):
+        if suites is not None and pair.suite not in suites:
+            continue
         size = pair.img1.shape[0]
-        suites = [pair.suite]
+        names = [pair.suite]
         if stretch_threshold is not None and pair.suite.endswith("-rgb"):
-            suites.append(stretch_suite(pair, stretch_threshold))
-        for suite in suites:
+            names.append(stretch_suite(pair, stretch_threshold))
+        for suite in names:
             base_of.setdefault(suite, pair.suite)
         second: dict[str, Features] = {}
         rows: dict[str, PairResult] = {}
@@ -323,12 +340,97 @@ def evaluate(data_root: Path, methods: dict[str, Method], n_per_suite: int,
                                                size, hconfig, row.rotations_deg, row.scales,
                                                row.refine, row.refine_extract,
                                                row.refine_config, match_config)
-        for suite in suites:
+        for suite in names:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)
     bases = list(dict.fromkeys(base_of.values()))
     order = sorted(per, key=lambda s: (bases.index(base_of[s]), s))  # groups after their base
-    return {s: {m: summarise(r) for m, r in per[s].items()} for s in order}
+    return {s: per[s] for s in order}
+
+
+def evaluate(data_root: Path, methods: dict[str, Method], n_per_suite: int,
+             hconfig: HomographyConfig | None = None,
+             rotation_methods: dict[str, SearchRow] | None = None,
+             stretch_threshold: float | None = None, split: str = "holdout",
+             match_config: MatchConfig | None = None, draws: int = 1, first_draw: int = 0,
+             suites: Sequence[str] | None = None,
+             ) -> dict[str, dict[str, dict[str, float]]]:
+    """{suite: {method: metrics}} over the held-out pairs (``split`` "holdout"), or over
+    ``validation_pairs`` from the training cities (``split`` "validation"). A ``TwoSided``
+    method extracts the two images of a pair differently.
+
+    ``rotation_methods`` maps a row name to a ``SearchRow`` (hypothesis search). With
+    ``stretch_threshold`` the RGB↔RGB pairs are also scored in two extra suites, split by how
+    much their homography stretches the image centre (``local_stretch``). ``match_config``
+    is the matcher of every row (default ``MatchConfig()``). ``draws`` / ``first_draw``
+    choose the draws of pairs (``eval_pairs``); ``suites`` keeps only the suites named.
+    """
+    scored = score_all(data_root, methods, n_per_suite, hconfig, rotation_methods,
+                       stretch_threshold, split, match_config, draws, first_draw, suites)
+    return summarise_all(scored)
+
+
+def summarise_all(scored: Scored) -> dict[str, dict[str, dict[str, float]]]:
+    """``summarise`` of every suite and method of ``score_all``'s results."""
+    return {s: {m: summarise(r) for m, r in rows.items()} for s, rows in scored.items()}
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Two-sided exact sign test (McNemar's exact test on the discordant pairs): the chance
+    of a split at least this uneven if either side were equally likely to win each pair."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def compare(scored: Scored, baseline: str, metric: str = "mma@3", corner_px: float = 3.0,
+            resamples: int = 2000, seed: int = 0) -> dict[str, dict[str, dict[str, float]]]:
+    """Each method against ``baseline`` on the same pairs, per suite: the mean difference in
+    ``metric`` with a 95 % paired-bootstrap interval, and the pairs whose homography only
+    one of the two gets within ``corner_px`` (``wins`` / ``losses``, with their sign-test
+    p). Suites without ``baseline`` are left out."""
+    index = {f"mma@{t}": i for i, t in enumerate(THRESHOLDS_PX)}
+    if metric not in index:
+        raise ValueError(f"metric must be one of {sorted(index)}, got {metric!r}")
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for suite, rows in scored.items():
+        if baseline not in rows:
+            continue
+        base = rows[baseline]
+        boot = rng.integers(0, len(base), size=(resamples, len(base)))
+        for name, results in rows.items():
+            if name == baseline:
+                continue
+            diff = np.array([r.mma[index[metric]] - b.mma[index[metric]]
+                             for r, b in zip(results, base, strict=True)])
+            ok = np.array([r.corner_error_px <= corner_px for r in results])
+            ok_base = np.array([b.corner_error_px <= corner_px for b in base])
+            wins, losses = int((ok & ~ok_base).sum()), int((~ok & ok_base).sum())
+            means = diff[boot].mean(axis=1)
+            out.setdefault(suite, {})[name] = {
+                "pairs": float(len(diff)), f"{metric} diff": float(diff.mean()),
+                "ci_low": float(np.quantile(means, 0.025)),
+                "ci_high": float(np.quantile(means, 0.975)),
+                "wins": float(wins), "losses": float(losses),
+                "sign_test_p": sign_test_p(wins, losses)}
+    return out
+
+
+def compare_markdown(table: dict[str, dict[str, dict[str, float]]], baseline: str,
+                     metric: str = "mma@3", corner_px: float = 3.0) -> str:
+    """``compare``'s table as markdown."""
+    lines = [f"| suite | method | pairs | {metric.upper()} − {baseline} [95 % CI] | "
+             f"H within {corner_px:g} px: only this / only {baseline} | sign-test p |",
+             "|---|---|---|---|---|---|"]
+    for suite, rows in table.items():
+        for name, r in rows.items():
+            lines.append(f"| {suite} | {name} | {r['pairs']:.0f} | {r[f'{metric} diff']:+.3f} "
+                         f"[{r['ci_low']:+.3f}, {r['ci_high']:+.3f}] | {r['wins']:.0f} / "
+                         f"{r['losses']:.0f} | {r['sign_test_p']:.2f} |")
+    return "\n".join(lines)
 
 
 STRETCH_BINS = (1.0, 1.3, 1.7, 2.2, float("inf"))

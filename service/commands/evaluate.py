@@ -22,6 +22,8 @@ from models.registry import MODELS
 from models.tta import TTA_CHOICES
 from service.commands import descriptor_scales_arg, scales_arg
 
+SUITES = ("naip-rgb", "naip-rgb-nir", "srif-vis-thermal", "geotiff-rgb")
+
 if TYPE_CHECKING:
     from training.evaluate import MaskedExtractor, Method, SearchRow
 
@@ -32,7 +34,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="shared data root (holds train/ and geotiff/)")
     p.add_argument("--models", nargs="+", default=sorted(MODELS),
                    help="registered model names or .onnx paths (missing weights are skipped)")
-    p.add_argument("--pairs", type=int, default=20, help="pairs per suite")
+    p.add_argument("--pairs", type=int, default=20,
+                   help="held-out images per suite (NAIP: up to 31 tiles; GeoTIFF: split "
+                        "over the 4 rasters), one pair each per draw")
+    p.add_argument("--draws", type=int, default=1,
+                   help="random crops and homographies per image (default 1); more draws "
+                        "score more pairs of the same held-out ground")
+    p.add_argument("--first-draw", type=int, default=0,
+                   help="the number of the first draw (default 0, the pairs of every earlier "
+                        "run; 1 skips them)")
+    p.add_argument("--suites", nargs="+", default=None, choices=SUITES,
+                   help="score only these suites (default: all)")
+    p.add_argument("--compare-to", default="sift", metavar="ROW",
+                   help="the row every other row is compared with on the same pairs: MMA@3 "
+                        "difference with a 95%% bootstrap interval, and the homographies "
+                        "(within 3 px) only one of the two gets, with a sign test "
+                        "(default: sift)")
     p.add_argument("--max-keypoints", type=int, default=1024)
     p.add_argument("--rotation-search", action="store_true",
                    help="also score each trained model under the 8 rotation hypotheses 45° apart "
@@ -222,11 +239,14 @@ def run(args: argparse.Namespace) -> int:
         from models.network import CONFIGS
         from training.evaluate import (
             TwoSided,
-            evaluate,
+            compare,
+            compare_markdown,
             markdown,
             rotation_sweep,
+            score_all,
             stretch_breakdown,
             stretch_markdown,
+            summarise_all,
             sweep_markdown,
             time_extraction,
             torch_extractor,
@@ -238,6 +258,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"irfix evaluate: error: --stretch-split must be >= 1, got {args.stretch_split}",
               file=sys.stderr)
         return 2
+    if args.draws < 1 or args.first_draw < 0 or args.pairs < 1:
+        print(f"irfix evaluate: error: --pairs and --draws must be >= 1 and --first-draw >= 0, "
+              f"got {args.pairs}, {args.draws}, {args.first_draw}", file=sys.stderr)
+        return 2
     if not (args.data / "train").is_dir():
         print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
         return 2
@@ -245,9 +269,12 @@ def run(args: argparse.Namespace) -> int:
         methods, rotation = _methods(args, Path(tmp))
         from models.match import MatchConfig
 
-        results = evaluate(args.data, methods, args.pairs, rotation_methods=rotation,
+        scored = score_all(args.data, methods, args.pairs, rotation_methods=rotation,
                            stretch_threshold=args.stretch_split, split=args.split,
-                           match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius))
+                           match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius),
+                           draws=args.draws, first_draw=args.first_draw, suites=args.suites)
+        results = summarise_all(scored)
+        versus = compare(scored, args.compare_to)
         # one extractor for both images: the rows the breakdown, sweep and timing apply to
         single = {m: fn for m, fn in methods.items() if not isinstance(fn, TwoSided)}
         trained = {m: fn for m, fn in single.items() if "random" not in m}
@@ -263,6 +290,9 @@ def run(args: argparse.Namespace) -> int:
         timing = time_extraction(timing_methods)
     print(markdown(results))
     print()
+    if versus:
+        print(compare_markdown(versus, args.compare_to))
+        print()
     print("| 640×512 extraction | ms (median of 5) | × SIFT |")
     print("|---|---|---|")
     for name, ms in timing.items():
@@ -280,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.write_text(json.dumps(_json_safe({"matching": results, "timing_ms": timing,
                                          "rotation_sweep": sweep,
+                                         "compare": {"baseline": args.compare_to,
+                                                     "rows": versus},
                                          "stretch_breakdown": stretch}), indent=2,
                                         allow_nan=False))
     return 0
