@@ -104,8 +104,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="also score each trained model with scale-set descriptors (every "
                         "keypoint described on resized copies, matched by its best pair at "
                         "neighbouring scales; models.multiscale): a preset (set3 = "
-                        "0.71,1,1.41) or factors including 1; two rows per value, both images "
-                        "so described, and the first (the frame) only"),
+                        "0.71,1,1.41) or factors including 1; three rows per value: both "
+                        "images so described, the first (the frame) only, the second (the "
+                        "reference) only; with --refine also the first and the third refined"),
     p.add_argument("--heatmap-tta", nargs="+", type=int, choices=TTA_CHOICES[1:], default=[],
                    metavar="N",
                    help="also score each trained model with its heatmap averaged over N "
@@ -160,11 +161,17 @@ def _methods(args: argparse.Namespace, tmp: Path,
                                                                            unmasked(second))
         for described in args.descriptor_scales:
             row_name = f"{name} descriptors {scales_label(described, DESCRIPTOR_SCALE_PRESETS)}"
-            sets = unmasked(onnx_masked_extractors(path, args.max_keypoints,
-                                                   descriptor_scales=described)[0])
+            sets_masked = onnx_masked_extractors(path, args.max_keypoints,
+                                                 descriptor_scales=described)[0]
+            sets = unmasked(sets_masked)
             methods[row_name] = sets
             methods[f"{row_name}, frame only"] = TwoSided(sets, plain)
             methods[f"{row_name}, reference only"] = TwoSided(plain, sets)
+            if args.refine:  # the service's pipeline on either side's choice of descriptors
+                rotation[f"{row_name} + refinement"] = SearchRow(row_name, sets_masked, (0.0,),
+                                                                 refine=True)
+                rotation[f"{row_name}, reference only + refinement"] = SearchRow(
+                    f"{row_name}, reference only", masked, (0.0,), refine=True)
         for scales in [SINGLE_SCALE, *args.extract_scales]:
             for tta in args.heatmap_tta:
                 label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"
