@@ -160,13 +160,14 @@ def test_two_sided_row_extracts_the_second_image_with_its_own_extractor() -> Non
 @pytest.mark.slow
 def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> None:
     """One validation pair a suite through ``irfix evaluate``: the reference-scales rows, the
-    stretch breakdown and the corner-error medians land in strict JSON (failed pairs' infinite
-    medians as null)."""
+    descriptor-scale rows refined, the comparison with SIFT, the stretch breakdown and the
+    corner-error medians land in strict JSON (failed pairs' infinite medians as null)."""
     from service.cli import main
 
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--data", str(DATA), "--split", "validation", "--pairs", "1",
                  "--models", "llfe-fast-fr", "--reference-scales", "1.41,1,0.71",
+                 "--descriptor-scales", "set3", "--refine",
                  "--stretch-breakdown", "--json", str(out)]) == 0
 
     def no_constants(name: str) -> None:
@@ -177,7 +178,10 @@ def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> No
     assert {"llfe-fast-fr", "llfe-fast-fr reference 1.41,1,0.71", "sift",
             "sift reference 2× keypoints"} <= set(rows)
     assert all("corner_median_px" in r for r in rows.values())
-    assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", "sift"}
+    sets = "llfe-fast-fr descriptors set3"
+    assert {f"{sets} + refinement", f"{sets}, reference only + refinement",
+            "llfe-fast-fr + refinement", "sift + refinement"} <= set(rows)
+    assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", sets, "sift"}
     assert "llfe-fast-fr reference 1.41,1,0.71 onnxruntime" not in doc["timing_ms"]
     versus = doc["compare"]
     assert versus["baseline"] == "sift" and "sift" not in versus["rows"]["naip-rgb"]
