@@ -210,3 +210,12 @@ def test_suites_keep_only_the_named_suites() -> None:
     sift = sift_extractor(256)
     rows = evaluate(DATA, {"sift": sift}, 1, suites=("geotiff-rgb",), first_draw=1)
     assert list(rows) == ["geotiff-rgb"] and rows["geotiff-rgb"]["sift"]["pairs"] == 4
+
+
+def test_compare_to_must_name_a_row(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    assert main(["evaluate", "--data", str(DATA), "--models", "llfe-fast-fr",
+                 "--compare-to", "sfit"]) == 2
+    err = capsys.readouterr().err
+    assert "--compare-to 'sfit' is not a row" in err and "'sift'" in err

@@ -274,6 +274,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods, rotation = _methods(args, Path(tmp))
+        if args.compare_to not in methods and args.compare_to not in rotation:
+            print(f"irfix evaluate: error: --compare-to {args.compare_to!r} is not a row; the "
+                  f"rows are {sorted([*methods, *rotation])}", file=sys.stderr)
+            return 2
         from models.match import MatchConfig
 
         scored = score_all(args.data, methods, args.pairs, rotation_methods=rotation,
