@@ -13,6 +13,7 @@ from models.homography import HomographyConfig
 from models.rotation import SCALES_SQRT2
 from models.types import Features
 from training.evaluate import (
+    SUITES,
     SearchRow,
     TwoSided,
     eval_pairs,
@@ -195,6 +196,7 @@ def test_draws_add_pairs_and_draw_zero_is_every_earlier_run() -> None:
         return [(p.suite, float(p.H.sum())) for p in pairs]
 
     default = key(list(eval_pairs(DATA, 2)))
+    assert list(dict.fromkeys(s for s, _ in default)) == list(SUITES)
     assert key(list(eval_pairs(DATA, 2, draws=1, first_draw=0))) == default
     later = key(list(eval_pairs(DATA, 2, first_draw=1)))
     assert [s for s, _ in later] == [s for s, _ in default]

@@ -79,3 +79,12 @@ def test_compare_pairs_each_method_with_the_baseline_on_the_same_pairs() -> None
         compare(scored, "sift", metric="hacc@3")
     with pytest.raises(ValueError):  # lists of different lengths do not pair up
         compare({"s": {"sift": base, "short": better[:2]}}, "sift")
+
+
+def test_evaluate_rejects_an_unknown_suite(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    from service.cli import main
+
+    assert main(["evaluate", "--suites", "naip-rgb", "naip-rbg"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown --suites ['naip-rbg']" in err and "'geotiff-rgb'" in err

@@ -35,8 +35,8 @@ from service.api import create_app
 from service.commands import (
     add_descriptor_scales,
     add_extract_scales,
+    add_frame_descriptor_scales,
     add_heatmap_tta,
-    descriptor_scales_arg,
 )
 from service.settings import Settings
 from tiles.extract import FeatureExtractor, load_extractor
@@ -140,9 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     add_heatmap_tta(p, what="the model's frames: ")
     add_heatmap_tta(p, flag="--index-heatmap-tta", what="the model's tiles: ")
     add_descriptor_scales(p)  # the model's (index and frames)
-    p.add_argument("--frame-descriptor-scales", type=descriptor_scales_arg, default=None,
-                   metavar="SCALES", help="the model's frames only: describe them at these of "
-                   "--descriptor-scales (IRFIX_FRAME_DESCRIPTOR_SCALES; default: all of them)")
+    add_frame_descriptor_scales(p, what="the model: ")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)

@@ -49,6 +49,17 @@ def add_heatmap_tta(p: argparse.ArgumentParser, default: int | None = NO_TTA,
                         "costs one more network pass (docs/BENCHMARKS.md, session 9)")
 
 
+def add_frame_descriptor_scales(p: argparse.ArgumentParser, what: str = "") -> None:
+    """The ``--frame-descriptor-scales`` option: frames described at a subset of
+    ``--descriptor-scales`` (the service's ``IRFIX_FRAME_DESCRIPTOR_SCALES``); ``what`` starts
+    its help."""
+    p.add_argument("--frame-descriptor-scales", type=descriptor_scales_arg, default=None,
+                   metavar="SCALES",
+                   help=f"{what}describe the frames (queries) at these of --descriptor-scales "
+                        "only, the references at all of them (IRFIX_FRAME_DESCRIPTOR_SCALES; "
+                        "default: all of them)")
+
+
 def add_descriptor_scales(p: argparse.ArgumentParser) -> None:
     """The ``--descriptor-scales`` option (scale-set descriptors, ``models.multiscale``)."""
     p.add_argument("--descriptor-scales", type=descriptor_scales_arg, default=SINGLE_SCALE,

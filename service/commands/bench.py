@@ -24,8 +24,8 @@ from typing import Any
 from service.commands import (
     add_descriptor_scales,
     add_extract_scales,
+    add_frame_descriptor_scales,
     add_heatmap_tta,
-    descriptor_scales_arg,
 )
 
 log = logging.getLogger("irfix.bench")
@@ -63,10 +63,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_extract_scales(p)  # LLFE methods only; their names get an @<scales> suffix
     add_heatmap_tta(p)  # LLFE methods only; their names get a +tta<n> suffix
     add_descriptor_scales(p)  # LLFE methods only; their names get a +desc-<scales> suffix
-    p.add_argument("--frame-descriptor-scales", type=descriptor_scales_arg, default=None,
-                   metavar="SCALES", help="LLFE methods: describe the frames (queries) at "
-                   "these of --descriptor-scales only, the references at all of them (the "
-                   "service's IRFIX_FRAME_DESCRIPTOR_SCALES); names get +frame-<scales>")
+    add_frame_descriptor_scales(p, what="LLFE methods, names get +frame-<scales>: ")
 
 
 def _matching_flags(p: argparse.ArgumentParser) -> None:

@@ -22,8 +22,6 @@ from models.registry import MODELS
 from models.tta import TTA_CHOICES
 from service.commands import descriptor_scales_arg, scales_arg
 
-SUITES = ("naip-rgb", "naip-rgb-nir", "srif-vis-thermal", "geotiff-rgb")
-
 if TYPE_CHECKING:
     from training.evaluate import MaskedExtractor, Method, SearchRow
 
@@ -43,8 +41,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--first-draw", type=int, default=0,
                    help="the number of the first draw (default 0, the pairs of every earlier "
                         "run; 1 skips them)")
-    p.add_argument("--suites", nargs="+", default=None, choices=SUITES,
-                   help="score only these suites (default: all)")
+    p.add_argument("--suites", nargs="+", default=None, metavar="SUITE",
+                   help="score only these suites (training.evaluate.SUITES: an unknown name "
+                        "is an error that lists them; default: all)")
     p.add_argument("--compare-to", default="sift", metavar="ROW",
                    help="the row every other row is compared with on the same pairs: MMA@3 "
                         "difference with a 95%% bootstrap interval, and the homographies "
@@ -245,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         from models.network import CONFIGS
         from training.evaluate import (
+            SUITES,
             TwoSided,
             compare,
             compare_markdown,
@@ -268,6 +268,11 @@ def run(args: argparse.Namespace) -> int:
     if args.draws < 1 or args.first_draw < 0 or args.pairs < 1:
         print(f"irfix evaluate: error: --pairs and --draws must be >= 1 and --first-draw >= 0, "
               f"got {args.pairs}, {args.draws}, {args.first_draw}", file=sys.stderr)
+        return 2
+    unknown = sorted(set(args.suites or ()) - set(SUITES))
+    if unknown:
+        print(f"irfix evaluate: error: unknown --suites {unknown}; the suites are "
+              f"{list(SUITES)}", file=sys.stderr)
         return 2
     if not (args.data / "train").is_dir():
         print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
