@@ -6,7 +6,6 @@ COPY pyproject.toml README.md ./
 COPY models models
 COPY tiles tiles
 COPY service service
-COPY training training
 RUN pip wheel --no-cache-dir --wheel-dir /wheels .
 
 FROM python:3.11-slim

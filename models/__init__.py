@@ -1,7 +1,7 @@
 """LLFE feature model: network definition, losses, preprocessing and ONNX runtime.
 
 Inference (``models.runtime``) needs only numpy, OpenCV and onnxruntime; the torch modules
-(``models.network``, ``models.losses``) are imported only for training and export.
+(``lab.training.network``, ``lab.training.losses``) are imported only for training and export.
 """
 
 from models.errors import ModelError, ModelIntegrityError, ModelNotFoundError

@@ -34,7 +34,7 @@ MODELS: dict[str, ModelSpec] = {
                   "f449f840c69403c7622cbcaa92758c6f9a81e347e84c5023508954a486be0369",
                   "llfe-fast"),
         # default: llfe-fast plus a full-resolution detector head trained on top of it,
-        # frozen (training.fine_head): the same descriptors, better placed keypoints
+        # frozen (lab.training.fine_head): the same descriptors, better placed keypoints
         ModelSpec("llfe-fast-fr", "llfe-fast-fr.onnx",
                   "9b90fedaa730ab588da00b6d2c5bb4cd1e768c0a4274fe9202c22fc4f2faeea6",
                   "llfe-fast-fr"),

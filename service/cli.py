@@ -1,7 +1,8 @@
-"""``irfix`` command line: one sub-command per pipeline stage.
+"""``irfix`` command line: the product's sub-commands, one module each.
 
 Each sub-command lives in its own module under ``service/commands/`` and exposes
-``register(subparsers)``; the module's handler returns a process exit code.
+``register(subparsers)``; the module's handler returns a process exit code. The lab's commands
+(training, evaluation, benchmarks, load and fuzz drivers) are ``irfix-lab`` (``lab.cli``).
 """
 
 from __future__ import annotations
@@ -15,46 +16,40 @@ from collections.abc import Sequence
 COMMAND_MODULES = (
     "service.commands.extract",
     "service.commands.match",
-    "service.commands.train",
-    "service.commands.export",
     "service.commands.index",
-    "service.commands.evaluate",
-    "service.commands.bench",
     "service.commands.serve",
-    "service.commands.fuzz",
-    "service.commands.load",
 )
 
+DESCRIPTION = ("Localize UAV infrared frames against georeferenced satellite imagery "
+               "with LLFE learned local features.")
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="irfix",
-        description="Localize UAV infrared frames against georeferenced satellite imagery "
-                    "with LLFE learned local features.")
+
+def build_parser(modules: Sequence[str] = COMMAND_MODULES, prog: str = "irfix",
+                 description: str = DESCRIPTION) -> argparse.ArgumentParser:
+    """A parser with one sub-command per module of ``modules``."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more logging (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        module.register(sub)
+    for name in modules:
+        importlib.import_module(name).register(sub)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+def run(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    """Parse ``argv``, set up logging and run the chosen sub-command's handler."""
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.handler(args))
     except KeyboardInterrupt:
-        print("irfix: interrupted", file=sys.stderr)
+        print(f"{parser.prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from rasterio.enums import ColorInterp
 from rasterio.errors import NotGeoreferencedWarning
 
-from tiles.synthetic import texture as textured
+from lab.bench.synthetic import texture as textured
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 GEOTIFF_DIR = SHARED_DATA / "geotiff"

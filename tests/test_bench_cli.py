@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import main
+from lab.cli import main
 from tests.test_bench_helpers import SHARED_DATA, write_pairs
 
 

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.bench import geometry as geo
-from service.bench.datasets import (
+from lab.bench import geometry as geo
+from lab.bench.datasets import (
     BenchDataError,
     custom_pairs,
     dataset_pairs,

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.bench import geometry as geo
+from lab.bench import geometry as geo
 
 
 def square(x: float, y: float, s: float) -> geo.Polygon:

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.bench import geometry as geo
-from service.bench.datasets import ImageSource
-from service.bench.localization import (
+from lab.bench import geometry as geo
+from lab.bench.datasets import ImageSource
+from lab.bench.localization import (
     Flight,
     Georef,
     LocalizationConfig,
@@ -22,8 +22,8 @@ from service.bench.localization import (
     stgl_flight,
     summarize_localization,
 )
-from service.bench.methods import OpenCVMethod
-from service.bench.metrics import haversine_m
+from lab.bench.methods import OpenCVMethod
+from lab.bench.metrics import haversine_m
 from tests.test_bench_helpers import SHARED_DATA, texture
 
 UTM40 = Georef("EPSG:32640", (1.0, 0.0, 300_000.0, 0.0, -1.0, 2_700_000.0))

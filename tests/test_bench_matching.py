@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.bench import geometry as geo
-from service.bench.datasets import ImageSource, LoadedPair, PairSpec
-from service.bench.matching import (
+from lab.bench import geometry as geo
+from lab.bench.datasets import ImageSource, LoadedPair, PairSpec
+from lab.bench.matching import (
     MatchingConfig,
     evaluate_negative,
     evaluate_positive,
@@ -17,7 +17,7 @@ from service.bench.matching import (
     summarize,
     tilt_axis,
 )
-from service.bench.methods import OpenCVMethod, binary_to_float
+from lab.bench.methods import OpenCVMethod, binary_to_float
 from tests.test_bench_helpers import texture
 
 
@@ -121,8 +121,8 @@ def test_unrelated_texture_is_not_localized() -> None:
 
 
 def test_matcher_variants_share_one_extraction() -> None:
+    from lab.bench.methods import with_ratios
     from models.match import MatchConfig
-    from service.bench.methods import with_ratios
 
     calls = []
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from service.bench.metrics import (
+from lab.bench.metrics import (
     EARTH_RADIUS_M,
     Counts,
     ErrorStats,

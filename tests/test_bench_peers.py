@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="torch not installed (train/peers extras)")
 
-from service.bench.peers import deform_conv2d  # noqa: E402
+from lab.bench.peers import deform_conv2d  # noqa: E402
 
 
 def test_zero_offsets_equal_a_plain_convolution() -> None:
@@ -37,7 +37,7 @@ def test_integer_offsets_shift_and_mask_scales() -> None:
 
 
 def test_peers_that_are_not_installed_are_skipped_with_a_reason() -> None:
-    from service.bench import peers
+    from lab.bench import peers
 
     methods, skipped = peers.build(["xfeat"])
     assert len(methods) + len(skipped) == 1

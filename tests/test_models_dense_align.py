@@ -1,4 +1,4 @@
-"""Dense descriptor correlation (``models.dense_align``) and the STGL probe built on it."""
+"""Dense descriptor correlation (``lab.bench.dense_align``) and the STGL probe built on it."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from models.dense_align import correlate
+from lab.bench import dense_probe
+from lab.bench.dense_align import correlate
 from models.types import DenseDescriptors
-from service.bench import dense_probe
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -13,8 +13,8 @@ from models.runtime import file_sha256, load_model
 @pytest.fixture(scope="module")
 def random_onnx(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch = pytest.importorskip("torch")
-    from models.network import build
-    from training.export import export_onnx
+    from lab.training.export import export_onnx
+    from lab.training.network import build
 
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("onnx") / "rand.onnx"
@@ -78,7 +78,7 @@ def test_shipped_weights_match_registry(name: str) -> None:
 def test_odd_sides_do_not_shift_keypoints(crop: tuple[int, int]) -> None:
     """The stride-2 model on an odd-sided image: the same keypoints, at the same places, as on
     the even-sided image it was cut from (the padding keeps the 2× upsampling exact)."""
-    from tiles.synthetic import texture
+    from lab.bench.synthetic import texture
 
     model = load_model("llfe-fast")
     img = texture(160, 224, bands=1, seed=4)[0]

@@ -15,11 +15,12 @@ if TYPE_CHECKING:
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
-STAGE2 = Path(__file__).resolve().parents[1] / "training" / "checkpoints" / "llfe-fast-stage2.pt"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "lab" / "training" / "checkpoints"
+STAGE2 = CHECKPOINTS / "llfe-fast-stage2.pt"
 
 
 def _fast_checkpoint(path: Path, seed: int = 0) -> dict[str, object]:
-    from models.network import build
+    from lab.training.network import build
 
     torch.manual_seed(seed)
     net = build("llfe-fast")
@@ -35,8 +36,8 @@ def _fast_checkpoint(path: Path, seed: int = 0) -> dict[str, object]:
 def test_untrained_head_is_the_upsampled_paper_detector(tmp_path: Path) -> None:
     """Built on a llfe-fast checkpoint, the head starts at zero: descriptors are the base
     model's, the heatmap is sigmoid of its bilinearly upsampled logit, at every size."""
-    from models.network import build
-    from training.fine_head import build_from
+    from lab.training.fine_head import build_from
+    from lab.training.network import build
 
     state = _fast_checkpoint(tmp_path / "base.pt")
     base = build("llfe-fast")
@@ -57,8 +58,8 @@ def test_untrained_head_is_the_upsampled_paper_detector(tmp_path: Path) -> None:
 
 
 def test_build_from_rejects_what_does_not_fit(tmp_path: Path) -> None:
-    from models.network import build
-    from training.fine_head import build_from
+    from lab.training.fine_head import build_from
+    from lab.training.network import build
 
     _fast_checkpoint(tmp_path / "base.pt")
     with pytest.raises(ValueError, match="no fine detector head"):
@@ -86,7 +87,7 @@ def _shift_field(dx: float, size: int = 48) -> tuple[torch.Tensor, torch.Tensor]
 
 
 def test_peak_reprojection_loss_measures_independent_detections() -> None:
-    from models.losses import peak_reprojection_loss
+    from lab.training.losses import peak_reprojection_loss
 
     pts = [(12.0, 12.0), (30.0, 14.0), (20.0, 32.0)]
     corr, valid = _shift_field(0.0)
@@ -108,8 +109,8 @@ def test_peak_reprojection_loss_measures_independent_detections() -> None:
 
 
 def test_train_head_changes_only_the_head_then_exports(tmp_path: Path) -> None:
+    from lab.cli import main
     from models.runtime import load_model
-    from service.cli import main
 
     data, out = tmp_path / "train", tmp_path / "run"
     write_tree(data)
@@ -149,7 +150,7 @@ def test_train_head_changes_only_the_head_then_exports(tmp_path: Path) -> None:
 ])
 def test_train_head_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                           extra: list[str], message: str) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     data = tmp_path / "train"
     write_tree(data)
@@ -164,8 +165,8 @@ def test_train_head_rejects_bad_arguments(tmp_path: Path, capsys: pytest.Capture
 
 def test_train_head_rejects_a_checkpoint_of_another_backbone(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from models.network import build
-    from service.cli import main
+    from lab.cli import main
+    from lab.training.network import build
 
     data = tmp_path / "train"
     write_tree(data)
@@ -197,8 +198,8 @@ def test_shipped_head_keeps_the_base_descriptors() -> None:
 def test_shipped_head_places_keypoints_better_on_real_held_out_pairs(shared_data: Path) -> None:
     """Held-out NAIP pairs under known homographies, features alone: the head's keypoints
     match within 1 px more often than the base model's (docs/BENCHMARKS.md, session 10)."""
+    from lab.training.evaluate import eval_pairs, score_pair
     from models.homography import HomographyConfig
-    from training.evaluate import eval_pairs, score_pair
 
     models = {"fr": _shipped("llfe-fast-fr"), "base": _shipped("llfe-fast")}
     mma1: dict[str, list[float]] = {name: [] for name in models}

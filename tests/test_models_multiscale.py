@@ -90,7 +90,7 @@ def test_load_model_rejects_bad_scales() -> None:
 
 def test_one_scale_equals_extraction_of_the_resized_image(model: LLFEModel) -> None:
     """scales=(0.5,) finds the keypoints of the image resized by ½, at twice their position."""
-    from tiles.synthetic import texture
+    from lab.bench.synthetic import texture
 
     img = texture(192, 256, bands=1, seed=3)[0].astype(np.float32) / 255.0
     half = cv2.resize(img, (128, 96), interpolation=cv2.INTER_AREA)
@@ -102,7 +102,7 @@ def test_one_scale_equals_extraction_of_the_resized_image(model: LLFEModel) -> N
 
 
 def test_multiscale_extraction_keeps_mask_budget_and_cache_key(model: LLFEModel) -> None:
-    from tiles.synthetic import texture
+    from lab.bench.synthetic import texture
 
     img = texture(128, 160, bands=1, seed=5)[0]
     valid = np.zeros(img.shape, bool)
@@ -183,7 +183,7 @@ def test_a_single_scale_cache_refuses_a_multiscale_model(model: LLFEModel,
 
 
 def test_benchmark_methods_carry_their_scales(model: LLFEModel) -> None:
-    from service.bench.methods import build_methods
+    from lab.bench.catalogue import build_methods
 
     methods, _ = build_methods([DEFAULT_MODEL, "sift"], scales=SCALE_PRESETS["multi"])
     names = {m.name: m for m in methods}

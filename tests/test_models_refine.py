@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from lab.bench.synthetic import texture
 from models.homography import HomographyResult, estimate_homography
 from models.match import match_features
 from models.refine import (
@@ -18,7 +19,6 @@ from models.refine import (
 )
 from models.runtime import load_model
 from models.types import Features
-from tiles.synthetic import texture
 
 SIZE = 320
 # reference px → frame px: a tilt plus a zoom

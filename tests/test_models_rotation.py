@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lab.bench.synthetic import texture
 from models.rotation import (
     ROTATIONS_45,
     SCALES_SQRT2,
@@ -15,7 +16,6 @@ from models.rotation import (
 )
 from models.runtime import load_model
 from models.types import Features
-from tiles.synthetic import texture
 
 
 def test_hypotheses_put_the_90_degree_multiples_first() -> None:

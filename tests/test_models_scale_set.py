@@ -300,7 +300,8 @@ def test_relocalised_positions_place_zoomed_matches_better(model: LLFEModel, sha
 
 
 def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> None:
-    from service.bench.methods import OpenCVMethod, build_methods
+    from lab.bench.catalogue import build_methods
+    from lab.bench.methods import OpenCVMethod
 
     methods, _ = build_methods([DEFAULT_MODEL, "sift"], descriptor_scales=SET3)
     names = {m.name: m for m in methods}
@@ -311,7 +312,7 @@ def test_benchmark_methods_carry_their_descriptor_scales(model: LLFEModel) -> No
                                frame_descriptor_scales=(1.0,))
     (once,) = methods
     assert once.name == f"{DEFAULT_MODEL}+desc-set3+frame-single"
-    from service.bench.methods import extract_frame
+    from lab.bench.methods import extract_frame
 
     img = _texture(96, 96)
     assert once.extract(img, None, 64).scale_set is not None
@@ -327,7 +328,7 @@ def test_bench_custom_runs_scale_sets_and_rejects_bad_ones(tmp_path: Path, capsy
                                                            model: LLFEModel) -> None:
     import json
 
-    from service.cli import main
+    from lab.cli import main
     from tests.test_bench_helpers import write_pairs
 
     folder = write_pairs(tmp_path / "pairs", n_scenes=1)

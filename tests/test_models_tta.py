@@ -145,8 +145,8 @@ def test_heatmap_tta_places_keypoints_better_on_real_held_out_pairs(
     within 1 px more often. With llfe-fast's half-resolution heatmap by 0.10 on 20 pairs
     (0.52 → 0.62, docs/BENCHMARKS.md session 9); llfe-fast-fr's full-resolution head has
     learnt most of it (0.762 → 0.774, session 10), so for it the test only asks for no loss."""
+    from lab.training.evaluate import eval_pairs, score_pair
     from models.homography import HomographyConfig
-    from training.evaluate import eval_pairs, score_pair
 
     mma1: dict[int, list[float]] = {1: [], 8: []}
     pairs = [p for p in eval_pairs(shared_data, 8) if p.suite == "naip-rgb"]
@@ -167,7 +167,7 @@ def test_sift_takes_no_heatmap_tta() -> None:
 
 
 def test_benchmark_methods_carry_their_tta(model8: LLFEModel) -> None:
-    from service.bench.methods import build_methods
+    from lab.bench.catalogue import build_methods
 
     methods, _ = build_methods([DEFAULT_MODEL, "sift"], heatmap_tta=8)
     names = {m.name: m for m in methods}

@@ -23,7 +23,7 @@ from typing import Any
 import pytest
 from affine import Affine
 
-from service.commands.load import ServerProcess, build_reference, frame_png, pixel_latlon
+from lab.commands.load import ServerProcess, build_reference, frame_png, pixel_latlon
 from service.jobs import JobRunner
 from service.store import NewFrame, Store
 from tests.conftest_tiles import textured, write_geotiff

@@ -14,8 +14,8 @@ import pytest
 from fastapi import FastAPI
 from pydantic import BaseModel
 
+from lab.drivers.fuzz import format_table, fuzz
 from service.api import create_app
-from service.api.fuzz import format_table, fuzz
 from service.api.live import LiveServer
 from service.settings import Settings
 from tests.conftest import REPO
@@ -110,7 +110,7 @@ def test_the_checks_catch_each_kind_of_bug(broken: tuple[LiveServer, Path]) -> N
 
 def test_fuzz_command(live: LiveServer, broken: tuple[LiveServer, Path],
                       capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["fuzz", "--examples", "16", "--url", live.url]) == 0
     out = capsys.readouterr().out
@@ -123,7 +123,7 @@ def test_fuzz_command(live: LiveServer, broken: tuple[LiveServer, Path],
 
 def test_fuzz_command_serves_its_own_synthetic_reference(
         capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["fuzz", "--examples", "24"]) == 0
     out = capsys.readouterr().out

@@ -13,11 +13,11 @@ from typing import Any
 import pytest
 
 import service.api.context as context_module
+from lab.cli import main
+from lab.commands.load import build_reference, load, multipart, synthetic_positions
 from service.api import create_app
 from service.api.limits import Admission, heavy_request
 from service.api.live import LiveServer
-from service.cli import main
-from service.commands.load import build_reference, load, multipart, synthetic_positions
 from service.settings import Settings
 
 httpx = pytest.importorskip("httpx")

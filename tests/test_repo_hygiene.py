@@ -33,3 +33,23 @@ def test_mypy_clean() -> None:
     pytest.importorskip("mypy")
     r = subprocess.run([sys.executable, "-m", "mypy"], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_layers_and_torch_contracts_hold() -> None:
+    """lab → service → tiles → models, never back; torch only in the lab (pyproject's
+    ``[tool.importlinter]``)."""
+    pytest.importorskip("importlinter")
+    r = subprocess.run([sys.executable, "-c", "import sys; from importlinter.cli import "
+                        "lint_imports_command as m; sys.exit(m())"], cwd=REPO,
+                       capture_output=True, text=True)
+    assert "2 kept, 0 broken" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_no_import_cycles() -> None:
+    grimp = pytest.importorskip("grimp")
+    graph = grimp.build_graph("lab", "service", "tiles", "models")
+    cycles = sorted({tuple(sorted((m, imp))) for m in graph.modules
+                     for imp in graph.find_modules_directly_imported_by(m)
+                     if graph.chain_exists(importer=imp, imported=m)})
+    assert not cycles, f"import cycles: {cycles}"

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from training.data import PairConfig, make_pair, tilt_homography
+from lab.training.data import PairConfig, make_pair, tilt_homography
 
 
 def test_tilt_homography_keeps_centre_and_tilts() -> None:
@@ -29,7 +29,7 @@ def test_pair_ground_truth_aligns_images() -> None:
 
 
 def test_real_sources_load_and_sample(shared_data: Path) -> None:
-    from training.data import HOLDOUT_CITIES, PairSampler, load_images
+    from lab.training.data import HOLDOUT_CITIES, PairSampler, load_images
 
     images = load_images(shared_data / "train", holdout=True)
     assert images.naip and images.srif and not images.thermal
@@ -49,7 +49,7 @@ def test_tilt_power_default_is_the_stage1_distribution() -> None:
     draws in the same order."""
     import math
 
-    from training.data import random_homography
+    from lab.training.data import random_homography
 
     cfg = PairConfig()
     a, b = np.random.default_rng(3), np.random.default_rng(3)
@@ -64,8 +64,8 @@ def test_tilt_power_default_is_the_stage1_distribution() -> None:
 
 
 def test_tilt_power_draws_more_strongly_tilted_pairs() -> None:
-    from training.data import random_homography
-    from training.evaluate import local_stretch
+    from lab.training.data import random_homography
+    from lab.training.evaluate import local_stretch
 
     def share_above(cfg: PairConfig, threshold: float) -> float:
         rng = np.random.default_rng(0)

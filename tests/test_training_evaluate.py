@@ -9,10 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models.homography import HomographyConfig
-from models.rotation import SCALES_SQRT2
-from models.types import Features
-from training.evaluate import (
+from lab.training.evaluate import (
     SUITES,
     SearchRow,
     TwoSided,
@@ -30,6 +27,9 @@ from training.evaluate import (
     stretch_markdown,
     validation_pairs,
 )
+from models.homography import HomographyConfig
+from models.rotation import SCALES_SQRT2
+from models.types import Features
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights" / "llfe-fast.onnx"
@@ -163,7 +163,7 @@ def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> No
     """One validation pair a suite through ``irfix evaluate``: the reference-scales rows, the
     descriptor-scale rows refined, the comparison with SIFT, the stretch breakdown and the
     corner-error medians land in strict JSON (failed pairs' infinite medians as null)."""
-    from service.cli import main
+    from lab.cli import main
 
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--data", str(DATA), "--split", "validation", "--pairs", "1",
@@ -215,7 +215,7 @@ def test_suites_keep_only_the_named_suites() -> None:
 
 
 def test_compare_to_must_name_a_row(capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["evaluate", "--data", str(DATA), "--models", "llfe-fast-fr",
                  "--compare-to", "sfit"]) == 2

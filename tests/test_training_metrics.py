@@ -1,11 +1,11 @@
-"""Pure helpers of ``training.evaluate`` (no data needed)."""
+"""Pure helpers of ``lab.training.evaluate`` (no data needed)."""
 
 import numpy as np
 import pytest
 
 
 def test_local_stretch_is_the_largest_scale_change_in_any_direction() -> None:
-    from training.evaluate import EvalPair, local_stretch, stretch_suite
+    from lab.training.evaluate import EvalPair, local_stretch, stretch_suite
 
     assert local_stretch(np.eye(3), 10, 20) == pytest.approx(1.0)
     assert local_stretch(np.diag([2.0, 2.0, 1.0]), 5, 5) == pytest.approx(2.0)
@@ -30,7 +30,7 @@ def test_local_stretch_is_the_largest_scale_change_in_any_direction() -> None:
 
 def test_evaluate_rejects_a_stretch_split_below_one(capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("torch")
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["evaluate", "--stretch-split", "0.5"]) == 2
     assert "--stretch-split" in capsys.readouterr().err
@@ -39,14 +39,14 @@ def test_evaluate_rejects_a_stretch_split_below_one(capsys: pytest.CaptureFixtur
 @pytest.mark.parametrize("flags", [["--draws", "0"], ["--first-draw", "-1"], ["--pairs", "0"]])
 def test_evaluate_rejects_empty_draws(flags: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("torch")
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["evaluate", *flags]) == 2
     assert "--draws must be >= 1" in capsys.readouterr().err
 
 
 def test_sign_test_is_the_exact_binomial_tail() -> None:
-    from training.evaluate import sign_test_p
+    from lab.training.evaluate import sign_test_p
 
     assert sign_test_p(0, 0) == 1.0
     assert sign_test_p(3, 3) == 1.0
@@ -57,7 +57,7 @@ def test_sign_test_is_the_exact_binomial_tail() -> None:
 
 
 def test_compare_pairs_each_method_with_the_baseline_on_the_same_pairs() -> None:
-    from training.evaluate import PairResult, compare, compare_markdown
+    from lab.training.evaluate import PairResult, compare, compare_markdown
 
     def row(mma3: float, corner: float) -> PairResult:
         return PairResult(10, (0.0, mma3, mma3), corner)
@@ -83,7 +83,7 @@ def test_compare_pairs_each_method_with_the_baseline_on_the_same_pairs() -> None
 
 def test_evaluate_rejects_an_unknown_suite(capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("torch")
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["evaluate", "--suites", "naip-rgb", "naip-rbg"]) == 2
     err = capsys.readouterr().err

@@ -11,10 +11,10 @@ import pytest
 
 pytest.importorskip("torch")
 
+from lab.training.data import PseudoPair, load_images
+from lab.training.pack import PackError, load_pack, load_sources, read_manifest, write_pack
 from models.preprocess import to_grey
 from tests.test_training_stage1 import write_tree
-from training.data import PseudoPair, load_images
-from training.pack import PackError, load_pack, read_manifest, write_pack
 
 
 def pseudo_pair() -> PseudoPair:
@@ -35,7 +35,7 @@ def test_pack_round_trip(tmp_path: Path) -> None:
             report.srif_pairs, report.pseudo_pairs) == (1, 2, 1, 1, 1)
     assert report.dropped == {"naip_grounds": 0, "thermal_frames": 0}
     packed, direct = load_pack(report.path), load_images(root)
-    assert load_images(report.path).naip[0][0].shape == (96, 96, 4)  # load_images reads packs
+    assert load_sources(report.path).naip[0][0].shape == (96, 96, 4)  # packs and folders
     for got, want in zip(packed.naip[0], direct.naip[0], strict=True):
         assert got.shape == want.shape == (96, 96, 4)
         # JPEG quality 90 (chroma subsampled): close in what training uses, grey and NIR
@@ -78,11 +78,11 @@ def test_pack_budget_and_errors(tmp_path: Path) -> None:
     with pytest.raises(PackError, match=r"text\.zip"):
         read_manifest(tmp_path / "text.zip")
     with pytest.raises(ValueError, match="held-out"):
-        load_images(small.path, holdout=True)
+        load_sources(small.path, holdout=True)
 
 
 def test_workers_give_the_same_batches(tmp_path: Path) -> None:
-    from training.stage1 import TrainConfig, train
+    from lab.training.stage1 import TrainConfig, train
 
     root = tmp_path / "train"
     write_tree(root)
@@ -98,7 +98,7 @@ def test_workers_give_the_same_batches(tmp_path: Path) -> None:
 
 
 def test_cli_pack_and_train_from_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     root = tmp_path / "train"
     write_tree(root)
@@ -121,7 +121,7 @@ def test_cli_pack_and_train_from_it(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_device_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from training.device import main
+    from lab.training.device import main
 
     root = tmp_path / "train"
     write_tree(root)

@@ -1,11 +1,11 @@
-"""The shipping rule as a command (``training.ship``), on small hand-made result files."""
+"""The shipping rule as a command (``lab.training.ship``), on small hand-made result files."""
 
 import json
 from pathlib import Path
 
 import pytest
 
-from training.ship import SUITES, decide, main
+from lab.training.ship import SUITES, decide, main
 
 
 def _cell(mma3: float, hacc3: float, corner: float | None) -> dict[str, object]:

@@ -34,7 +34,7 @@ def write_tree(root: Path) -> None:
 
 
 def test_train_checkpoint_resume_export(tmp_path: Path) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     data, out = tmp_path / "train", tmp_path / "run"
     write_tree(data)
@@ -55,7 +55,7 @@ def test_train_checkpoint_resume_export(tmp_path: Path) -> None:
 
 
 def test_train_rejects_missing_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     assert main(["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "naip_ca" in capsys.readouterr().err
@@ -63,7 +63,7 @@ def test_train_rejects_missing_data(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_train_rejects_negative_reprojection_weight(tmp_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     data = tmp_path / "train"
     write_tree(data)
@@ -79,7 +79,7 @@ def test_train_rejects_negative_reprojection_weight(tmp_path: Path,
 ])
 def test_train_rejects_bad_tilt_options(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                         flag: str, value: str, message: str) -> None:
-    from service.cli import main
+    from lab.cli import main
 
     data = tmp_path / "train"
     write_tree(data)
@@ -89,7 +89,7 @@ def test_train_rejects_bad_tilt_options(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_train_config_carries_the_tilt_into_the_pair_stream(tmp_path: Path) -> None:
-    from training.stage1 import TrainConfig, make_sampler
+    from lab.training.stage1 import TrainConfig, make_sampler
 
     data = tmp_path / "train"
     write_tree(data)

@@ -11,8 +11,8 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("pycolmap")
 
-from training import stage2
-from training.data import (
+from lab.training import stage2
+from lab.training.data import (
     HOLDOUT_CITIES,
     SRIF_HOLDOUT,
     STAGE2_WEIGHTS,
@@ -173,7 +173,7 @@ def test_markdown_lists_every_iteration() -> None:
 
 @pytest.mark.slow
 def test_tiny_real_stage2_run_and_resume(shared_data: Path, tmp_path: Path) -> None:
-    start = REPO / "training" / "checkpoints" / "llfe-fast-stage1.pt"
+    start = REPO / "lab" / "training" / "checkpoints" / "llfe-fast-stage1.pt"
     if not (shared_data / "cross_modal").is_dir() or not (shared_data / "train").is_dir():
         pytest.skip(f"real data absent under {shared_data}")
     cfg = stage2.Stage2Config(iterations=1, steps_per_iteration=2, batch_pairs=1, crop_px=64,
@@ -203,7 +203,7 @@ def _bench_json(path: Path, f1s: dict[str, float]) -> Path:
 
 
 def test_report_table_and_best_iteration(tmp_path: Path) -> None:
-    from training import report
+    from lab.training import report
 
     a = _bench_json(tmp_path / "a.json", {"llfe:iter0": 0.30, "llfe:iter1": 0.40, "sift": 0.9})
     b = _bench_json(tmp_path / "b.json", {"llfe:iter2": 0.35, "llfe:iter1": 0.0})

@@ -1,0 +1,1 @@
+"""``irfix-lab`` sub-commands, one module each."""

@@ -1,0 +1,1 @@
+"""Drivers that exercise a running service from outside: latency benchmark and fuzzing."""
