@@ -352,7 +352,7 @@ def test_engine_config_defaults_try_every_45_degrees_right_angles_first() -> Non
 def test_settings_set_the_scale_hypotheses_and_reject_a_factor_below_one() -> None:
     from pydantic import ValidationError
 
-    from service.api.context import engine_config
+    from service.compose import engine_config
     from service.settings import Settings
 
     assert engine_config(Settings()).scales_without_altitude == pytest.approx(
@@ -365,7 +365,7 @@ def test_settings_set_the_scale_hypotheses_and_reject_a_factor_below_one() -> No
 def test_settings_set_the_homography_refit(monkeypatch: pytest.MonkeyPatch) -> None:
     from pydantic import ValidationError
 
-    from service.api.context import engine_config
+    from service.compose import engine_config
     from service.engine import homography_config
     from service.settings import Settings
 

@@ -10,33 +10,17 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from models.rotation import rotation_hypotheses, scale_hypotheses
+from service.compose import engine_config, indexing_extractor, open_references, query_extractor
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
-from service.errors import ConfigurationError, NotReadyError
+from service.errors import NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
 from service.settings import Settings
 from service.store import Store
 from service.trajectory import iso
-from tiles.errors import TilesError
-from tiles.extract import FeatureExtractor, frame_extractor, load_extractor
-from tiles.store import open_store
+from tiles.extract import FeatureExtractor
 
 log = logging.getLogger(__name__)
-
-
-def engine_config(settings: Settings) -> EngineConfig:
-    return EngineConfig(
-        default_prior_sigma_m=settings.default_prior_sigma_m,
-        max_search_radius_m=settings.max_search_radius_m,
-        max_candidate_tiles=settings.max_candidate_tiles,
-        frame_max_keypoints=settings.frame_max_keypoints,
-        ransac_threshold_px=settings.ransac_threshold_px,
-        ransac_refit_px=settings.ransac_refit_px, min_inliers=settings.min_inliers,
-        confident_inliers=settings.confident_inliers,
-        rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
-        scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
-        refine_passes=settings.refine_passes, subpixel=settings.subpixel)
 
 
 @dataclass
@@ -60,27 +44,9 @@ class ServiceContext:
         s = self.settings
         self.config = engine_config(s)
         self._slots = threading.Semaphore(s.concurrency)
-        try:
-            indexed = extractor or load_extractor(s.model, s.threads, s.scales, s.heatmap_tta,
-                                                  s.descriptor_scale_factors)
-            self.extractor = indexed if s.frame_descriptor_scales is None else \
-                frame_extractor(indexed, s.frame_descriptor_scale_factors)
-        except ValueError as exc:
-            raise ConfigurationError(f"model {s.model!r}: {exc}") from exc
-        names: set[str] = set()
-        for given in s.caches:
-            cache = given.expanduser().resolve()  # tiles' SQLite URIs need absolute paths
-            try:
-                store = self._stack.enter_context(open_store(
-                    cache, model_sha256=indexed.sha256, preprocessing=indexed.preprocessing))
-            except TilesError as exc:
-                raise ConfigurationError(f"reference cache {cache}: {exc}") from exc
-            name = cache.name or str(cache)
-            while name in names:
-                name += "+"
-            names.add(name)
-            store.spatial_index()  # build the R-tree now, not on the first request
-            self.references.append(Reference(name, store))
+        indexed = extractor or indexing_extractor(s)
+        self.extractor = query_extractor(s, indexed)
+        self.references = open_references(self._stack, s.caches, indexed)
         self.store = self._stack.enter_context(Store(s.db))
         if not start_jobs:
             return

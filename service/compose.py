@@ -1,0 +1,76 @@
+"""Composition: settings → engine config, the frame extractor and the open references.
+
+The one place where ``Settings`` become the objects the engine runs with; the HTTP service
+(``service.api.context``) and the CLI (``irfix localize``) both build from here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from pathlib import Path
+
+from models.rotation import rotation_hypotheses, scale_hypotheses
+from service.engine import EngineConfig, Reference
+from service.errors import ConfigurationError
+from service.settings import Settings
+from tiles.errors import TilesError
+from tiles.extract import FeatureExtractor, frame_extractor, load_extractor
+from tiles.store import open_store
+
+
+def engine_config(settings: Settings) -> EngineConfig:
+    """The engine's knobs from the settings."""
+    return EngineConfig(
+        default_prior_sigma_m=settings.default_prior_sigma_m,
+        max_search_radius_m=settings.max_search_radius_m,
+        max_candidate_tiles=settings.max_candidate_tiles,
+        frame_max_keypoints=settings.frame_max_keypoints,
+        ransac_threshold_px=settings.ransac_threshold_px,
+        ransac_refit_px=settings.ransac_refit_px, min_inliers=settings.min_inliers,
+        confident_inliers=settings.confident_inliers,
+        rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
+        scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
+        refine_passes=settings.refine_passes, subpixel=settings.subpixel)
+
+
+def indexing_extractor(settings: Settings) -> FeatureExtractor:
+    """The extractor the reference caches must have been built with (``settings.model``);
+    ``ConfigurationError`` naming the model when it cannot be loaded."""
+    try:
+        return load_extractor(settings.model, settings.threads, settings.scales,
+                              settings.heatmap_tta, settings.descriptor_scale_factors)
+    except ValueError as exc:
+        raise ConfigurationError(f"model {settings.model!r}: {exc}") from exc
+
+
+def query_extractor(settings: Settings, indexed: FeatureExtractor) -> FeatureExtractor:
+    """The extractor for frames matched against caches built by ``indexed``."""
+    if settings.frame_descriptor_scales is None:
+        return indexed
+    try:
+        return frame_extractor(indexed, settings.frame_descriptor_scale_factors)
+    except ValueError as exc:
+        raise ConfigurationError(f"model {settings.model!r}: {exc}") from exc
+
+
+def open_references(stack: contextlib.ExitStack, caches: Sequence[Path],
+                    indexed: FeatureExtractor) -> list[Reference]:
+    """Open every cache (checked against the extractor that built it) on ``stack``, with its
+    R-tree built now, not on the first request; names are made unique."""
+    references: list[Reference] = []
+    names: set[str] = set()
+    for given in caches:
+        cache = given.expanduser().resolve()  # tiles' SQLite URIs need absolute paths
+        try:
+            store = stack.enter_context(open_store(
+                cache, model_sha256=indexed.sha256, preprocessing=indexed.preprocessing))
+        except TilesError as exc:
+            raise ConfigurationError(f"reference cache {cache}: {exc}") from exc
+        name = cache.name or str(cache)
+        while name in names:
+            name += "+"
+        names.add(name)
+        store.spatial_index()
+        references.append(Reference(name, store))
+    return references
