@@ -1,7 +1,7 @@
 """Robust homography from matches (OpenCV USAC MAGSAC++), with a no-match decision.
 
 After MAGSAC++ the model is refitted once by least squares on the matches within
-``HomographyConfig.refit_px`` of it (session 11). MAGSAC++ weights every match by its
+``HomographyConfig.refit_px`` of it. MAGSAC++ weights every match by its
 marginal likelihood over noise scales up to ``threshold_px``, so near misses — a wrong
 neighbouring keypoint 2–4 px off, frequent among a dense detector's matches — keep some
 weight and bias the fit; the corners of a 256² crop then moved 2–4 px although the true

@@ -77,28 +77,6 @@ def softargmax_offsets(
     return np.stack([ox, oy], axis=1).astype(np.float32)
 
 
-def relocalise(heatmap: NDArray[np.float32], xy: NDArray[np.floating], radius: int,
-               config: DetectorConfig) -> NDArray[np.float32]:
-    """(N, 2) positions of points ``xy`` (pixel corners of ``heatmap``'s image) moved to the
-    highest heatmap pixel within ``radius`` px, then refined by the detector's softargmax
-    (eq. 2, ``config.nms_radius``, ``config.temperature``): where a keypoint found on one
-    copy of an image sits on another copy's heatmap (``models.runtime``'s scale sets)."""
-    height, width = heatmap.shape
-    pts = np.asarray(xy, np.float64).reshape(-1, 2)
-    b = radius + config.nms_radius
-    if len(pts) == 0 or height <= 2 * b or width <= 2 * b:
-        return pts.astype(np.float32)
-    cols = np.clip(np.floor(pts[:, 0]).astype(np.intp), b, width - 1 - b)
-    rows = np.clip(np.floor(pts[:, 1]).astype(np.intp), b, height - 1 - b)
-    offs = np.arange(-radius, radius + 1)
-    dy, dx = (o.ravel() for o in np.meshgrid(offs, offs, indexing="ij"))
-    window = heatmap[rows[:, None] + dy[None], cols[:, None] + dx[None]]  # (N, K)
-    best = window.argmax(axis=1)
-    rows, cols = rows + dy[best], cols + dx[best]
-    offsets = softargmax_offsets(heatmap, rows, cols, config.nms_radius, config.temperature)
-    return (np.stack([cols, rows], axis=1) + 0.5 + offsets).astype(np.float32)
-
-
 def sample_descriptors(dense: NDArray[np.float32], xy: NDArray[np.float32],
                        scale: tuple[float, float] = (1.0, 1.0)) -> NDArray[np.float32]:
     """Bilinear samples of a (D, h, w) map at (N, 2) image pixel-corner coordinates,

@@ -9,10 +9,7 @@ so even a least-squares fit on the true inliers is off by 1–3 px at the corner
    bounding box of its footprint, as a canvas with a validity mask);
 2. extract and match again: the two sides now differ by a small residual warp, which the
    model handles best;
-3. when the extractor kept its dense descriptor map (``Features.dense``), move each matched
-   canvas keypoint to the peak of its correlation with the reference descriptor
-   (``models.subpixel``): on one grid the descriptors place a point better than the detector;
-4. map the canvas keypoints back through ``H0⁻¹`` into the original image and fit the final
+3. map the canvas keypoints back through ``H0⁻¹`` into the original image and fit the final
    homography from these correspondences directly (original px → reference px).
 
 A pass replaces the estimate before it when it keeps at least half as many RANSAC inliers
@@ -27,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -40,8 +37,7 @@ from models.homography import (
     estimate_homography,
     jacobian,
 )
-from models.match import MatchConfig, match_features, matched_points
-from models.subpixel import SubpixelConfig, refine_points
+from models.match import MatchConfig, match_features
 from models.types import Features
 
 Matrix = NDArray[np.float64]
@@ -57,8 +53,6 @@ class RefineConfig:
         max_canvas_px: largest side of the warp canvas (a footprint beyond it is not refined).
         min_gain: accept a pass when its inliers ≥ ``min_gain`` × the previous estimate's.
         passes: at most this many passes, each warping with the previous accepted one.
-        subpixel: descriptor-correlation refinement of the matched canvas keypoints (used
-            when the extractor returns ``Features.dense``); None turns it off.
 
     The defaults were chosen on validation pairs from the *training* NAIP cities (not the
     held-out ones ``irfix evaluate`` reports): min_gain 1.0 / 1 pass gave homography accuracy
@@ -72,7 +66,6 @@ class RefineConfig:
     max_canvas_px: int = 4096
     min_gain: float = 0.5
     passes: int = 2
-    subpixel: SubpixelConfig | None = field(default_factory=SubpixelConfig)
 
 
 @dataclass(frozen=True)
@@ -97,7 +90,6 @@ class Refinement:
         accepted: True when the refined estimate should replace the first.
         reason: why not (empty when accepted; a later pass' refusal is not reported).
         passes: how many passes were accepted.
-        subpixel: whether the reported pass moved its points by descriptor correlation.
     """
 
     homography: HomographyResult
@@ -106,7 +98,6 @@ class Refinement:
     accepted: bool
     reason: str = ""
     passes: int = 0
-    subpixel: bool = False
 
 
 def footprint_box(matrix: Matrix, size: tuple[int, int],
@@ -150,7 +141,7 @@ def _within(features: Features, box: tuple[int, int, int, int]) -> Features:
     x0, y0, x1, y1 = box
     xy = features.xy
     keep = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
-    return replace(features.subset(keep), dense=None)
+    return features.subset(keep)
 
 
 def refine_homography(extract: MaskedExtract, image: NDArray[np.generic], reference: Features,
@@ -201,19 +192,15 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
     if len(feats) == 0 or len(ref) == 0:
         return refused("no keypoints to refine with")
     m = match_features(feats, ref, match_config)
-    canvas, p1 = matched_points(feats, ref, m, match_config)
-    subpixel = False
-    if config.subpixel is not None and feats.dense is not None and len(m):
-        canvas = refine_points(feats.dense, canvas, ref.descriptors[m.index1], config.subpixel)
-        subpixel = True
+    canvas = feats.xy[m.index0].astype(np.float64)
+    p1 = ref.xy[m.index1].astype(np.float64)
     back = np.linalg.inv(warped.to_canvas)
     p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
     res = estimate_homography(p0, p1, homography_config)
     if not res.ok:
-        return Refinement(res, p0, p1, False, res.reason, subpixel=subpixel)
+        return Refinement(res, p0, p1, False, res.reason)
     need = math.ceil(config.min_gain * first.n_inliers)
     if res.n_inliers < need:
         return Refinement(res, p0, p1, False,
-                          f"{res.n_inliers} inliers after refinement (< {need})",
-                          subpixel=subpixel)
-    return Refinement(res, p0, p1, True, subpixel=subpixel)
+                          f"{res.n_inliers} inliers after refinement (< {need})")
+    return Refinement(res, p0, p1, True)

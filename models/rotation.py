@@ -28,7 +28,7 @@ from models.homography import (
     corner_to_index,
     estimate_homography,
 )
-from models.match import MatchConfig, Matches, match_features, matched_points
+from models.match import MatchConfig, Matches, match_features
 from models.types import Features
 
 Matrix = NDArray[np.float64]
@@ -165,9 +165,7 @@ class RotationMatch:
 def _to_original(features: Features, from_original: Matrix, size: tuple[int, int]) -> Features:
     back = np.asarray(np.linalg.inv(from_original), np.float64)
     xy = features.transformed(back).astype(np.float32)
-    scale_set = None if features.scale_set is None else features.scale_set.mapped(
-        lambda pts: replace(features, xy=pts).transformed(back).astype(np.float32))
-    return Features(xy, features.scores, features.descriptors, size, scale_set=scale_set)
+    return Features(xy, features.scores, features.descriptors, size)
 
 
 def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features],
@@ -194,7 +192,8 @@ def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | 
             feats = _to_original(extract(turned.image, turned.valid), turned.from_original,
                                  (width, height))
             m = match_features(feats, reference, match_config)
-            res = estimate_homography(*matched_points(feats, reference, m, match_config),
+            res = estimate_homography(feats.xy[m.index0].astype(np.float64),
+                                      reference.xy[m.index1].astype(np.float64),
                                       homography_config)
             tried.append(Hypothesis(turned.rotation_deg, len(m), res.n_inliers, scale))
             if best is None or res.n_inliers > best.homography.n_inliers:

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -11,7 +10,7 @@ from numpy.typing import NDArray
 
 @dataclass(frozen=True)
 class DenseDescriptors:
-    """A dense descriptor map kept beside sparse features (for ``models.subpixel``).
+    """A dense descriptor map of an image (``models.runtime.LLFEModel.dense`` output).
 
     Attributes:
         values: (D, h, w) float32 descriptors, possibly coarser than the image:
@@ -31,41 +30,6 @@ class DenseDescriptors:
 
 
 @dataclass(frozen=True)
-class ScaleDescriptors:
-    """Each keypoint described again on resized copies of its image (``models.multiscale``'s
-    scale-set descriptors): the matcher compares two keypoints by their most similar pair of
-    descriptions at nearby scales, so a keypoint matches its partner in a magnified image.
-
-    Attributes:
-        scales: (S,) distinct resize factors, in increasing order; one of them is 1 (that
-            block equals ``Features.descriptors``).
-        values: (S, N, D) L2-normalised descriptors, block ``i`` at ``scales[i]`` (float32;
-            float16 inside a tile cache).
-        xy: (S, N, 2) float32 positions of the same keypoints relocalised on each copy's
-            heatmap (the nearest peak, subpixel), in the image's pixels; block ``i`` at
-            ``scales[i]``, the block at 1 equals ``Features.xy``. None when not computed
-            (caches written before session 14): the matcher then uses ``Features.xy``.
-    """
-
-    scales: tuple[float, ...]
-    values: NDArray[np.floating]
-    xy: NDArray[np.float32] | None = None
-
-    def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> ScaleDescriptors:
-        """The same scales for the keypoints selected by ``index``."""
-        return ScaleDescriptors(self.scales, self.values[:, index],
-                                None if self.xy is None else self.xy[:, index])
-
-    def mapped(self, fn: Callable[[NDArray[np.float32]], NDArray[np.float32]],
-               ) -> ScaleDescriptors:
-        """The same descriptors with every block of positions passed through ``fn``
-        ((N, 2) → (N, 2), e.g. a change of pixel frame)."""
-        if self.xy is None:
-            return self
-        return ScaleDescriptors(self.scales, self.values, np.stack([fn(b) for b in self.xy]))
-
-
-@dataclass(frozen=True)
 class Features:
     """Sparse local features of one image.
 
@@ -75,28 +39,20 @@ class Features:
         scores: (N,) float32 detector scores in [0, 1], sorted in decreasing order.
         descriptors: (N, D) float32 L2-normalised descriptors.
         image_size: (width, height) of the image the features come from.
-        dense: the dense descriptor map they were sampled from, when the extractor was asked
-            to keep it (never cached or serialised; None otherwise).
-        scale_set: the keypoints' descriptors at several scales, when the extractor was
-            asked for them (``ScaleDescriptors``; the tile cache and ``irfix extract``'s npz
-            store them; None otherwise).
     """
 
     xy: NDArray[np.float32]
     scores: NDArray[np.float32]
     descriptors: NDArray[np.float32]
     image_size: tuple[int, int]
-    dense: DenseDescriptors | None = field(default=None, compare=False, repr=False)
-    scale_set: ScaleDescriptors | None = field(default=None, compare=False, repr=False)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     def subset(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> Features:
         """Features selected by an index array or boolean mask."""
-        scale_set = None if self.scale_set is None else self.scale_set.subset(index)
         return Features(self.xy[index], self.scores[index], self.descriptors[index],
-                        self.image_size, self.dense, scale_set)
+                        self.image_size)
 
     def transformed(self, matrix: NDArray[np.float64]) -> NDArray[np.float64]:
         """Keypoints mapped through a 3×3 homography, shape (N, 2)."""

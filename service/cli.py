@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "service.commands.extract",
     "service.commands.match",
     "service.commands.index",
+    "service.commands.localize",
     "service.commands.serve",
 )
 

@@ -15,7 +15,7 @@ from service.engine import EngineConfig, Reference
 from service.errors import ConfigurationError
 from service.settings import Settings
 from tiles.errors import TilesError
-from tiles.extract import FeatureExtractor, frame_extractor, load_extractor
+from tiles.extract import FeatureExtractor, load_extractor
 from tiles.store import open_store
 
 
@@ -31,27 +31,22 @@ def engine_config(settings: Settings) -> EngineConfig:
         confident_inliers=settings.confident_inliers,
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
         scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
-        refine_passes=settings.refine_passes, subpixel=settings.subpixel)
+        refine_passes=settings.refine_passes)
 
 
 def indexing_extractor(settings: Settings) -> FeatureExtractor:
     """The extractor the reference caches must have been built with (``settings.model``);
     ``ConfigurationError`` naming the model when it cannot be loaded."""
     try:
-        return load_extractor(settings.model, settings.threads, settings.scales,
-                              settings.heatmap_tta, settings.descriptor_scale_factors)
+        return load_extractor(settings.model, settings.threads)
     except ValueError as exc:
         raise ConfigurationError(f"model {settings.model!r}: {exc}") from exc
 
 
 def query_extractor(settings: Settings, indexed: FeatureExtractor) -> FeatureExtractor:
-    """The extractor for frames matched against caches built by ``indexed``."""
-    if settings.frame_descriptor_scales is None:
-        return indexed
-    try:
-        return frame_extractor(indexed, settings.frame_descriptor_scale_factors)
-    except ValueError as exc:
-        raise ConfigurationError(f"model {settings.model!r}: {exc}") from exc
+    """The extractor for frames matched against caches built by ``indexed``: ``indexed``
+    itself (frames and tiles are extracted alike)."""
+    return indexed
 
 
 def open_references(stack: contextlib.ExitStack, caches: Sequence[Path],

@@ -15,9 +15,7 @@ Stages, each a pure function with frozen dataclasses between them:
    ``models.homography``'s least-squares refit), plausibility checks;
    then ``refine_estimate`` — the winning hypothesis' frame is warped onto the reference grid
    with that homography and matched again (``refine_passes`` times, ``models.refine``), each
-   pass kept when it verifies at least half as many inliers as the estimate before it, and
-   with ``subpixel`` (off by default) its matched frame points moved to their
-   descriptor-correlation peaks (``models.subpixel``; LLFE only: it needs the dense map);
+   pass kept when it verifies at least half as many inliers as the estimate before it;
 5. ``homography_covariance`` — reprojection RMSE and the 2×2 position covariance of the frame
    centre, propagated from the inlier residuals through the homography's Jacobian;
 6. ``make_fix`` — frame centre → map → WGS 84, footprint, heading, status.
@@ -47,17 +45,11 @@ from models.homography import (
     estimate_homography,
     jacobian,
 )
-from models.match import MatchConfig, match_features, matched_points
+from models.match import MatchConfig, match_features
 from models.refine import RefineConfig, refine_homography
 from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
-from models.types import Features, ScaleDescriptors
-from tiles.extract import (
-    DenseFeatureExtractor,
-    FeatureExtractor,
-    ScaleSetExtractor,
-    erode_mask,
-    keep_valid,
-)
+from models.types import Features
+from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
     haversine_m,
     lonlat_to_map,
@@ -114,7 +106,6 @@ class EngineConfig:
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
     refine_passes: int = 1
-    subpixel: bool = False  # models.subpixel in the refinement (see service.settings)
     max_prepared_side_px: int = 2048
     max_scale_error: float = 2.0
     covariance_inflation: float = 2.0
@@ -250,15 +241,12 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
 
 
 def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,
-                  config: EngineConfig, keep_dense: bool = False) -> Features:
-    """Features of a prepared frame, none on (or next to) the rotated canvas' empty corners;
-    with ``keep_dense`` and an extractor that can, with the dense map (``Features.dense``)."""
+                  config: EngineConfig) -> Features:
+    """Features of a prepared frame, none on (or next to) the rotated canvas' empty corners."""
     valid = frame.valid
     if valid is not None:
         valid = erode_mask(valid, config.mask_erosion_px)
-    run = extractor.extract_dense if keep_dense and isinstance(
-        extractor, DenseFeatureExtractor) else extractor.extract
-    feats = run(frame.image, valid=valid, max_keypoints=config.frame_max_keypoints)
+    feats = extractor.extract(frame.image, valid=valid, max_keypoints=config.frame_max_keypoints)
     return feats if valid is None else keep_valid(feats, valid)
 
 
@@ -286,7 +274,7 @@ def candidate_tiles(reference: Reference, prior: Prior, radius_m: float,
 
 
 def _renormalised(desc: NDArray[np.floating]) -> NDArray[np.float32]:
-    """float16 descriptors (…, N, D) back to float32 unit vectors (float16 rounding)."""
+    """float16 descriptors (N, D) back to float32 unit vectors (float16 rounding)."""
     out = np.asarray(desc, np.float32)
     return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
 
@@ -317,18 +305,7 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
         keep &= np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
     scores = np.concatenate([t.scores for t in tiles])[keep]
     desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[keep])
-    sets = [t.scale_set for t in tiles if t.scale_set is not None]
-    scale_set = None
-    if len(sets) == len(tiles):  # a cache's tiles all have them, or none does
-        values = np.concatenate([s.values for s in sets], axis=1)[:, keep]
-        places = None
-        if all(s.xy is not None for s in sets):  # relocalised positions, in the working frame
-            places = np.concatenate([np.asarray(s.xy, np.float64) + origins[i]
-                                     for i, s in enumerate(sets)], axis=1)[:, keep]
-        scale_set = ScaleDescriptors(sets[0].scales, _renormalised(values),
-                                     None if places is None else places.astype(np.float32))
-    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size,
-                     scale_set=scale_set)
+    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
 
 
@@ -384,7 +361,8 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
     t0 = time.perf_counter()
     m = match_features(feats, ref.features, config.match)
     t1 = time.perf_counter()
-    src, dst = matched_points(feats, ref.features, m, config.match)
+    src = feats.xy[m.index0].astype(np.float64)
+    dst = ref.features.xy[m.index1].astype(np.float64)
     res = estimate_homography(src, dst, homography_config(config))
     if timings is not None:
         timings["match"] = timings.get("match", 0.0) + round((t1 - t0) * 1000, 2)
@@ -409,22 +387,17 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     """``first`` after the warp-and-rematch passes (``models.refine.RefineConfig``) when they
     verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
     assert first.matrix is not None  # only accepted estimates are refined
-    # the warped frame has the reference's scale: scale sets would only cost time there
-    plain = (extractor.without_scale_sets() if isinstance(extractor, ScaleSetExtractor)
-             else extractor)
-    match = dataclasses.replace(config.match, max_relative_scale=1.0)
 
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
-        return extract_frame(plain, dataclasses.replace(frame, image=image, valid=valid),
-                             config, keep_dense=config.subpixel)
+        return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
+                             config)
 
     hconfig = homography_config(config)
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
-    out = refine_homography(extract, frame.image, ref.features, seed, match, hconfig,
+    out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
                             RefineConfig(passes=config.refine_passes), valid=frame.valid)
     diag: dict[str, Any] = {"inliers_before": first.inliers,
-                            "inliers_after": out.homography.n_inliers, "passes": out.passes,
-                            "subpixel": out.subpixel}
+                            "inliers_after": out.homography.n_inliers, "passes": out.passes}
     reason = out.reason
     if out.accepted and out.homography.matrix is not None:
         h, w = frame.image.shape[:2]

@@ -8,13 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, ValidationInfo, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from models.multiscale import check_frame_scales, parse_descriptor_scales, parse_scales
 from models.registry import DEFAULT_MODEL
 from models.rotation import rotation_hypotheses
-from models.tta import check_tta
 
 
 class Settings(BaseSettings):
@@ -71,38 +69,6 @@ class Settings(BaseSettings):
                     "matched again (models.refine), each pass kept when it verifies at least "
                     "half as many inliers as the estimate before it; 0: off; each pass costs "
                     "about one more extraction and match")
-    extract_scales: str = Field(
-        default="single",
-        description="multi-scale extraction (models.multiscale): a preset (single, multi, fine) "
-                    "or comma-separated factors; frames and caches alike, so it must be what "
-                    "`irfix index --extract-scales` used (LLFE models only)")
-    descriptor_scales: str = Field(
-        default="single",
-        description="scale-set descriptors (models.multiscale): every keypoint also described "
-                    "on resized copies, matched by its best pair at neighbouring scales; a "
-                    "preset (single, set2, set3) or factors including 1; frames and caches "
-                    "alike, so it must be what `irfix index --descriptor-scales` used; set3 "
-                    "costs about 3.5× the extraction time (LLFE models only)")
-    frame_descriptor_scales: str | None = Field(
-        default=None,
-        description="frames only: describe each frame at these of `descriptor_scales` (a "
-                    "preset or factors, a subset including 1; default: all of them). `single` "
-                    "with a set3 cache describes a frame once, at the plain extraction time, "
-                    "and still matches it against the cache's three scales (relative zooms "
-                    "0.71–1.41 instead of 0.5–2; docs/BENCHMARKS.md, session 14)")
-    heatmap_tta: int = Field(
-        default=1,
-        description="frames only: average the detector heatmap over this many flipped / "
-                    "transposed copies (models.tta; 1: off; each copy costs one more network "
-                    "pass); independent of the caches' `irfix index --heatmap-tta`, which is "
-                    "free at query time (LLFE models only)")
-    subpixel: bool = Field(
-        default=False,
-        description="in each refinement pass, move the matched frame keypoints to the peak of "
-                    "their dense descriptor correlation with the reference (models.subpixel; "
-                    "LLFE models only). Off since session 11: with llfe-fast-fr's detector it "
-                    "raised the median corner error of refined pairs (0.07 → 0.25 px) and the "
-                    "flights' fix errors; it still helps llfe-fast on RGB↔RGB")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,
@@ -122,46 +88,6 @@ class Settings(BaseSettings):
         default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
     log_format: Literal["text", "json"] = Field(
         default="text", description="log lines: text, or JSON lines (one object a line)")
-
-    @property
-    def scales(self) -> tuple[float, ...]:
-        """``extract_scales`` as factors."""
-        return parse_scales(self.extract_scales)
-
-    @property
-    def descriptor_scale_factors(self) -> tuple[float, ...]:
-        """``descriptor_scales`` as factors."""
-        return parse_descriptor_scales(self.descriptor_scales)
-
-    @property
-    def frame_descriptor_scale_factors(self) -> tuple[float, ...]:
-        """The scales frames are described at: ``frame_descriptor_scales``, else all of
-        ``descriptor_scales``."""
-        if self.frame_descriptor_scales is None:
-            return self.descriptor_scale_factors
-        return parse_descriptor_scales(self.frame_descriptor_scales)
-
-    @field_validator("extract_scales", "descriptor_scales", "frame_descriptor_scales")
-    @classmethod
-    def _valid_scales(cls, v: str | None, info: ValidationInfo) -> str | None:
-        parse = parse_scales if info.field_name == "extract_scales" else parse_descriptor_scales
-        if v is not None:
-            parse(v)  # raises ValueError naming the problem
-        return v
-
-    @model_validator(mode="after")
-    def _frame_scales_within_the_caches(self) -> Settings:
-        try:
-            check_frame_scales(self.frame_descriptor_scale_factors, self.descriptor_scale_factors)
-        except ValueError as exc:
-            raise ValueError(f"frame_descriptor_scales {self.frame_descriptor_scales!r} vs "
-                             f"descriptor_scales {self.descriptor_scales!r}: {exc}") from exc
-        return self
-
-    @field_validator("heatmap_tta")
-    @classmethod
-    def _valid_tta(cls, v: int) -> int:
-        return check_tta(v)  # raises ValueError naming the choices
 
     @field_validator("rotation_step_deg")
     @classmethod

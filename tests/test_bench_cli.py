@@ -40,7 +40,6 @@ def test_refine_passes_refine_accepted_estimates(tmp_path: Path, capsys) -> None
                      "--no-progress", "--refine-passes", passes]) == 0
         docs[passes] = json.loads((out / "matching.json").read_text())
     assert docs["1"]["config"]["refine_passes"] == 1
-    assert docs["1"]["config"]["subpixel"] is False  # off by default, as in the service
     pos = {k: [r for r in d["records"] if r["kind"] == "positive"] for k, d in docs.items()}
     assert all(r["accepted"] for r in pos["1"]) and len(pos["1"]) == len(pos["0"]) == 2
     # the refined homographies are at least as close to the truth at the corners

@@ -138,6 +138,3 @@ def test_matcher_variants_share_one_extraction() -> None:
     assert len(calls) == 2  # one frame + one reference, not two of each
     assert [r.method for r in records] == ["sift r=0.95", "sift r=1"]
     assert records[0].n_matches <= records[1].n_matches  # the ratio test only removes
-    dup = with_ratios([OpenCVMethod("sift")], [MatchConfig(), MatchConfig(duplicate_radius_px=2)])
-    assert [m.name for m in dup] == ["sift r=0.95 dup=0", "sift r=0.95 dup=2"]
-    assert dup[1].match_config.duplicate_radius_px == 2  # type: ignore[attr-defined]

@@ -52,69 +52,6 @@ def test_extract_writes_npz(weights: str, aerial_pair: tuple[Path, Path, np.ndar
     assert data["descriptors"].dtype == np.float32
 
 
-def test_extract_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
-                               tmp_path: Path) -> None:
-    single, multi = tmp_path / "s.npz", tmp_path / "m.npz"
-    for out, scales in ((single, "single"), (multi, "multi")):
-        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "100000", "--out",
-                  str(out), "--extract-scales", scales)  # a budget neither reaches
-        assert r.returncode == 0, r.stderr
-    assert len(np.load(multi)["x"]) > len(np.load(single)["x"])
-    assert np.load(multi)["x"].max() < 512  # original image coordinates
-    bad = irfix("extract", str(aerial_pair[1]), "--out", str(tmp_path / "b.npz"),
-                "--extract-scales", "1,9")
-    assert bad.returncode == 2 and "--extract-scales" in bad.stderr and "lie in" in bad.stderr
-    assert not (tmp_path / "b.npz").exists()
-
-
-def test_heatmap_tta_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
-                            tmp_path: Path) -> None:
-    plain, tta = tmp_path / "p.npz", tmp_path / "t.npz"
-    for out, n in ((plain, "1"), (tta, "4")):
-        r = irfix("extract", str(aerial_pair[1]), "--max-keypoints", "300", "--out", str(out),
-                  "--heatmap-tta", n)
-        assert r.returncode == 0, r.stderr
-    assert not np.allclose(np.load(plain)["x"], np.load(tta)["x"])  # keypoints moved
-    assert int(np.load(tta)["heatmap_tta"]) == 4 and int(np.load(plain)["heatmap_tta"]) == 1
-    assert list(np.load(tta)["extract_scales"]) == [1.0]  # the file says how it was made
-    bad = irfix("extract", str(aerial_pair[1]), "--out", str(tmp_path / "b.npz"),
-                "--heatmap-tta", "3")
-    assert bad.returncode == 2 and "--heatmap-tta" in bad.stderr and "choose from" in bad.stderr
-    assert not (tmp_path / "b.npz").exists()
-    r = irfix("index", str(tmp_path / "ref.tif"), "--cache", str(tmp_path / "c"), "--model",
-              "sift", "--heatmap-tta", "8")
-    assert r.returncode == 2 and "LLFE models only" in r.stderr
-    assert not (tmp_path / "c").exists()
-
-
-def test_descriptor_scales_option(weights: str, aerial_pair: tuple[Path, Path, np.ndarray],
-                                  tmp_path: Path) -> None:
-    ref, frame, H = aerial_pair
-    out = tmp_path / "d.npz"
-    r = irfix("extract", str(frame), "--max-keypoints", "200", "--out", str(out),
-              "--descriptor-scales", "set3")
-    assert r.returncode == 0, r.stderr
-    data = np.load(out)
-    assert list(data["descriptor_scales"]) == [0.71, 1.0, 1.41]
-    assert data["scale_descriptors"].shape == (3, len(data["x"]), 128)
-    np.testing.assert_array_equal(data["scale_descriptors"][1], data["descriptors"])
-    assert data["scale_xy"].shape == (3, len(data["x"]), 2)
-    np.testing.assert_array_equal(data["scale_xy"][1], np.stack([data["x"], data["y"]], axis=1))
-    r = irfix("match", str(ref), str(frame), "--json", "--descriptor-scales", "set2")
-    assert r.returncode == 0, r.stderr
-    est = json.loads(r.stdout)["homography"]
-    c = np.array([[[0, 0], [512, 0], [512, 512], [0, 512]]], np.float64)
-    assert est is not None and np.linalg.norm(
-        cv2.perspectiveTransform(c, np.array(est)) - cv2.perspectiveTransform(c, H),
-        axis=2).mean() < 4.0
-    for extra, message in ((("--descriptor-scales", "0.71,1.41"), "include 1"),
-                           (("--descriptor-scales", "set3", "--extract-scales", "multi"),
-                            "do not combine")):
-        bad = irfix("extract", str(frame), "--out", str(tmp_path / "b.npz"), *extra)
-        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
-        assert "Traceback" not in bad.stderr and not (tmp_path / "b.npz").exists()
-
-
 def test_match_recovers_known_homography(weights: str,
                                          aerial_pair: tuple[Path, Path, np.ndarray]) -> None:
     ref, frame, H = aerial_pair
@@ -129,10 +66,6 @@ def test_match_recovers_known_homography(weights: str,
     err = np.linalg.norm(cv2.perspectiveTransform(c, est) - cv2.perspectiveTransform(c, H),
                          axis=2)
     assert err.mean() < 4.0, (err, out)
-    # --subpixel moves the matched points in the refinement pass: still a fix
-    r = irfix("match", str(ref), str(frame), "--json", "--subpixel")
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["homography"] is not None
 
 
 def test_match_rotation_step_finds_a_frame_turned_upside_down(
@@ -197,10 +130,3 @@ def test_unreadable_input_fails_cleanly(tmp_path: Path) -> None:
     assert not (tmp_path / "x.npz").exists()
     r = irfix("extract", str(tmp_path / "missing.png"), "--out", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and "no such file" in r.stderr
-
-
-def test_index_refuses_extract_scales_for_sift(tmp_path: Path) -> None:
-    r = irfix("index", str(tmp_path / "ref.tif"), "--cache", str(tmp_path / "c"), "--model",
-              "sift", "--extract-scales", "multi")
-    assert r.returncode == 2 and "LLFE models only" in r.stderr
-    assert not (tmp_path / "c").exists()

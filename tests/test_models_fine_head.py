@@ -197,7 +197,7 @@ def test_shipped_head_keeps_the_base_descriptors() -> None:
 
 def test_shipped_head_places_keypoints_better_on_real_held_out_pairs(shared_data: Path) -> None:
     """Held-out NAIP pairs under known homographies, features alone: the head's keypoints
-    match within 1 px more often than the base model's (docs/BENCHMARKS.md, session 10)."""
+    match within 1 px more often than the base model's (docs/BENCHMARKS.md)."""
     from lab.training.evaluate import eval_pairs, score_pair
     from models.homography import HomographyConfig
 

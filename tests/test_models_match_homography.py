@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from models.homography import HomographyConfig, estimate_homography, residuals_px
-from models.match import MatchConfig, match_features
+from models.match import SIMILARITY_TIE, MatchConfig, match_features
 from models.types import Features
 
 
@@ -32,37 +32,53 @@ def test_ratio_test_drops_ambiguous() -> None:
     assert len(match_features(a, dup, MatchConfig(ratio=1.0, mutual=False))) == 50
 
 
-def _twins(f: Features, seed: int, shift_px: float = 0.7, noise: float = 0.01) -> Features:
-    """Every keypoint detected twice: a twin ``shift_px`` away with a slightly different
-    descriptor (what two scales of one image give)."""
+def _twin_pair(seed: int, ulps: int) -> tuple[Features, Features]:
+    """One query and a reference holding its descriptor and a twin of it whose every
+    component is ``ulps`` float32 steps away (renormalised only by rounding): whatever the
+    BLAS summation order, the two similarities differ by a few ulps."""
     rng = np.random.default_rng(seed)
-    d2 = f.descriptors + noise * rng.normal(size=f.descriptors.shape).astype(np.float32)
-    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
-    return Features(np.r_[f.xy, f.xy + shift_px].astype(np.float32), np.r_[f.scores, f.scores],
-                    np.r_[f.descriptors, d2].astype(np.float32), f.image_size)
+    d = rng.normal(size=(1, 128)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    twin = d.copy()
+    for _ in range(ulps):
+        twin = np.nextafter(twin, np.float32(np.inf) * np.sign(twin)).astype(np.float32)
+    query = Features(np.zeros((1, 2), np.float32), np.ones(1, np.float32), d, (10, 10))
+    ref = Features(np.zeros((2, 2), np.float32), np.ones(2, np.float32), np.r_[d, twin],
+                   (10, 10))
+    return query, ref
 
 
-def test_duplicate_radius_keeps_matches_that_twins_reject() -> None:
-    a = random_features(100, 0)
-    noisy = Features(a.xy, a.scores, a.descriptors + 0.05 * np.random.default_rng(9).normal(
-        size=a.descriptors.shape).astype(np.float32), a.image_size)
-    q, r = _twins(noisy, 1), _twins(a, 2)  # both sides have twins
-    plain = match_features(q, r)
-    spatial = match_features(q, r, MatchConfig(duplicate_radius_px=2.0))
-    assert len(plain) < 40  # the twin is the rival, and mutual checks cross
-    assert len(spatial) >= 100
-    same_place = np.linalg.norm(q.xy[spatial.index0] - r.xy[spatial.index1], axis=1) < 2.0
-    assert same_place.all()
+@pytest.mark.parametrize("ulps", [1, 4])
+def test_ratio_test_drops_a_twin_a_few_ulps_away(ulps: int) -> None:
+    """The two candidates are equally good: the ratio test rejects the match, whichever of
+    them rounds higher."""
+    for seed in range(20):
+        query, ref = _twin_pair(seed, ulps)
+        sims = (query.descriptors @ ref.descriptors.T)[0]
+        assert abs(float(sims[0] - sims[1])) <= SIMILARITY_TIE
+        assert len(match_features(query, ref, MatchConfig(ratio=0.95, mutual=False))) == 0
+        assert len(match_features(query, ref, MatchConfig(ratio=1.0, mutual=False))) == 1
 
 
-def test_duplicate_radius_still_rejects_a_rival_elsewhere() -> None:
-    """A near-identical descriptor farther than the radius stays a rival."""
-    a = random_features(60, 0)
-    far = Features(np.r_[a.xy, a.xy + 50], np.r_[a.scores, a.scores],
-                   np.r_[a.descriptors, a.descriptors], a.image_size)
-    assert len(match_features(a, far, MatchConfig(duplicate_radius_px=3.0))) == 0
-    near = Features(np.r_[a.xy, a.xy + 1], far.scores, far.descriptors, a.image_size)
-    assert len(match_features(a, near, MatchConfig(duplicate_radius_px=3.0))) == 60
+def test_ratio_test_keeps_a_better_candidate_just_above_the_tie() -> None:
+    """A rival whose similarity is lower than the best by just more than the tolerance is a
+    genuinely worse candidate: the match survives a ratio of 0.95."""
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=128)
+    d /= np.linalg.norm(d)
+    other = rng.normal(size=128)
+    other -= (other @ d) * d
+    other /= np.linalg.norm(other)
+    gap = 3 * SIMILARITY_TIE  # similarity of the rival: 1 − gap
+    rival = (1 - gap) * d + np.sqrt(1 - (1 - gap) ** 2) * other
+    query = Features(np.zeros((1, 2), np.float32), np.ones(1, np.float32),
+                     d[None].astype(np.float32), (10, 10))
+    ref = Features(np.zeros((2, 2), np.float32), np.ones(2, np.float32),
+                   np.stack([d, rival]).astype(np.float32), (10, 10))
+    sims = (query.descriptors @ ref.descriptors.T)[0]
+    assert SIMILARITY_TIE < float(sims[0] - sims[1]) < 4 * SIMILARITY_TIE
+    m = match_features(query, ref, MatchConfig(ratio=0.95, mutual=False))
+    assert len(m) == 1 and int(m.index1[0]) == 0
 
 
 def brute_force(q: np.ndarray, r: np.ndarray, config: MatchConfig) -> np.ndarray:

@@ -18,8 +18,9 @@ def test_readme_starts_with_two_setup_commands_and_ci_runs_the_test_one() -> Non
     cmds = readme_commands()
     assert len(cmds) == 2
     ci = (REPO / ".ci" / "run").read_text()
-    test_cmd = cmds[1].replace("pip install -e", "pip install -q -e")
-    assert test_cmd in ci
+    ci_cmds = [line.replace("pip install -q ", "pip install ") for line in ci.splitlines()]
+    assert cmds[1] in ci_cmds
+    assert all("-c constraints.txt" in c for c in cmds if "pip install" in c)
 
 
 def test_ruff_clean() -> None:

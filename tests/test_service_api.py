@@ -237,39 +237,6 @@ def test_cache_of_another_extractor_refuses_to_start(world: dict[str, Any],
         pass
 
 
-def test_extract_scales_setting_is_checked(world: dict[str, Any], tmp_path: Path) -> None:
-    from pydantic import ValidationError
-
-    from service.errors import ConfigurationError
-
-    assert Settings(extract_scales="multi").scales == (1.41, 1.0)
-    with pytest.raises(ValidationError, match="distinct"):
-        Settings(extract_scales="1,1")
-    settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
-                        extract_scales="multi")
-    with pytest.raises(ConfigurationError, match="LLFE models only"), \
-            TestClient(create_app(settings)):
-        pass
-
-
-def test_heatmap_tta_setting_is_checked(world: dict[str, Any], tmp_path: Path,
-                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    from pydantic import ValidationError
-
-    from service.errors import ConfigurationError
-
-    monkeypatch.setenv("IRFIX_HEATMAP_TTA", "4")
-    assert Settings().heatmap_tta == 4
-    monkeypatch.delenv("IRFIX_HEATMAP_TTA")
-    with pytest.raises(ValidationError, match=r"one of \[1, 2, 4, 8\]"):
-        Settings(heatmap_tta=3)
-    settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
-                        heatmap_tta=2)
-    with pytest.raises(ConfigurationError, match="LLFE models only"), \
-            TestClient(create_app(settings)):
-        pass
-
-
 def test_restart_resumes_an_unfinished_job(world: dict[str, Any], tmp_path: Path) -> None:
     db = tmp_path / "db.sqlite"
     frames = path_frames(world, 3)
@@ -297,9 +264,6 @@ def test_serve_command_fails_fast_and_writes_openapi(tmp_path: Path) -> None:
     from service.cli import main
 
     assert main(["serve", "--cache", str(tmp_path / "missing"), "--model", "sift"]) == 2
-    assert main(["serve", "--db", str(tmp_path / "db.sqlite"), "--model", "sift",
-                 "--extract-scales", "multi"]) == 2  # SIFT takes no extract scales
-    assert not (tmp_path / "db.sqlite").exists()
     out = tmp_path / "spec.yaml"
     assert main(["serve", "--write-openapi", str(out)]) == 0
     assert out.read_text(encoding="utf-8") == openapi_yaml()

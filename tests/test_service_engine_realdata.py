@@ -48,14 +48,12 @@ def tilted_frames(grey: np.ndarray, n: int = 10) -> list[tuple[np.ndarray, float
     return out
 
 
-# median / max fix error bounds (m) without refinement, after it, and after it with the
-# subpixel step; measured (session 11, with models.homography's least-squares refit):
-# llfe-fast-fr 0.042/0.070, 0.020/0.063 and 0.048/0.087; llfe-fast 0.070/0.237, 0.088/0.125
-# and 0.048/0.120; SIFT 0.131/0.254 and 0.023/0.057 (docs/BENCHMARKS.md). Without the refit
-# "off" was 0.18/0.47, 0.20/0.43 and 0.12/0.32 m.
-BOUNDS_M = {"llfe-fast-fr": {"off": (0.1, 0.2), "refined": (0.06, 0.15),
-                             "subpixel": (0.1, 0.2)},
-            "llfe-fast": {"off": (0.12, 0.35), "refined": (0.15, 0.3), "subpixel": (0.1, 0.25)},
+# median / max fix error bounds (m) without refinement and after it; measured with
+# models.homography's least-squares refit: llfe-fast-fr 0.042/0.070 and 0.020/0.063;
+# llfe-fast 0.070/0.237 and 0.088/0.125; SIFT 0.131/0.254 and 0.023/0.057
+# (docs/BENCHMARKS.md). Without the refit "off" was 0.18/0.47, 0.20/0.43 and 0.12/0.32 m.
+BOUNDS_M = {"llfe-fast-fr": {"off": (0.1, 0.2), "refined": (0.06, 0.15)},
+            "llfe-fast": {"off": (0.12, 0.35), "refined": (0.15, 0.3)},
             "sift": {"off": (0.2, 0.4), "refined": (0.08, 0.15)}}
 
 
@@ -72,9 +70,7 @@ def test_refinement_sharpens_a_tilted_flight_with_exact_truth(
     build_index(tif, tmp_path / "cache", extractor, IndexSettings(tile_px=256, overlap_px=32))
     frames = tilted_frames(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     modes = {"off": EngineConfig(refine_passes=0),
-             "refined": EngineConfig(refine_passes=1, subpixel=False)}
-    if model != "sift":  # the subpixel step needs a dense descriptor map: LLFE only
-        modes["subpixel"] = EngineConfig(refine_passes=1, subpixel=True)
+             "refined": EngineConfig(refine_passes=1)}
     errors: dict[str, list[float]] = {mode: [] for mode in modes}
     with open_store(tmp_path / "cache") as store:
         ref = Reference("desert", store)
@@ -84,8 +80,6 @@ def test_refinement_sharpens_a_tilted_flight_with_exact_truth(
                                config)
                 assert fix.status == "ok" and fix.lat is not None and fix.lon is not None, \
                     (model, mode, fix.reason)
-                if mode != "off":
-                    assert fix.diagnostics["refinement"]["subpixel"] == (mode == "subpixel")
                 errors[mode].append(haversine_m(lat, lon, fix.lat, fix.lon))
     med = {mode: statistics.median(e) for mode, e in errors.items()}
     print(f"\n{model}: fix error median / max (m): " + ", ".join(
@@ -97,6 +91,3 @@ def test_refinement_sharpens_a_tilted_flight_with_exact_truth(
     # worst frame 0.24 → 0.13 m)
     assert med["refined"] <= med["off"] + 0.02, errors
     assert max(errors["refined"]) <= max(errors["off"]), errors
-    if model == "llfe-fast":  # its half-resolution detector places points worse than the
-        # descriptors do; llfe-fast-fr's head places them as well (0.026 vs 0.039 m median)
-        assert med["subpixel"] <= med["refined"] + 0.01, errors

@@ -17,7 +17,6 @@ from lab.training.evaluate import (
     evaluate,
     onnx_extractor,
     onnx_masked_extractor,
-    onnx_masked_extractors,
     rotation_pairs,
     rotation_sweep,
     score_rotation_search,
@@ -86,34 +85,6 @@ def test_refinement_row_localises_matches_better_than_the_first_pass() -> None:
 
 
 
-def test_subpixel_row_places_matches_better_than_the_refinement_alone() -> None:
-    """The descriptor-correlation step inside the refinement (``Features.dense`` kept by the
-    extractor) on held-out RGB pairs: clearly more matches within 1 px (1,024 keypoints, as
-    ``irfix evaluate``)."""
-    masked, dense = onnx_masked_extractors(WEIGHTS, 1024)
-    rot = {"llfe + refinement": SearchRow("llfe", masked, (0.0,), refine=True),
-           "llfe + refinement + subpixel": SearchRow("llfe", masked, (0.0,), refine=True,
-                                                     refine_extract=dense)}
-    rows = evaluate(DATA, {"llfe": onnx_extractor(WEIGHTS, 1024)}, 3,
-                    rotation_methods=rot)["naip-rgb"]
-    assert rows["llfe + refinement + subpixel"]["mma@1"] > \
-        rows["llfe + refinement"]["mma@1"] + 0.08, rows
-    assert rows["llfe + refinement + subpixel"]["mma@3"] >= \
-        rows["llfe + refinement"]["mma@3"] - 0.02, rows
-
-
-def test_multiscale_row_places_matches_better_at_one_pixel() -> None:
-    """The ``multi`` preset on held-out RGB pairs (features alone): clearly more matches
-    within 1 px than one scale, and no fewer within 3 px."""
-    from models.multiscale import SCALE_PRESETS
-
-    multi = onnx_masked_extractors(WEIGHTS, 1024, SCALE_PRESETS["multi"])[0]
-    rows = evaluate(DATA, {"llfe": onnx_extractor(WEIGHTS, 1024),
-                           "multi": lambda img: multi(img, None)}, 3)["naip-rgb"]
-    assert rows["multi"]["mma@1"] > rows["llfe"]["mma@1"] + 0.08, rows
-    assert rows["multi"]["mma@3"] >= rows["llfe"]["mma@3"] - 0.02, rows
-
-
 def test_validation_split_is_drawn_from_the_training_cities() -> None:
     pairs = list(validation_pairs(DATA, 3))
     assert [p.suite for p in pairs] == ["naip-rgb", "naip-rgb-nir"] * 3
@@ -160,15 +131,14 @@ def test_two_sided_row_extracts_the_second_image_with_its_own_extractor() -> Non
 
 @pytest.mark.slow
 def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> None:
-    """One validation pair a suite through ``irfix evaluate``: the reference-scales rows, the
-    descriptor-scale rows refined, the comparison with SIFT, the stretch breakdown and the
-    corner-error medians land in strict JSON (failed pairs' infinite medians as null)."""
+    """One validation pair a suite through ``irfix evaluate``: the refined rows, the
+    comparison with SIFT, the stretch breakdown and the corner-error medians land in strict
+    JSON (failed pairs' infinite medians as null)."""
     from lab.cli import main
 
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--data", str(DATA), "--split", "validation", "--pairs", "1",
-                 "--models", "llfe-fast-fr", "--reference-scales", "1.41,1,0.71",
-                 "--descriptor-scales", "set3", "--refine",
+                 "--models", "llfe-fast-fr", "--refine",
                  "--stretch-breakdown", "--json", str(out)]) == 0
 
     def no_constants(name: str) -> None:
@@ -176,14 +146,10 @@ def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> No
 
     doc = json.loads(out.read_text(), parse_constant=no_constants)
     rows = doc["matching"]["naip-rgb"]
-    assert {"llfe-fast-fr", "llfe-fast-fr reference 1.41,1,0.71", "sift",
-            "sift reference 2× keypoints"} <= set(rows)
+    assert {"llfe-fast-fr", "sift"} <= set(rows)
     assert all("corner_median_px" in r for r in rows.values())
-    sets = "llfe-fast-fr descriptors set3"
-    assert {f"{sets} + refinement", f"{sets}, reference only + refinement",
-            "llfe-fast-fr + refinement", "sift + refinement"} <= set(rows)
-    assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", sets, "sift"}
-    assert "llfe-fast-fr reference 1.41,1,0.71 onnxruntime" not in doc["timing_ms"]
+    assert {"llfe-fast-fr + refinement", "sift + refinement"} <= set(rows)
+    assert set(doc["stretch_breakdown"]) == {"llfe-fast-fr", "sift"}
     versus = doc["compare"]
     assert versus["baseline"] == "sift" and "sift" not in versus["rows"]["naip-rgb"]
     assert versus["rows"]["naip-rgb"]["llfe-fast-fr"]["pairs"] == 1

@@ -1,4 +1,4 @@
-"""The shipping rule as a command (``lab.training.ship``), on small hand-made result files."""
+"""The replacement rule as a command (``lab.training.ship``), on small hand-made result files."""
 
 import json
 from pathlib import Path

@@ -108,7 +108,7 @@ def test_corner_to_centre_shifts_by_half_a_pixel() -> None:
 
 def test_split_file_agrees_with_the_benchmark_split_and_the_holdouts() -> None:
     split = stage2.load_split()
-    bench = json.loads((REPO / "service" / "bench" / "splits.json").read_text())
+    bench = json.loads((REPO / "lab" / "bench" / "splits.json").read_text())
     assert split["pseudo_labelled"] == bench["train"]
     test = bench["test"]
     srif_train, srif_test = split["pseudo_labelled"]["srif_optical_infrared"]["pairs"], \

@@ -7,7 +7,7 @@ The index builder takes any ``FeatureExtractor`` (``models.runtime.LLFEModel`` i
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -16,9 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.keypoints import keep_valid
-from models.multiscale import SINGLE_SCALE
 from models.preprocess import normalize
-from models.tta import NO_TTA
 from models.types import Features
 from tiles.raster import RasterPatch
 
@@ -41,25 +39,6 @@ class FeatureExtractor(Protocol):
 
     def extract(self, image: NDArray[Any], *, valid: NDArray[np.bool_] | None = None,
                 max_keypoints: int = 2048, score_threshold: float = 0.0) -> Features: ...
-
-
-@runtime_checkable
-class DenseFeatureExtractor(FeatureExtractor, Protocol):
-    """An extractor that can also keep its dense descriptor map (``Features.dense``), for
-    the subpixel step of the refinement pass (``models.subpixel``)."""
-
-    def extract_dense(self, image: NDArray[Any], *, valid: NDArray[np.bool_] | None = None,
-                      max_keypoints: int = 2048) -> Features: ...
-
-
-@runtime_checkable
-class ScaleSetExtractor(FeatureExtractor, Protocol):
-    """An extractor that may describe keypoints at several scales (``Features.scale_set``)
-    and can make twins that describe at scale 1 only, or at other scales."""
-
-    def without_scale_sets(self) -> FeatureExtractor: ...
-
-    def with_descriptor_scales(self, scales: Sequence[float]) -> FeatureExtractor: ...
 
 
 @dataclass(frozen=True)
@@ -138,36 +117,12 @@ class SiftExtractor:
         return Features(xy[order], scores[order].astype(np.float32), desc[order], (w, h))
 
 
-def load_extractor(name: str, threads: int = 0, scales: Sequence[float] = SINGLE_SCALE,
-                   heatmap_tta: int = NO_TTA,
-                   descriptor_scales: Sequence[float] = SINGLE_SCALE) -> FeatureExtractor:
+def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:
     """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
-    with ``threads`` (0: all cores), multi-scale ``scales`` and scale-set
-    ``descriptor_scales`` (``models.multiscale``) and ``heatmap_tta`` (``models.tta``). SIFT
-    has its own scale space and no heatmap, so it takes none of them: ``ValueError``."""
+    with ``threads`` (0: all cores)."""
     if name.lower() == "sift":
-        if tuple(scales) != SINGLE_SCALE:
-            raise ValueError("extract scales apply to LLFE models only, not to 'sift'")
-        if heatmap_tta != NO_TTA:
-            raise ValueError("heatmap TTA applies to LLFE models only, not to 'sift'")
-        if tuple(descriptor_scales) != SINGLE_SCALE:
-            raise ValueError("descriptor scales apply to LLFE models only, not to 'sift'")
         return SiftExtractor()
     from models.runtime import load_model
 
-    model: FeatureExtractor = load_model(name, threads=threads or None, scales=scales,
-                                         heatmap_tta=heatmap_tta,
-                                         descriptor_scales=descriptor_scales)
+    model: FeatureExtractor = load_model(name, threads=threads or None)
     return model
-
-
-def frame_extractor(indexed: FeatureExtractor, descriptor_scales: Sequence[float],
-                    ) -> FeatureExtractor:
-    """The extractor for frames matched against caches built by ``indexed``: its twin on the
-    same session describing at ``descriptor_scales`` (e.g. once, against a scale-set cache).
-    ``ValueError`` for other than (1,) when ``indexed`` has no scale sets (SIFT)."""
-    if isinstance(indexed, ScaleSetExtractor):
-        return indexed.with_descriptor_scales(descriptor_scales)
-    if tuple(descriptor_scales) != SINGLE_SCALE:
-        raise ValueError(f"descriptor scales apply to LLFE models only, not to {indexed.name!r}")
-    return indexed

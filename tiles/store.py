@@ -4,9 +4,7 @@ Layout of a cache directory::
 
     manifest.json              the finished index (written atomically: temp file + os.replace)
     tiles-<key16>.sqlite       one row per processed tile: bounds, keypoints (tile pixels and
-                               map coordinates), scores, float16 descriptors (for a model with
-                               scale-set descriptors, the blob holds every scale's block, in
-                               the order of the preprocessing's ``descriptor_scales``)
+                               map coordinates), scores, float16 descriptors
 
 While a build runs, its SQLite file is in WAL mode and ``manifest.json`` still describes the
 previous index (if any); each tile is one transaction, so an interrupted build resumes where
@@ -36,8 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.tta import comparable_preprocessing
-from models.types import Features, ScaleDescriptors
+from models.types import Features
 from tiles.errors import CacheError, IncompleteCacheError, StaleCacheError
 from tiles.grid import Bounds, TileGrid, TileKey, pixel_to_map
 from tiles.lookup import SpatialIndex
@@ -62,9 +59,7 @@ class TileFeatures:
     """Stored features of one tile.
 
     ``xy`` are tile pixels (corner origin), ``map_xy`` the same points in the working CRS;
-    ``descriptors`` are float16 (use ``to_features`` for float32 ``models`` features);
-    ``scale_set`` the scale-set descriptors (``models.types.ScaleDescriptors``, float16
-    values), when the cache's model makes them.
+    ``descriptors`` are float16 (use ``to_features`` for float32 ``models`` features).
     """
 
     key: TileKey
@@ -74,35 +69,22 @@ class TileFeatures:
     scores: NDArray[np.float32]
     descriptors: NDArray[np.float16]
     valid_fraction: float
-    scale_set: ScaleDescriptors | None = None
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
 
     @property
     def nbytes(self) -> int:
-        stored = self.descriptors if self.scale_set is None else self.scale_set.values
-        places = 0 if self.scale_set is None or self.scale_set.xy is None \
-            else self.scale_set.xy.nbytes
-        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes + stored.nbytes
-                   + places)
+        return int(self.xy.nbytes + self.map_xy.nbytes + self.scores.nbytes
+                   + self.descriptors.nbytes)
 
     def to_features(self, tile_px: int) -> Features:
-        scale_set = None if self.scale_set is None else ScaleDescriptors(
-            self.scale_set.scales, self.scale_set.values.astype(np.float32), self.scale_set.xy)
         return Features(self.xy, self.scores, self.descriptors.astype(np.float32),
-                        (tile_px, tile_px), scale_set=scale_set)
+                        (tile_px, tile_px))
 
     def descriptor_blob(self) -> bytes:
-        """The stored descriptors: every scale's block when there is a scale set (its block
-        at 1 is ``descriptors``), then the set's float32 relocalised positions (S × N × 2)
-        when it has them; else ``descriptors``."""
-        if self.scale_set is None:
-            return np.ascontiguousarray(self.descriptors, np.float16).tobytes()
-        blob = np.ascontiguousarray(self.scale_set.values, np.float16).tobytes()
-        if self.scale_set.xy is not None:
-            blob += np.ascontiguousarray(self.scale_set.xy, np.float32).tobytes()
-        return blob
+        """The stored descriptors (float16)."""
+        return np.ascontiguousarray(self.descriptors, np.float16).tobytes()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,27 +97,11 @@ def make_tile_features(grid: TileGrid, key: TileKey, features: Features,
     xy = np.ascontiguousarray(features.xy, np.float32).reshape(-1, 2)
     mx, my = pixel_to_map(grid.transform(key), xy[:, 0], xy[:, 1])
     dim = features.descriptors.shape[1] if features.descriptors.ndim == 2 else 0
-    sset = features.scale_set
-    scale_set = None if sset is None else ScaleDescriptors(
-        sset.scales,
-        np.ascontiguousarray(sset.values, np.float16).reshape(len(sset.scales), -1, dim),
-        None if sset.xy is None else np.ascontiguousarray(sset.xy, np.float32).reshape(
-            len(sset.scales), -1, 2))
     return TileFeatures(
         key=key, bounds=grid.bounds(key), xy=xy, map_xy=np.stack([mx, my], axis=1),
         scores=np.ascontiguousarray(features.scores, np.float32).reshape(-1),
         descriptors=np.ascontiguousarray(features.descriptors, np.float16).reshape(-1, dim),
-        valid_fraction=float(valid_fraction), scale_set=scale_set)
-
-
-def descriptor_scales_of(preprocessing: Mapping[str, object]) -> tuple[float, ...] | None:
-    """The scale-set scales a cache's tiles carry, from its manifest's preprocessing (the
-    extractor's ``descriptor_scales``; None for plain descriptors)."""
-    extractor = preprocessing.get("extractor")
-    scales = extractor.get("descriptor_scales") if isinstance(extractor, Mapping) else None
-    if not isinstance(scales, (list, tuple)) or len(scales) < 2:
-        return None
-    return tuple(float(v) for v in scales)
+        valid_fraction=float(valid_fraction))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -183,26 +149,18 @@ CREATE TABLE IF NOT EXISTS tiles (
 """
 
 
-def _tile_from_row(row: tuple[Any, ...], dim: int,
-                   scales: tuple[float, ...] | None = None) -> TileFeatures:
+def _tile_from_row(row: tuple[Any, ...], dim: int) -> TileFeatures:
     col, r, west, south, east, north, n, vf, xy, mxy, sc, de = row
-    count = 1 if scales is None else len(scales)
-    size = count * n * dim * 2  # float16 descriptor blocks
-    places = None
-    if scales is not None and len(de) == size + count * n * 2 * 4:  # + relocalised positions
-        places = np.frombuffer(de, np.float32, offset=size).reshape(count, n, 2)
-    elif len(de) != size:
+    if len(de) != n * dim * 2:  # float16 descriptors
         raise CacheError(f"tile ({col}, {r}) holds {len(de)} descriptor bytes, the cache's "
-                         f"model makes {count} blocks of {n} × {dim}")
-    blocks = np.frombuffer(de, np.float16, count=count * n * dim).reshape(count, n, dim)
-    scale_set = None if scales is None else ScaleDescriptors(scales, blocks, places)
+                         f"model makes {n} × {dim}")
     return TileFeatures(
         key=TileKey(col, r), bounds=Bounds(west, south, east, north),
         xy=np.frombuffer(xy, np.float32).reshape(n, 2),
         map_xy=np.frombuffer(mxy, np.float64).reshape(n, 2),
         scores=np.frombuffer(sc, np.float32),
-        descriptors=blocks[0 if scales is None else scales.index(1.0)],  # a view: no copy
-        valid_fraction=vf, scale_set=scale_set)
+        descriptors=np.frombuffer(de, np.float16).reshape(n, dim),
+        valid_fraction=vf)
 
 
 class TileWriter:
@@ -353,8 +311,7 @@ class TileStore:
                                    (key.col, key.row)).fetchone()
             if row is None:
                 return None
-            tile = _tile_from_row(row, self.manifest.model.descriptor_dim,
-                                  descriptor_scales_of(self.manifest.preprocessing))
+            tile = _tile_from_row(row, self.manifest.model.descriptor_dim)
             self._remember(tile)
             return tile
 
@@ -408,10 +365,7 @@ def check_fresh(manifest: Manifest, *, model_sha256: str | None = None,
     if preprocessing is not None:
         stored = manifest.preprocessing.get("extractor")
         current = json.loads(json.dumps(dict(preprocessing), default=str))
-        # the heatmap augmentation only moves keypoints: a cache indexed with it serves
-        # frames extracted without it (models.tta)
-        if not isinstance(stored, Mapping) or (comparable_preprocessing(stored)
-                                               != comparable_preprocessing(current)):
+        if not isinstance(stored, Mapping) or dict(stored) != current:
             raise StaleCacheError(f"cache preprocessing {stored} differs from {current}")
     ref = manifest.reference
     if check_reference and ref.size_bytes is not None:

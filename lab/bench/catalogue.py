@@ -15,9 +15,7 @@ from lab.bench.methods import (
     Skipped,
     llfe_methods,
 )
-from models.multiscale import SINGLE_SCALE
 from models.registry import MODELS
-from models.tta import NO_TTA
 
 log = logging.getLogger(__name__)
 
@@ -27,10 +25,7 @@ def known_method_names() -> tuple[str, ...]:
 
 
 def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] = (),
-                  threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                  heatmap_tta: int = NO_TTA, descriptor_scales: Sequence[float] = SINGLE_SCALE,
-                  frame_descriptor_scales: Sequence[float] | None = None,
-                  ) -> tuple[list[Method], list[Skipped]]:
+                  threads: int | None = None) -> tuple[list[Method], list[Skipped]]:
     """Methods for names such as ``["llfe", "sift", "xfeat"]`` (None or "all": everything).
 
     "llfe" means every registered model plus the ``--model`` files. Peers that are not
@@ -46,8 +41,7 @@ def build_methods(requested: Sequence[str] | None, model_paths: Sequence[Path] =
     skipped: list[Skipped] = []
     llfe_names = [n for n in MODELS if n in names or "llfe" in names]
     if llfe_names or model_paths:
-        m, s = llfe_methods(llfe_names, model_paths, threads, scales, heatmap_tta,
-                            descriptor_scales, frame_descriptor_scales)
+        m, s = llfe_methods(llfe_names, model_paths, threads)
         methods += m
         skipped += s
     for n in OPENCV_METHODS:

@@ -44,10 +44,9 @@ from numpy.typing import NDArray
 
 from lab.bench import geometry as geo
 from lab.bench.datasets import STGL_WINDOW, BenchDataError, ImageSource, read_image
-from lab.bench.methods import Method, extract_frame
+from lab.bench.methods import Method
 from lab.bench.metrics import ErrorStats, haversine_m, rmse
 from models.homography import HomographyConfig, estimate_homography
-from models.match import matched_points
 from models.types import Features
 
 log = logging.getLogger(__name__)
@@ -222,9 +221,8 @@ def locate_frame(flight: Flight, k: int, frame: Features, ref: Features, method:
     t0 = time.perf_counter()
     matches = method.match(frame, ref)
     cv2.setRNGSeed(config.seed)
-    result = estimate_homography(*matched_points(frame, ref, matches,
-                                                       getattr(method, "match_config", None)),
-                                 config.homography)
+    result = estimate_homography(frame.xy[matches.index0].astype(np.float64),
+                                 ref.xy[matches.index1].astype(np.float64), config.homography)
     latency = t_extract + time.perf_counter() - t0
     h_true = geo.normalized(np.array(flight.h_map_to_ref) @ flight.frame_to_map(k))
     rect = geo.rectangle(*flight.frame_size)
@@ -271,7 +269,7 @@ def run_localization(flights: Sequence[Flight], methods: Sequence[Method],
                     # reference features are precomputed in deployment: not in the latency
                     ref = group[0].extract(reference[y:y + h, x:x + w], None, budget)
                     t0 = time.perf_counter()
-                    feats = extract_frame(group[0], img, None, budget)
+                    feats = group[0].extract(img, None, budget)
                     t_ext = time.perf_counter() - t0
                     for method in group:
                         rec = locate_frame(flight, k, feats, ref, method, config, t_ext,

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from lab.bench import geometry as geo
 from lab.bench.datasets import LoadedPair, PairSpec
-from lab.bench.methods import Method, extract_frame
+from lab.bench.methods import Method
 from lab.bench.metrics import (
     Counts,
     ErrorStats,
@@ -32,7 +32,6 @@ from lab.bench.metrics import (
     classify_positive,
 )
 from models.homography import HomographyConfig, estimate_homography
-from models.match import matched_points
 from models.refine import RefineConfig, refine_homography
 from models.types import Features
 
@@ -51,7 +50,6 @@ class MatchingConfig:
     negatives: bool = True
     homography: HomographyConfig = field(default_factory=HomographyConfig)
     refine_passes: int = 0  # warp-and-rematch passes on each accepted estimate (models.refine)
-    subpixel: bool = True  # with refine_passes: LLFE descriptor-correlation step (subpixel)
 
 
 @dataclass(frozen=True)
@@ -148,13 +146,11 @@ def _estimate(method: Method, frame: Features, ref: Features, config: MatchingCo
     t0 = time.perf_counter()
     matches = method.match(frame, ref)
     cv2.setRNGSeed(config.seed)
-    result = estimate_homography(*matched_points(frame, ref, matches,
-                                                       getattr(method, "match_config", None)),
-                                 config.homography)
+    result = estimate_homography(frame.xy[matches.index0].astype(np.float64),
+                                 ref.xy[matches.index1].astype(np.float64), config.homography)
     if config.refine_passes > 0 and result.ok:
-        extract = getattr(method, "extract_dense", None) if config.subpixel else None
         second = refine_homography(
-            lambda img, valid: (extract or method.extract)(img, valid, budget), sample.image,
+            lambda img, valid: method.extract(img, valid, budget), sample.image,
             ref, result,
             homography_config=config.homography,
             config=RefineConfig(passes=config.refine_passes), valid=sample.valid)
@@ -223,7 +219,7 @@ def run_matching(pairs: Sequence[LoadedPair], methods: Sequence[Method],
 
             for s in samples:
                 t0 = time.perf_counter()
-                frame = extract_frame(extractor, s.image, s.valid, budget)
+                frame = extractor.extract(s.image, s.valid, budget)
                 t_ext = time.perf_counter() - t0
                 ref = ref_features(s.pair_id)
                 partner = partners.get(s.pair_id)

@@ -29,16 +29,9 @@ from numpy.typing import NDArray
 from models.errors import ModelError
 from models.keypoints import keep_valid as on_valid
 from models.match import MatchConfig, Matches, match_features
-from models.multiscale import (
-    DESCRIPTOR_SCALE_PRESETS,
-    SINGLE_SCALE,
-    check_frame_scales,
-    scales_label,
-)
 from models.preprocess import normalize
 from models.registry import MODELS
 from models.runtime import LLFEModel, load_model
-from models.tta import NO_TTA
 from models.types import Features
 
 log = logging.getLogger(__name__)
@@ -108,10 +101,8 @@ class SharedMatcher:
 
 def with_ratios(methods: Sequence[Method], configs: Sequence[MatchConfig]) -> list[Method]:
     """Methods using the shared matcher, once per matcher config (same extractor, so the
-    features are computed once); with several configs the names get `` r=<ratio>`` (and
-    `` dup=<px>`` when some config has a ``duplicate_radius_px``). Methods with their own matcher
-    (LightGlue) are kept once."""
-    spatial = any(c.duplicate_radius_px > 0 for c in configs)
+    features are computed once); with several configs the names get `` r=<ratio>``. Methods
+    with their own matcher (LightGlue) are kept once."""
     out: list[Method] = []
     for m in methods:
         if not isinstance(m, SharedMatcher):
@@ -123,8 +114,6 @@ def with_ratios(methods: Sequence[Method], configs: Sequence[MatchConfig]) -> li
             clone.extractor = getattr(m, "extractor", m.name)  # type: ignore[attr-defined]
             if len(configs) > 1:
                 clone.name = f"{m.name} r={config.ratio:g}"
-                if spatial:
-                    clone.name += f" dup={config.duplicate_radius_px:g}"
             out.append(clone)
     return out
 
@@ -181,63 +170,23 @@ class OpenCVMethod(SharedMatcher):
 class LLFEMethod(SharedMatcher):
     family = "irfix"
 
-    def __init__(self, name: str, model: LLFEModel, frame_model: LLFEModel | None = None,
-                 ) -> None:
+    def __init__(self, name: str, model: LLFEModel) -> None:
         self.name = name
         self.model = model
-        self.frame_model = frame_model or model  # frames may be described at fewer scales
 
     def extract(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
                 max_keypoints: int) -> Features:
         return self.model.extract(image, valid=valid, max_keypoints=max_keypoints)
 
-    def extract_frame(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
-                      max_keypoints: int) -> Features:
-        """A frame's (query's) features: ``extract`` with ``frame_model``."""
-        return self.frame_model.extract(image, valid=valid, max_keypoints=max_keypoints)
-
-    def extract_dense(self, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
-                      max_keypoints: int) -> Features:
-        """``extract`` keeping the dense map, for the refinement's subpixel step."""
-        return self.model.extract(image, valid=valid, max_keypoints=max_keypoints,
-                                  keep_dense=True)
-
-
-def extract_frame(method: Method, image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
-                  max_keypoints: int) -> Features:
-    """A frame's features: the method's ``extract_frame`` when it describes frames apart from
-    references (LLFE with frame descriptor scales), else its ``extract``."""
-    own = getattr(method, "extract_frame", None)
-    return (own or method.extract)(image, valid, max_keypoints)
-
 
 def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
-                 threads: int | None = None, scales: Sequence[float] = SINGLE_SCALE,
-                 heatmap_tta: int = NO_TTA,
-                 descriptor_scales: Sequence[float] = SINGLE_SCALE,
-                 frame_descriptor_scales: Sequence[float] | None = None,
-                 ) -> tuple[list[Method], list[Skipped]]:
-    """Registered models whose weights exist and load, plus extra ONNX files; with
-    multi-scale ``scales`` (``models.multiscale``) their names end in ``@<scales>``, with
-    ``heatmap_tta`` (``models.tta``) in ``+tta<n>``, with scale-set ``descriptor_scales`` in
-    ``+desc-<scales>``, and with frames described at a subset ``frame_descriptor_scales`` of
-    them (the references at all) in ``+frame-<scales>``; ``ValueError`` when not a subset."""
+                 threads: int | None = None) -> tuple[list[Method], list[Skipped]]:
+    """Registered models whose weights exist and load, plus extra ONNX files."""
     methods: list[Method] = []
     skipped: list[Skipped] = []
-    tag = "" if tuple(scales) == SINGLE_SCALE else f"@{scales_label(scales)}"
-    tag += "" if heatmap_tta == NO_TTA else f"+tta{heatmap_tta}"
-    if tuple(descriptor_scales) != SINGLE_SCALE:
-        tag += f"+desc-{scales_label(descriptor_scales, DESCRIPTOR_SCALE_PRESETS)}"
-    frames = None if frame_descriptor_scales is None else check_frame_scales(
-        frame_descriptor_scales, descriptor_scales)
-    if frames is not None and frames != tuple(descriptor_scales):
-        tag += f"+frame-{scales_label(frames, DESCRIPTOR_SCALE_PRESETS)}"
 
     def load(label: str, what: str) -> LLFEMethod:
-        model = load_model(what, threads=threads, scales=scales, heatmap_tta=heatmap_tta,
-                           descriptor_scales=descriptor_scales)
-        return LLFEMethod(label, model, None if frames is None
-                          else model.with_descriptor_scales(frames))
+        return LLFEMethod(label, load_model(what, threads=threads))
 
     for name in names:
         spec = MODELS[name]
@@ -245,12 +194,12 @@ def llfe_methods(names: Sequence[str], model_paths: Sequence[Path],
             skipped.append(Skipped(name, f"weights file {spec.path} does not exist"))
             continue
         try:
-            methods.append(load(name + tag, name))
+            methods.append(load(name, name))
         except ModelError as exc:
             skipped.append(Skipped(name, f"cannot load: {exc}"))
     used = {m.name for m in methods}
     for path in model_paths:
-        label = f"llfe:{path.stem}{tag}"
+        label = f"llfe:{path.stem}"
         while label in used:
             label += "'"
         try:

@@ -21,13 +21,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from service.commands import (
-    add_descriptor_scales,
-    add_extract_scales,
-    add_frame_descriptor_scales,
-    add_heatmap_tta,
-)
-
 log = logging.getLogger("irfix.bench")
 
 DEFAULT_OUT = Path("runs") / "bench"
@@ -53,17 +46,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="ratio test(s) of the shared matcher (default: models.match.MatchConfig, "
                         "0.95; 1 disables it). Several values run each method once per value "
                         "on the same features (names get ' r=R')")
-    p.add_argument("--duplicate-radius", type=float, nargs="+", default=None, metavar="PX",
-                   help="the shared matcher treats keypoints closer than PX as one place in "
-                        "its ratio test and mutual check (models.match; 0: off); several "
-                        "values run each method once per value (names get ' dup=PX')")
     p.add_argument("--min-inliers", type=int, default=None,
                    help="RANSAC acceptance (default: models.homography.HomographyConfig, 15)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_extract_scales(p)  # LLFE methods only; their names get an @<scales> suffix
-    add_heatmap_tta(p)  # LLFE methods only; their names get a +tta<n> suffix
-    add_descriptor_scales(p)  # LLFE methods only; their names get a +desc-<scales> suffix
-    add_frame_descriptor_scales(p, what="LLFE methods, names get +frame-<scales>: ")
 
 
 def _matching_flags(p: argparse.ArgumentParser) -> None:
@@ -76,12 +61,6 @@ def _matching_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine-passes", type=int, default=0, metavar="N",
                    help="warp-and-rematch passes on every accepted homography (models.refine; "
                         "the service runs 1); default 0, the paper's protocol")
-    p.add_argument("--subpixel", dest="subpixel", action="store_true",
-                   help="with --refine-passes: the descriptor-correlation subpixel step for the "
-                        "LLFE methods (models.subpixel; off by default, as in the service)")
-    p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
-                   help="without it (the default)")
-    p.set_defaults(subpixel=False)
 
 
 def _data_flags(p: argparse.ArgumentParser) -> None:
@@ -129,9 +108,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _setup(args: argparse.Namespace, methods: Sequence[Any], homography: Any) -> str:
     ratios = args.ratio if args.ratio is not None else [0.95]
     ratio_text = " / ".join("no ratio test" if r >= 1 else f"ratio {r:g}" for r in ratios)
-    if args.duplicate_radius:
-        ratio_text += (", keypoints within " + " / ".join(f"{r:g}" for r in args.duplicate_radius)
-                       + " px as one place")
     lg = [m.name for m in methods if getattr(m, "lightglue", None) is not None]
     extra = f" ({', '.join(lg)}: LightGlue instead)" if lg else ""
     return (f"Matcher: mutual NN on cosine, {ratio_text}{extra}; RANSAC: USAC MAGSAC++ "
@@ -250,7 +226,7 @@ def _run_matching(args: argparse.Namespace, methods: list[Any], skipped: list[An
     config = MatchingConfig(viewpoints=tuple(args.viewpoints), budgets=tuple(args.keypoints),
                             seed=args.seed, fov_deg=args.fov,
                             negatives=not args.no_negatives, homography=_homography(args),
-                            refine_passes=args.refine_passes, subpixel=args.subpixel)
+                            refine_passes=args.refine_passes)
     total = len(methods) * len(config.budgets) * len(pairs) * len(config.viewpoints)
     step, close = _progress(total, args.no_progress)
     try:
@@ -357,23 +333,17 @@ def run(args: argparse.Namespace) -> int:
         elif not args.data.is_dir():
             return _err(f"data folder not found: {args.data}")
         try:
-            methods, skipped = build_methods(args.methods, args.model, args.threads,
-                                             args.extract_scales, args.heatmap_tta,
-                                             args.descriptor_scales,
-                                             args.frame_descriptor_scales)
+            methods, skipped = build_methods(args.methods, args.model, args.threads)
         except ValueError as exc:
             return _err(str(exc))
         if not methods:
             return _err("no method can run: " + "; ".join(f"{s.name}: {s.reason}"
                                                           for s in skipped))
-        if args.ratio is not None or args.duplicate_radius is not None:
+        if args.ratio is not None:
             from lab.bench.methods import with_ratios
             from models.match import MatchConfig
 
-            methods = with_ratios(methods, [
-                MatchConfig(ratio=float(r), duplicate_radius_px=float(rr))
-                for r in (args.ratio or [MatchConfig.ratio])
-                for rr in (args.duplicate_radius or [MatchConfig.duplicate_radius_px])])
+            methods = with_ratios(methods, [MatchConfig(ratio=float(r)) for r in args.ratio])
         log.warning("methods: %s", ", ".join(m.name for m in methods))
         if args.bench_command in ("matching", "custom", "all"):
             rc = _run_matching(args, methods, skipped, pairset, title, out_dir)

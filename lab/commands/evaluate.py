@@ -17,13 +17,10 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from models.multiscale import DESCRIPTOR_SCALE_PRESETS, SINGLE_SCALE, scales_label
 from models.registry import MODELS
-from models.tta import TTA_CHOICES
-from service.commands import descriptor_scales_arg, scales_arg
 
 if TYPE_CHECKING:
-    from lab.training.evaluate import MaskedExtractor, Method, SearchRow
+    from lab.training.evaluate import Method, SearchRow
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -61,14 +58,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--refine", action="store_true",
                    help="also score each row's winner after the warp-and-rematch refinement "
                         "(models.refine), for the trained models and SIFT alike")
-    p.add_argument("--subpixel", action="store_true",
-                   help="with --refine, also score each trained model's refinement rows with "
-                        "the subpixel step (models.subpixel: matched points moved to their "
-                        "dense descriptor correlation peak)")
-    p.add_argument("--subpixel-sweep", action="store_true",
-                   help="with --refine, also score the plain refinement row under a grid of "
-                        "subpixel settings (radius, temperature), for choosing them on "
-                        "--split validation")
     p.add_argument("--split", choices=("holdout", "validation"), default="holdout",
                    help="holdout: the held-out cities, SRIF pairs and GeoTIFFs (default); "
                         "validation: pairs from the training NAIP cities, for choosing "
@@ -87,33 +76,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "descriptor's part of what tilt costs each method; for the repeatable "
                         "ones, how often the descriptor's nearest neighbour is right and how "
                         "similar it stays to its true partner")
-    p.add_argument("--extract-scales", nargs="+", type=scales_arg, default=[],
-                   metavar="SCALES",
-                   help="also score each trained model with multi-scale extraction "
-                        "(models.multiscale): a preset (single, multi, fine) or comma-separated "
-                        "factors such as 1.41,1,0.71; one row per value")
-    p.add_argument("--reference-scales", nargs="+", type=scales_arg, default=[],
-                   metavar="SCALES",
-                   help="also score each trained model with the second image of every pair "
-                        "(the reference, which the service indexes offline) extracted at these "
-                        "scales with twice the keypoints, and the first (the frame) at one "
-                        "scale; one row per value, e.g. 1.41,1,0.71")
-    p.add_argument("--descriptor-scales", nargs="+", type=descriptor_scales_arg, default=[],
-                   metavar="SCALES",
-                   help="also score each trained model with scale-set descriptors (every "
-                        "keypoint described on resized copies, matched by its best pair at "
-                        "neighbouring scales; models.multiscale): a preset (set3 = "
-                        "0.71,1,1.41) or factors including 1; three rows per value: both "
-                        "images so described, the first (the frame) only, the second (the "
-                        "reference) only; with --refine also the first and the third refined"),
-    p.add_argument("--heatmap-tta", nargs="+", type=int, choices=TTA_CHOICES[1:], default=[],
-                   metavar="N",
-                   help="also score each trained model with its heatmap averaged over N "
-                        "flipped/transposed copies (models.tta), at single scale and at every "
-                        "--extract-scales value; one row per combination")
-    p.add_argument("--duplicate-radius", type=float, default=0.0, metavar="PX",
-                   help="every row's matcher treats keypoints closer than PX as one place in "
-                        "its ratio test and mutual check (models.match; default 0: off)")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -126,9 +88,8 @@ def _methods(args: argparse.Namespace, tmp: Path,
 
     from lab.training.evaluate import (
         SearchRow,
-        TwoSided,
         onnx_extractor,
-        onnx_masked_extractors,
+        onnx_masked_extractor,
         sift_extractor,
         sift_masked_extractor,
         unmasked,
@@ -145,76 +106,24 @@ def _methods(args: argparse.Namespace, tmp: Path,
         if not path.is_file():
             print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
-        masked, dense = onnx_masked_extractors(path, args.max_keypoints)
-        plain = methods[name] = unmasked(masked)
-        for scales in args.extract_scales:
-            row_name = f"{name} scales {scales_label(scales)}"
-            multi = onnx_masked_extractors(path, args.max_keypoints, scales)[0]
-            methods[row_name] = unmasked(multi)
-            if args.refine:  # multi-scale features keep no dense map: no subpixel row
-                rotation[f"{row_name} + refinement"] = SearchRow(row_name, multi, (0.0,),
-                                                                 refine=True)
-        for scales in args.reference_scales:
-            second = onnx_masked_extractors(path, 2 * args.max_keypoints, scales)[0]
-            methods[f"{name} reference {scales_label(scales)}"] = TwoSided(plain,
-                                                                           unmasked(second))
-        for described in args.descriptor_scales:
-            row_name = f"{name} descriptors {scales_label(described, DESCRIPTOR_SCALE_PRESETS)}"
-            sets_masked = onnx_masked_extractors(path, args.max_keypoints,
-                                                 descriptor_scales=described)[0]
-            sets = unmasked(sets_masked)
-            methods[row_name] = sets
-            methods[f"{row_name}, frame only"] = TwoSided(sets, plain)
-            methods[f"{row_name}, reference only"] = TwoSided(plain, sets)
-            if args.refine:  # the service's pipeline on either side's choice of descriptors
-                rotation[f"{row_name} + refinement"] = SearchRow(row_name, sets_masked, (0.0,),
-                                                                 refine=True)
-                rotation[f"{row_name}, reference only + refinement"] = SearchRow(
-                    f"{row_name}, reference only", masked, (0.0,), refine=True)
-        for scales in [SINGLE_SCALE, *args.extract_scales]:
-            for tta in args.heatmap_tta:
-                label = "" if scales == SINGLE_SCALE else f" scales {scales_label(scales)}"
-                methods[f"{name}{label} tta {tta}"] = unmasked(
-                    onnx_masked_extractors(path, args.max_keypoints, scales, tta)[0])
+        masked = onnx_masked_extractor(path, args.max_keypoints)
+        methods[name] = unmasked(masked)
         rows = {"": SearchRow(name, masked, (0.0,))}
         if args.rotation_search:
             rows[" + rotation search"] = SearchRow(name, masked)
         if args.scale_search:
             rows[" + rotation/scale search"] = SearchRow(name, masked, scales=SCALES_SQRT2)
         rotation.update(_with_refinement(name, rows, args.refine))
-        if args.refine and args.subpixel:
-            rotation.update({f"{name}{suffix} + refinement + subpixel": dataclasses.replace(
-                row, refine=True, refine_extract=dense) for suffix, row in rows.items()})
-        if args.refine and args.subpixel_sweep:
-            rotation.update(_subpixel_grid(name, rows[""], dense))
     for net_name in sorted(CONFIGS):  # every architecture, for accuracy and timing
         torch.manual_seed(0)
         rand = export_onnx(build(net_name).eval(), tmp / f"{net_name}-random.onnx",
                            check_shapes=((64, 64),))
         methods[f"{net_name} (random init)"] = onnx_extractor(rand.path, args.max_keypoints)
-    sift = methods["sift"] = sift_extractor(args.max_keypoints)
-    if args.reference_scales:  # the same keypoint budgets for SIFT (its own scale space)
-        methods["sift reference 2× keypoints"] = TwoSided(
-            sift, sift_extractor(2 * args.max_keypoints))
+    methods["sift"] = sift_extractor(args.max_keypoints)
     if args.refine:
         rotation["sift + refinement"] = SearchRow(
             "sift", sift_masked_extractor(args.max_keypoints), (0.0,), refine=True)
     return methods, rotation
-
-
-def _subpixel_grid(name: str, row: SearchRow, dense: MaskedExtractor) -> dict[str, SearchRow]:
-    """Refinement rows of ``row`` under a grid of subpixel settings (``--subpixel-sweep``)."""
-    from models.refine import RefineConfig
-    from models.subpixel import SubpixelConfig
-
-    out = {}
-    for radius in (1.5, 2.0, 3.0):
-        for temperature in (0.01, 0.02, 0.05):
-            cfg = RefineConfig(subpixel=SubpixelConfig(radius_px=radius,
-                                                       temperature=temperature))
-            out[f"{name} + refinement + subpixel r{radius:g} t{temperature:g}"] = \
-                dataclasses.replace(row, refine=True, refine_extract=dense, refine_config=cfg)
-    return out
 
 
 def _with_refinement(name: str, rows: dict[str, SearchRow], refine: bool,
@@ -283,11 +192,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"irfix evaluate: error: --compare-to {args.compare_to!r} is not a row; the "
                   f"rows are {sorted([*methods, *rotation])}", file=sys.stderr)
             return 2
-        from models.match import MatchConfig
-
         scored = score_all(args.data, methods, args.pairs, rotation_methods=rotation,
                            stretch_threshold=args.stretch_split, split=args.split,
-                           match_config=MatchConfig(duplicate_radius_px=args.duplicate_radius),
                            draws=args.draws, first_draw=args.first_draw, suites=args.suites)
         results = summarise_all(scored)
         versus = compare(scored, args.compare_to)

@@ -1,8 +1,7 @@
 """Benchmark of ``POST /localize`` over real HTTP (numbers for docs/BENCHMARKS.md).
 
     python -m lab.drivers.benchmark [--model llfe-fast-fr|llfe-fast|X.onnx] [--requests 20]
-        [--reference ../shared/data/geotiff/rasterio/cogeo.tif] [--extract-scales multi]
-        [--heatmap-tta N] [--index-heatmap-tta N] [--descriptor-scales set3]
+        [--reference ../shared/data/geotiff/rasterio/cogeo.tif]
 
 Indexes the reference (512 px tiles, 64 px overlap: a 1024² raster is a 3×3 grid) once with
 the LLFE model and once with SIFT, serves each with uvicorn on loopback, and sends a
@@ -21,23 +20,14 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from models.multiscale import SINGLE_SCALE
 from models.registry import DEFAULT_MODEL
-from models.tta import NO_TTA
 from service.api import create_app
-from service.commands import (
-    add_descriptor_scales,
-    add_extract_scales,
-    add_frame_descriptor_scales,
-    add_heatmap_tta,
-)
 from service.settings import Settings
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import map_to_lonlat, parse_crs
@@ -62,18 +52,13 @@ def _serve(app: Any) -> tuple[Any, threading.Thread, socket.socket, str]:
 
 
 def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: bool,
-          work: Path, index_extractor: FeatureExtractor | None = None,
-          frame_scales: tuple[Sequence[float], Sequence[float]] | None = None,
-          ) -> dict[str, Any]:
-    """Latency of ``extractor``'s frames against a cache built by ``index_extractor``
-    (default: the same extractor); ``frame_scales`` = (the extractor's descriptor scales, the
-    frames' subset of them) sets ``IRFIX_FRAME_DESCRIPTOR_SCALES``."""
+          work: Path) -> dict[str, Any]:
+    """Latency of ``extractor``'s frames against a cache built by the same extractor."""
     import httpx
 
     cache = work / f"cache-{extractor.name}"
     t0 = time.perf_counter()
-    report = build_index(reference, cache, index_extractor or extractor,
-                         IndexSettings(tile_px=512, overlap_px=64))
+    report = build_index(reference, cache, extractor, IndexSettings(tile_px=512, overlap_px=64))
     index_s = time.perf_counter() - t0
     grid = report.manifest.grid
     f = grid.frame
@@ -89,10 +74,7 @@ def bench(extractor: FeatureExtractor, reference: Path, requests: int, heading: 
     form = {"lat": str(lat), "lon": str(lon), "prior_sigma_m": "30"}
     if heading:
         form["heading_deg"] = "0"
-    scales: dict[str, Any] = {} if frame_scales is None else {
-        "descriptor_scales": ",".join(map(str, frame_scales[0])),
-        "frame_descriptor_scales": ",".join(map(str, frame_scales[1]))}
-    settings = Settings(caches=(cache,), db=work / f"db-{extractor.name}.sqlite", **scales)
+    settings = Settings(caches=(cache,), db=work / f"db-{extractor.name}.sqlite")
     server, thread, sock, url = _serve(create_app(settings, extractor=extractor))
     latencies, stages, statuses, tiles = [], [], [], 0
     try:
@@ -136,30 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=20)
     p.add_argument("--no-heading", action="store_true",
                    help="omit heading_deg: the engine tries up to 8 rotations")
-    add_extract_scales(p)  # the model's (index and frames); SIFT always runs as it is
-    add_heatmap_tta(p, what="the model's frames: ")
-    add_heatmap_tta(p, flag="--index-heatmap-tta", what="the model's tiles: ")
-    add_descriptor_scales(p)  # the model's (index and frames)
-    add_frame_descriptor_scales(p, what="the model: ")
     args = p.parse_args(argv)
     if not args.reference.exists():
         print(f"reference not found: {args.reference}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
-        runs = ((args.model, args.extract_scales, args.heatmap_tta, args.index_heatmap_tta,
-                 args.descriptor_scales, args.frame_descriptor_scales),
-                ("sift", SINGLE_SCALE, NO_TTA, NO_TTA, SINGLE_SCALE, None))
-        for name, scales, tta, index_tta, described, frames in runs:
-            index = None if index_tta == tta else load_extractor(
-                name, scales=scales, heatmap_tta=index_tta, descriptor_scales=described)
-            out = bench(load_extractor(name, scales=scales, heatmap_tta=tta,
-                                       descriptor_scales=described), args.reference,
-                        args.requests, not args.no_heading, Path(tmp), index,
-                        None if frames is None else (described, frames))
-            print(json.dumps({**out, "extract_scales": list(scales), "heatmap_tta": tta,
-                              "index_heatmap_tta": index_tta, "descriptor_scales": list(described),
-                              "frame_descriptor_scales": list(frames or described)}),
-                  flush=True)
+        for name in (args.model, "sift"):
+            out = bench(load_extractor(name), args.reference, args.requests,
+                        not args.no_heading, Path(tmp))
+            print(json.dumps(out), flush=True)
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Feature evidence for the model card (issue 2): MMA and homography accuracy on held-out real
+"""Feature evidence for the model card: MMA and homography accuracy on held-out real
 aerial crops under known random homographies, for the trained model, the same network at
 random initialisation and OpenCV SIFT — in one run, through the same matcher and RANSAC —
 plus extraction time of a 640×512 frame, torch vs onnxruntime.
@@ -30,12 +30,10 @@ from lab.training.data import (
     read_naip,
 )
 from models.homography import HomographyConfig, estimate_homography, jacobian
-from models.match import MatchConfig, match_features, matched_points, similarity_matrix
-from models.multiscale import SINGLE_SCALE
+from models.match import MatchConfig, match_features
 from models.preprocess import normalize, to_grey
-from models.refine import RefineConfig, refine_homography
+from models.refine import refine_homography
 from models.rotation import ROTATIONS_45, rotate_image, rotation_search
-from models.tta import NO_TTA
 from models.types import Features
 from tiles.extract import erode_mask
 
@@ -62,17 +60,13 @@ class PairResult:
 class SearchRow:
     """A hypothesis-search row: the plain method whose second-image features it reuses, a
     masked extractor for the first image, the hypotheses (scales × rotations), and whether
-    the winner goes through the warp-and-rematch refinement (``models.refine``), with
-    ``refine_extract`` (default: ``extract``; one that keeps ``Features.dense`` turns on the
-    subpixel step) and ``refine_config``."""
+    the winner goes through the warp-and-rematch refinement (``models.refine``)."""
 
     base: str
     extract: MaskedExtractor
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales: tuple[float, ...] = (1.0,)
     refine: bool = False
-    refine_extract: MaskedExtractor | None = None
-    refine_config: RefineConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -207,15 +201,14 @@ def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[n
 def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
                hconfig: HomographyConfig, match_config: MatchConfig | None = None) -> PairResult:
     m = match_features(f1, f2, match_config)
-    return score_matches(*matched_points(f1, f2, m, match_config), H, size, hconfig)
+    return score_matches(f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64),
+                         H, size, hconfig)
 
 
 def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
                           H: NDArray[np.float64], size: int, hconfig: HomographyConfig,
                           rotations_deg: tuple[float, ...] = ROTATIONS_45,
                           scales: tuple[float, ...] = (1.0,), refine: bool = False,
-                          refine_extract: MaskedExtractor | None = None,
-                          refine_config: RefineConfig | None = None,
                           match_config: MatchConfig | None = None) -> PairResult:
     """``score_pair`` with the first image matched under every hypothesis (scales ×
     rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
@@ -223,11 +216,11 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
     best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
                            scales=scales, match_config=match_config)
     m = best.matches
-    p1, p2 = matched_points(best.features, f2, m, match_config)
+    p1 = best.features.xy[m.index0].astype(np.float64)
+    p2 = f2.xy[m.index1].astype(np.float64)
     if refine and best.homography.ok:
-        second = refine_homography(refine_extract or extract, img1, f2, best.homography,
-                                   homography_config=hconfig, config=refine_config,
-                                   match_config=match_config)
+        second = refine_homography(extract, img1, f2, best.homography,
+                                   homography_config=hconfig, match_config=match_config)
         if second.accepted:
             p1, p2 = second.points0, second.points1
     return score_matches(p1, p2, H, size, hconfig)
@@ -267,29 +260,14 @@ def onnx_extractor(path: Path, max_keypoints: int) -> Extractor:
 
 def onnx_masked_extractor(path: Path, max_keypoints: int) -> MaskedExtractor:
     """LLFE on onnxruntime; the mask keeps keypoints off a rotated canvas' empty corners."""
-    return onnx_masked_extractors(path, max_keypoints)[0]
-
-
-def onnx_masked_extractors(path: Path, max_keypoints: int,
-                           scales: Sequence[float] = SINGLE_SCALE, heatmap_tta: int = NO_TTA,
-                           descriptor_scales: Sequence[float] = SINGLE_SCALE,
-                           ) -> tuple[MaskedExtractor, MaskedExtractor]:
-    """``onnx_masked_extractor`` and the same model keeping its dense map
-    (``Features.dense``, for the subpixel step of the refinement), sharing one session;
-    ``scales`` and ``descriptor_scales`` as in ``models.multiscale``, ``heatmap_tta`` as in
-    ``models.tta``."""
     from models.runtime import load_model
 
-    model = load_model(str(path), scales=scales, heatmap_tta=heatmap_tta,
-                       descriptor_scales=descriptor_scales)
+    model = load_model(str(path))
 
-    def plain(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
+    def run(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=max_keypoints)
 
-    def dense(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
-        return model.extract(img, valid=valid, max_keypoints=max_keypoints, keep_dense=True)
-
-    return plain, dense
+    return run
 
 
 def summarise(results: list[PairResult]) -> dict[str, float]:
@@ -340,8 +318,7 @@ def score_all(data_root: Path, methods: dict[str, Method], n_per_suite: int,
         for name, row in (rotation_methods or {}).items():
             rows[name] = score_rotation_search(row.extract, pair.img1, second[row.base], pair.H,
                                                size, hconfig, row.rotations_deg, row.scales,
-                                               row.refine, row.refine_extract,
-                                               row.refine_config, match_config)
+                                               row.refine, match_config)
         for suite in names:
             for name, result in rows.items():
                 per.setdefault(suite, {}).setdefault(name, []).append(result)
@@ -449,13 +426,13 @@ def _descriptor_neighbours(f1: Features, f2: Features, proj: NDArray[np.float64]
     """For each keypoint of ``f1`` (true positions ``proj`` in the second image): the distance
     to the nearest detection of ``f2`` (inf when there is none), whether its descriptor's
     nearest neighbour in ``f2`` lies within ``MATCH_PX`` of ``proj``, and its cosine
-    similarity to the nearest detection's descriptor (their best pair of descriptions when
-    the features have scale sets)."""
+    similarity to the nearest detection's descriptor."""
     n = len(f1)
     if len(f2) == 0:
         return np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, np.float32)
     dist = np.linalg.norm(proj[:, None] - f2.xy[None].astype(np.float64), axis=2)
-    sim = similarity_matrix(f1, f2)  # the best pair of descriptions for scale sets
+    sim = np.asarray(f1.descriptors.astype(np.float32, copy=False)
+                     @ f2.descriptors.astype(np.float32, copy=False).T, np.float32)
     rows = np.arange(n)
     return (dist.min(axis=1), dist[rows, sim.argmax(axis=1)] <= MATCH_PX,
             sim[rows, dist.argmin(axis=1)])

@@ -23,14 +23,14 @@ What we implemented, and why (the paper's equations are loose in places):
   (distractors, at most ``max_distractors``). Similarities are ranked with a differentiable
   histogram (triangular bins on [−1, 1], as in Revaud et al., ICCV 2019) and the loss is
   1 − AP (eq. 9), averaged over queries.
-* ``reprojection_loss`` (not in the paper; added in session 7, off unless a weight is given):
+* ``reprojection_loss`` (not in the paper; off unless a weight is given):
   eq. 3 compares heatmap *patches*, which a peak 1–2 px off still satisfies, so nothing in
   eq. 3–9 asks for keypoints that land on the same ground point to the pixel. This term
   mirrors inference (``models.keypoints``): NMS peaks of S (no gradient through the choice),
   the eq. 2 softargmax over the same window, their true position in I' (bilinear in
   ``corr``), the softargmax of S' over the window at that position; the loss is the mean
   distance between the two, in px. Gradients reach both heatmaps through the softargmax.
-* ``peak_reprojection_loss`` (not in the paper; session 10, trains ``llfe-fast-fr``'s
+* ``peak_reprojection_loss`` (not in the paper; trains ``llfe-fast-fr``'s
   full-resolution detector head): ``reprojection_loss`` takes the softargmax of S' around
   the carried point wherever S' peaks, so a heatmap blurred there scores well although
   inference would not detect that point at all. Matching compares two *independent*

@@ -1,4 +1,4 @@
-"""The shipping rule, as a command: does a candidate model replace the default?
+"""The replacement rule, as a command: does a candidate model replace the default?
 
     python -m lab.training.ship --evaluate held.json --bench matching.json \\
         --candidate runs/x/model.onnx [--default llfe-fast-fr] [--margin 0.01]
@@ -6,7 +6,7 @@
 ``--evaluate`` is the ``--json`` output of ``irfix evaluate`` on the held-out split with both
 models in one run; ``--bench`` one or more ``matching.json`` of ``irfix bench matching`` (test
 split) holding both models and SIFT (the benchmark is deterministic, so runs combine).
-The rule, fixed in session 4 and applied by hand since:
+The rule:
 
 1. **held-out features**: the mean MMA@3 over ``SUITES`` (NAIP RGB↔RGB, RGB↔NIR, GeoTIFF) is
    at least the default's plus ``margin``;
@@ -15,8 +15,7 @@ The rule, fixed in session 4 and applied by hand since:
 
 It also prints, without deciding on them, what MMA@3 does not see: H acc@3 and the median
 corner error per suite, and the suites where the candidate's H acc@3 is lower than the
-default's. Sessions 10–11 showed MMA moving against homography quality (the subpixel step,
-a longer-trained head); whether the rule should weigh it is the planner's call.
+default's: MMA can move against homography quality, and the rule does not weigh them.
 Exit status 0: ship; 1: do not ship; 2: bad input.
 """
 

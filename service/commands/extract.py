@@ -7,28 +7,21 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from models.errors import ModelError
 from models.registry import DEFAULT_MODEL
-from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from service.imageio import ImageReadError, read_image
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("extract", help="extract LLFE features of an image to .npz")
     p.add_argument("image", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="output .npz (x, y, scores, "
-                   "descriptors; with --descriptor-scales also descriptor_scales and "
-                   "scale_descriptors, shape S × N × D, and scale_xy, S × N × 2: each keypoint "
-                   "relocalised on each copy's heatmap)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output .npz (x, y, scores, descriptors, image_size, model, model_sha256)")
     p.add_argument("--max-keypoints", type=int, default=2048)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
-    add_extract_scales(p)
-    add_heatmap_tta(p)
-    add_descriptor_scales(p)
     p.set_defaults(handler=run)
 
 
@@ -40,9 +33,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         image = read_image(args.image)
-        model = load_model(args.model, scales=args.extract_scales,
-                           heatmap_tta=args.heatmap_tta,
-                           descriptor_scales=args.descriptor_scales)
+        model = load_model(args.model)
         t0 = time.perf_counter()
         feats = model.extract(image, max_keypoints=args.max_keypoints)
         elapsed = (time.perf_counter() - t0) * 1000
@@ -51,15 +42,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     tmp = args.out.with_name(args.out.name + ".tmp.npz")
     try:
-        extra: dict[str, Any] = {} if feats.scale_set is None else {
-            "descriptor_scales": np.array(feats.scale_set.scales),
-            "scale_descriptors": feats.scale_set.values,  # (S, N, D)
-            "scale_xy": feats.scale_set.xy}  # (S, N, 2) relocalised on each copy
         np.savez_compressed(tmp, x=feats.xy[:, 0], y=feats.xy[:, 1], scores=feats.scores,
                             descriptors=feats.descriptors,
                             image_size=np.array(feats.image_size), model=model.name,
-                            model_sha256=model.sha256, extract_scales=np.array(model.scales),
-                            heatmap_tta=model.heatmap_tta, **extra)
+                            model_sha256=model.sha256)
         tmp.replace(args.out)
     except OSError as exc:
         print(f"irfix extract: error: cannot write {args.out}: {exc}", file=sys.stderr)

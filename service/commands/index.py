@@ -9,17 +9,14 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
-from models.multiscale import DESCRIPTOR_SCALE_PRESETS, scales_label
 from models.registry import DEFAULT_MODEL
-from models.tta import NO_TTA, TTA_KEY
-from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from tiles.errors import TilesError
 from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
 from tiles.index import IndexProgress, IndexReport, IndexSettings, build_index
-from tiles.store import CacheInfo, describe_cache, descriptor_scales_of
+from tiles.store import CacheInfo, describe_cache
 
 log = logging.getLogger(__name__)
 
@@ -47,9 +44,6 @@ def register(subparsers: Any) -> None:
                    help="LLFE model name or .onnx path; 'sift' for the OpenCV SIFT baseline")
     p.add_argument("--max-keypoints", type=int, default=2048, metavar="N",
                    help="keypoints per tile (default 2048)")
-    add_extract_scales(p)
-    add_heatmap_tta(p)  # tiles only: the service's frames need not use it
-    add_descriptor_scales(p)  # tiles and frames alike: IRFIX_DESCRIPTOR_SCALES must agree
     p.add_argument("--checksum", action="store_true",
                    help="identify the reference by sha256 instead of path + size + mtime")
     p.set_defaults(handler=run)
@@ -68,10 +62,8 @@ def run(args: argparse.Namespace) -> int:
             extraction=ExtractionSettings(max_keypoints=args.max_keypoints),
             checksum=args.checksum)
         _check_settings(settings)
-        extractor = load_extractor(args.model, scales=args.extract_scales,
-                                   heatmap_tta=args.heatmap_tta,
-                                   descriptor_scales=args.descriptor_scales)
-        report = _build(args.reference, args.cache, extractor, settings)
+        extractor = load_extractor(args.model)
+        report = build_with_progress(args.reference, args.cache, extractor, settings)
     except TilesError as exc:
         return _fail(str(exc))
     except (ValueError, OSError) as exc:
@@ -84,8 +76,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _build(reference: str, cache: str, extractor: FeatureExtractor,
-           settings: IndexSettings) -> IndexReport:
+def build_with_progress(reference: str | Path, cache: str | Path, extractor: FeatureExtractor,
+                        settings: IndexSettings) -> IndexReport:
+    """``build_index`` with a tqdm progress bar on stderr (shown on a terminal only); also
+    what ``irfix localize`` indexes a reference with on first use."""
     from tqdm import tqdm
 
     bar: Any = None
@@ -161,38 +155,10 @@ def format_info(info: CacheInfo) -> str:
         f"{s.tiles_done} done, {s.tiles_with_features} with features",
         f"keypoints:  {s.keypoints}",
         f"size:       {_human_bytes(s.size_bytes)}",
-        f"model:      {m.model.name} sha256 {m.model.sha256}, extract scales "
-        f"{_scales(m.preprocessing)}, heatmap TTA {_tta(m.preprocessing)}, descriptor scales "
-        f"{_descriptor_scales(m.preprocessing)}",
+        f"model:      {m.model.name} sha256 {m.model.sha256}",
         f"schema:     {m.schema_version}, created {m.created_utc}",
     ]
     return "\n".join(lines)
-
-
-def _extractor_setting(preprocessing: Mapping[str, object], key: str) -> object:
-    """One setting of the extractor a cache was built with (None when not recorded)."""
-    extractor = preprocessing.get("extractor")
-    return extractor.get(key) if isinstance(extractor, Mapping) else None
-
-
-def _scales(preprocessing: Mapping[str, object]) -> str:
-    """The extraction scales a cache was built with (what IRFIX_EXTRACT_SCALES must be)."""
-    scales = _extractor_setting(preprocessing, "scales")
-    if not isinstance(scales, list):
-        return "single"
-    return scales_label([float(v) for v in scales])
-
-
-def _descriptor_scales(preprocessing: Mapping[str, object]) -> str:
-    """The scale-set descriptors of a cache (what IRFIX_DESCRIPTOR_SCALES must be)."""
-    scales = descriptor_scales_of(preprocessing)
-    return "single" if scales is None else scales_label(scales, DESCRIPTOR_SCALE_PRESETS)
-
-
-def _tta(preprocessing: Mapping[str, object]) -> int:
-    """The heatmap augmentation the tiles were extracted with (1: none; models.tta)."""
-    n = _extractor_setting(preprocessing, TTA_KEY)
-    return n if isinstance(n, int) else NO_TTA
 
 
 def _short_crs(crs: str) -> str:

@@ -16,7 +16,6 @@ from models.homography import HomographyConfig
 from models.match import MatchConfig
 from models.registry import DEFAULT_MODEL
 from models.types import Features
-from service.commands import add_descriptor_scales, add_extract_scales, add_heatmap_tta
 from service.imageio import ImageReadError, read_image
 
 
@@ -32,9 +31,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "this many px (models.homography; 0: off)")
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .onnx path")
-    add_extract_scales(p)
-    add_heatmap_tta(p)
-    add_descriptor_scales(p)
     p.add_argument("--rotation-step", type=int, default=0, metavar="DEG",
                    help="frame heading unknown: also try the frame turned by multiples of DEG "
                         "(e.g. 45; must divide 360) and keep the hypothesis with the most "
@@ -45,13 +41,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="skip the second matching pass on the frame warped onto the reference "
                         "(models.refine; on by default, as in the service)")
-    p.add_argument("--subpixel", dest="subpixel", action="store_true",
-                   help="in the refinement pass, move the matched keypoints to their "
-                        "descriptor-correlation peak (models.subpixel; off by default, as in "
-                        "the service: it helps llfe-fast, not llfe-fast-fr)")
-    p.add_argument("--no-subpixel", dest="subpixel", action="store_false",
-                   help="keep the detector's keypoint positions (the default)")
-    p.set_defaults(handler=run, subpixel=False)
+    p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,9 +68,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         reference = read_image(args.reference)
         frame = read_image(args.frame)
-        model = load_model(args.model, scales=args.extract_scales,
-                           heatmap_tta=args.heatmap_tta,
-                           descriptor_scales=args.descriptor_scales)
+        model = load_model(args.model)
     except (ImageReadError, ModelError, ValueError) as exc:
         print(f"irfix match: error: {exc}", file=sys.stderr)
         return 2
@@ -95,17 +83,8 @@ def run(args: argparse.Namespace) -> int:
                            scales=scales)
     result, n_matches = best.homography, len(best.matches)
     refined = False
-
-    plain = model.without_scale_sets()  # the warped frame already has the reference's scale
-
-    def refine_extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
-        """The refinement pass' extractor: keeps the dense map for the subpixel step."""
-        return plain.extract(img, valid=valid, max_keypoints=args.max_keypoints,
-                             keep_dense=args.subpixel)
-
     if args.refine and result.ok:
-        second = refine_homography(refine_extract, frame, f_ref, result,
-                                   MatchConfig(max_relative_scale=1.0), hconfig)
+        second = refine_homography(extract, frame, f_ref, result, MatchConfig(), hconfig)
         if second.accepted:
             result, n_matches, refined = second.homography, len(second.points0), True
     elapsed = (time.perf_counter() - t0) * 1000

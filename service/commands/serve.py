@@ -1,7 +1,6 @@
 """``irfix serve``: the HTTP localization service (FastAPI on uvicorn).
 
     irfix serve --cache DIR [--cache DIR ...] [--db irfix-service.sqlite] [--model llfe-fast]
-                [--extract-scales single|multi|fine|1.41,1]
                 [--host 127.0.0.1] [--port 8080]
     irfix serve --write-openapi openapi.yaml
 
@@ -21,9 +20,6 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from models.multiscale import scales_label
-from service.commands import add_extract_scales, add_heatmap_tta
-
 log = logging.getLogger(__name__)
 PROG = "irfix serve"
 
@@ -40,8 +36,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
     p.add_argument("--max-upload-mb", type=float, help="largest single frame upload (MiB)")
-    add_extract_scales(p, default=None)  # None: IRFIX_EXTRACT_SCALES or single
-    add_heatmap_tta(p, default=None)  # frames only; None: IRFIX_HEATMAP_TTA or 1
     p.add_argument("--write-openapi", type=Path, metavar="FILE",
                    help="write the OpenAPI spec as YAML and exit")
     p.set_defaults(handler=run)
@@ -68,10 +62,6 @@ def run(args: argparse.Namespace) -> int:
         overrides["model"] = args.model
     if args.threads is not None:
         overrides["threads"] = args.threads
-    if args.extract_scales is not None:
-        overrides["extract_scales"] = scales_label(args.extract_scales)
-    if args.heatmap_tta is not None:
-        overrides["heatmap_tta"] = args.heatmap_tta
     if args.max_upload_mb is not None:
         overrides["max_upload_bytes"] = int(args.max_upload_mb * (1 << 20))
     try:
