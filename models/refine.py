@@ -3,7 +3,7 @@
 LLFE keypoints are neither scale nor affine covariant: under the stretch of a tilted or
 zoomed view the detector's peaks move by a pixel or two, consistently over a neighbourhood,
 so even a least-squares fit on the true inliers is off by 1–3 px at the corners
-(``irfix evaluate`` measures it). The fix is to take the geometry out of the features' way:
+(``irfix-lab evaluate`` measures it). The fix is to take the geometry out of the features' way:
 
 1. warp the image onto the reference's pixel grid with the first homography ``H0`` (only the
    bounding box of its footprint, as a canvas with a validity mask);
@@ -55,7 +55,7 @@ class RefineConfig:
         passes: at most this many passes, each warping with the previous accepted one.
 
     The defaults were chosen on validation pairs from the *training* NAIP cities (not the
-    held-out ones ``irfix evaluate`` reports): min_gain 1.0 / 1 pass gave homography accuracy
+    held-out ones ``irfix-lab evaluate`` reports): min_gain 1.0 / 1 pass gave homography accuracy
     @3 px 0.87 RGB↔RGB and 0.79 RGB↔NIR, 0.5 / 2 passes 1.00 and 0.90. The second pass has
     fewer inliers than a first pass over the whole image although it is more accurate (a
     tighter footprint, and no near-misses counted inside the 3 px threshold), hence 0.5; a

@@ -1,9 +1,9 @@
 """Rotation and scale hypotheses: turn (and resize) an image onto a canvas that holds all of
-it, and match under several hypotheses keeping the best-verified one.
+it (``models.register`` matches under each and keeps the best-verified one).
 
 LLFE descriptors are neither rotation nor scale invariant by construction (no orientation or
 scale is estimated): the trained model tolerates roughly ±30–40° of in-plane rotation
-(``irfix evaluate``'s rotation sweep measures it) and about 1.5× of stretch (its stretch split).
+(``irfix-lab evaluate``'s rotation sweep measures it) and about 1.5× of stretch (its stretch split).
 When the relative heading or scale is unknown, matching is tried under a set of hypotheses
 spaced closer than twice those tolerances (rotations 45° apart, scales √2 apart) and the one
 with the most RANSAC inliers wins — the selection uses no ground truth.
@@ -15,21 +15,15 @@ angle turns the image content clockwise on screen.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import (
-    HomographyConfig,
-    HomographyResult,
     corner_to_index,
-    estimate_homography,
 )
-from models.match import MatchConfig, Matches, match_features
-from models.types import Features
 
 Matrix = NDArray[np.float64]
 
@@ -138,68 +132,3 @@ class Hypothesis:
     matches: int
     inliers: int
     scale: float = 1.0
-
-
-@dataclass(frozen=True)
-class RotationMatch:
-    """The best hypothesis of a rotation (and scale) search.
-
-    Attributes:
-        rotation_deg: the winning rotation (None when none verified).
-        features: the query's features under that hypothesis, keypoints mapped back to the
-            *original* query image.
-        matches: matches between ``features`` and the reference.
-        homography: the estimate from those matches (query px → reference px).
-        tried: every hypothesis, in the order tried.
-        scale: the winning scale factor (1 when none verified).
-    """
-
-    rotation_deg: float | None
-    features: Features
-    matches: Matches
-    homography: HomographyResult
-    tried: tuple[Hypothesis, ...]
-    scale: float = 1.0
-
-
-def _to_original(features: Features, from_original: Matrix, size: tuple[int, int]) -> Features:
-    back = np.asarray(np.linalg.inv(from_original), np.float64)
-    xy = features.transformed(back).astype(np.float32)
-    return Features(xy, features.scores, features.descriptors, size)
-
-
-def rotation_search(extract: Callable[[NDArray[np.generic], NDArray[np.bool_] | None], Features],
-                    image: NDArray[np.generic], reference: Features,
-                    rotations_deg: Sequence[float] = ROTATIONS_45,
-                    match_config: MatchConfig | None = None,
-                    homography_config: HomographyConfig | None = None,
-                    early_accept_inliers: int | None = None,
-                    scales: Sequence[float] = (1.0,)) -> RotationMatch:
-    """Match ``image`` against ``reference`` under each scale × rotation (scales outer, in the
-    order given); keep the most inliers.
-
-    ``extract(image, valid)`` computes features (``valid`` None or the canvas mask). The search
-    stops early once a hypothesis has ``early_accept_inliers`` inliers.
-    """
-    if not rotations_deg or not scales:
-        raise ValueError("rotation_search needs at least one rotation and one scale")
-    height, width = image.shape[:2]
-    tried: list[Hypothesis] = []
-    best: RotationMatch | None = None
-    for scale in scales:
-        for rotation in rotations_deg:
-            turned = rotate_image(image, rotation, scale)
-            feats = _to_original(extract(turned.image, turned.valid), turned.from_original,
-                                 (width, height))
-            m = match_features(feats, reference, match_config)
-            res = estimate_homography(feats.xy[m.index0].astype(np.float64),
-                                      reference.xy[m.index1].astype(np.float64),
-                                      homography_config)
-            tried.append(Hypothesis(turned.rotation_deg, len(m), res.n_inliers, scale))
-            if best is None or res.n_inliers > best.homography.n_inliers:
-                best = RotationMatch(turned.rotation_deg if res.ok else None, feats, m, res, (),
-                                     scale if res.ok else 1.0)
-            if early_accept_inliers is not None and res.n_inliers >= early_accept_inliers:
-                return replace(best, tried=tuple(tried))
-    assert best is not None  # at least one hypothesis ran
-    return replace(best, tried=tuple(tried))

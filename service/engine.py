@@ -39,14 +39,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from models.homography import (
-    HomographyConfig,
-    HomographyResult,
-    estimate_homography,
-    jacobian,
-)
-from models.match import MatchConfig, match_features
-from models.refine import RefineConfig, refine_homography
+from models.homography import HomographyConfig, HomographyResult, jacobian
+from models.match import MatchConfig
+from models.refine import RefineConfig
+from models.register import RegisterConfig, refine, verify
 from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
@@ -358,16 +354,12 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, 0, len(feats),
                         "no keypoints in the frame" if len(feats) == 0 else
                         "no reference keypoints around the prior")
-    t0 = time.perf_counter()
-    m = match_features(feats, ref.features, config.match)
-    t1 = time.perf_counter()
-    src = feats.xy[m.index0].astype(np.float64)
-    dst = ref.features.xy[m.index1].astype(np.float64)
-    res = estimate_homography(src, dst, homography_config(config))
+    v = verify(feats, ref.features, config.match, homography_config(config))
+    m, res = v.matches, v.homography
+    src, dst = v.points0, v.points1
     if timings is not None:
-        timings["match"] = timings.get("match", 0.0) + round((t1 - t0) * 1000, 2)
-        timings["ransac"] = timings.get("ransac", 0.0) + round((time.perf_counter() - t1)
-                                                               * 1000, 2)
+        timings["match"] = timings.get("match", 0.0) + round(v.match_ms, 2)
+        timings["ransac"] = timings.get("ransac", 0.0) + round(v.ransac_ms, 2)
     if res.matrix is None:
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
                         len(feats), res.reason)
@@ -392,20 +384,19 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
         return extract_frame(extractor, dataclasses.replace(frame, image=image, valid=valid),
                              config)
 
-    hconfig = homography_config(config)
+    h, w = frame.image.shape[:2]
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
-    out = refine_homography(extract, frame.image, ref.features, seed, config.match, hconfig,
-                            RefineConfig(passes=config.refine_passes), valid=frame.valid)
+    rconfig = RegisterConfig(match=config.match, homography=homography_config(config),
+                             refine=RefineConfig(passes=config.refine_passes))
+    out = refine(extract, frame.image, ref.features, seed, rconfig, valid=frame.valid,
+                 check=lambda m: plausibility(m, (w, h), config, expect_unit_scale))
     diag: dict[str, Any] = {"inliers_before": first.inliers,
-                            "inliers_after": out.homography.n_inliers, "passes": out.passes}
-    reason = out.reason
-    if out.accepted and out.homography.matrix is not None:
-        h, w = frame.image.shape[:2]
-        reason = plausibility(out.homography.matrix, (w, h), config, expect_unit_scale)
-    diag["accepted"] = not reason
-    if reason:
-        diag["reason"] = reason
+                            "inliers_after": out.refinement.homography.n_inliers,
+                            "passes": out.refinement.passes, "accepted": out.accepted}
+    if not out.accepted:
+        diag["reason"] = out.reason
         return first, diag
+    assert out.points0 is not None and out.points1 is not None and out.homography.matrix is not None
     inl = out.homography.inliers
     matrix = np.asarray(out.homography.matrix, np.float64)
     return Estimate(first.reference, first.rotation_deg, matrix, out.points0[inl],

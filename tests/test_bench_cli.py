@@ -1,4 +1,4 @@
-"""``irfix bench`` end to end: outputs, exit codes, and a --limit'ed real-data smoke run."""
+"""``irfix-lab bench`` end to end: outputs, exit codes, and a --limit'ed real-data smoke run."""
 
 from __future__ import annotations
 

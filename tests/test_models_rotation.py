@@ -1,21 +1,17 @@
-"""Rotation hypotheses: canvas geometry and the search that picks the right one."""
+"""Rotation and scale hypotheses: the canvas geometry."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lab.bench.synthetic import texture
 from models.rotation import (
     ROTATIONS_45,
     SCALES_SQRT2,
     rotate_image,
     rotation_hypotheses,
-    rotation_search,
     scale_hypotheses,
 )
-from models.runtime import load_model
-from models.types import Features
 
 
 def test_hypotheses_put_the_90_degree_multiples_first() -> None:
@@ -49,33 +45,6 @@ def test_rotate_image_by_zero_resamples_nothing() -> None:
     assert np.array_equal(turned.from_original, np.eye(3))
 
 
-def test_rotation_search_finds_the_turn_the_model_cannot_absorb() -> None:
-    model = load_model("llfe-fast")
-    grey = texture(224, 224, bands=1, seed=3)[0].astype(np.float32)
-    reference = model.extract(grey, max_keypoints=1024)
-    turned = rotate_image(grey, 135.0)  # far beyond the model's ±30° tolerance
-
-    def extract(image: np.ndarray, valid: np.ndarray | None) -> Features:
-        return model.extract(image, valid=valid, max_keypoints=1024)
-
-    plain = rotation_search(extract, turned.image, reference, (0.0,))
-    best = rotation_search(extract, turned.image, reference)
-    assert best.rotation_deg == 225.0  # 135° + 225° = a full turn
-    assert [h.rotation_deg for h in best.tried] == list(ROTATIONS_45)
-    assert best.homography.n_inliers > 5 * max(plain.homography.n_inliers, 4)
-    # keypoints come back in the turned image's own pixels; H maps them onto the reference,
-    # i.e. undoes the turn
-    h = best.homography.matrix
-    assert h is not None
-    probe = np.array([[112.0, 112.0, 1.0], [60.0, 150.0, 1.0]]).T  # reference px
-    got = h @ (turned.from_original @ probe)
-    assert np.allclose(got[:2] / got[2], probe[:2], atol=1.5)
-    # early acceptance stops at the first clear match
-    early = rotation_search(extract, turned.image, reference, early_accept_inliers=30)
-    assert early.tried[-1].inliers >= 30 and len(early.tried) < len(ROTATIONS_45)
-    assert all(h.inliers < 30 for h in early.tried[:-1])
-
-
 def test_scale_hypotheses_start_at_one_and_alternate_outwards() -> None:
     r2 = 2 ** 0.5
     assert scale_hypotheses(2.0) == pytest.approx((1.0, 1 / r2, r2, 0.5, 2.0))
@@ -104,23 +73,3 @@ def test_rotate_image_with_scale_maps_a_pixel_where_the_matrix_says(angle: float
 def test_rotate_image_rejects_a_non_positive_scale() -> None:
     with pytest.raises(ValueError, match="scale"):
         rotate_image(np.zeros((8, 8), np.float32), 0.0, 0.0)
-
-
-def test_scale_search_finds_the_zoom_the_model_cannot_absorb() -> None:
-    model = load_model("llfe-fast")
-    grey = texture(240, 240, bands=1, seed=5)[0].astype(np.float32)
-    reference = model.extract(grey, max_keypoints=1024)
-    zoomed = rotate_image(grey, 0.0, 2.0).image  # the frame sees the ground at twice the GSD
-
-    def extract(image: np.ndarray, valid: np.ndarray | None) -> Features:
-        return model.extract(image, valid=valid, max_keypoints=1024)
-
-    plain = rotation_search(extract, zoomed, reference, (0.0,))
-    best = rotation_search(extract, zoomed, reference, (0.0,), scales=scale_hypotheses(2.0))
-    assert best.scale == 0.5 and best.rotation_deg == 0.0
-    assert [h.scale for h in best.tried] == pytest.approx(scale_hypotheses(2.0))
-    assert best.homography.n_inliers > 3 * max(plain.homography.n_inliers, 5)
-    h = best.homography.matrix
-    assert h is not None  # zoomed px → reference px: halves coordinates
-    got = h @ np.array([200.0, 120.0, 1.0])
-    assert np.allclose(got[:2] / got[2], [100.0, 60.0], atol=1.5)

@@ -38,7 +38,7 @@ FRAME_PX = 256
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The synthetic reference of ``irfix load`` (UTM 33N, 0.5 m), indexed with SIFT."""
+    """The synthetic reference of ``irfix-lab load`` (UTM 33N, 0.5 m), indexed with SIFT."""
     tmp = tmp_path_factory.mktemp("crash")
     cache, grey = build_reference(tmp)
     return {"cache": cache, "grey": grey}

@@ -1,6 +1,6 @@
 """Schema fuzzing (docs/RELIABILITY.md §1): schemathesis against the committed ``openapi.yaml``
 on a real uvicorn server on loopback — no 5xx, and every response has a documented status,
-content type and body schema. ``irfix fuzz --examples 2000`` is the longer run.
+content type and body schema. ``irfix-lab fuzz --examples 2000`` is the longer run.
 """
 
 from __future__ import annotations

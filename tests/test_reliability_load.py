@@ -1,6 +1,6 @@
 """Concurrency and load on loopback: parallel clients posting frames of several flights out of
 order, the inference concurrency bound, and load shedding (429 + Retry-After) when the wait
-queue is full. The longer run is ``irfix load`` (docs/RELIABILITY.md §4)."""
+queue is full. The longer run is ``irfix-lab load`` (docs/RELIABILITY.md §4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``irfix evaluate``'s held-out pairs and rotation rows, on the real shared data."""
+"""``irfix-lab evaluate``'s held-out pairs and rotation rows, on the real shared data."""
 
 from __future__ import annotations
 
@@ -131,7 +131,7 @@ def test_two_sided_row_extracts_the_second_image_with_its_own_extractor() -> Non
 
 @pytest.mark.slow
 def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> None:
-    """One validation pair a suite through ``irfix evaluate``: the refined rows, the
+    """One validation pair a suite through ``irfix-lab evaluate``: the refined rows, the
     comparison with SIFT, the stretch breakdown and the corner-error medians land in strict
     JSON (failed pairs' infinite medians as null)."""
     from lab.cli import main

@@ -1,4 +1,4 @@
-"""Training packs (``irfix train pack``), stage-1 worker processes and the device entry point,
+"""Training packs (``irfix-lab train pack``), stage-1 worker processes and the device entry point,
 on the tiny synthetic data tree of ``test_training_stage1``."""
 
 import json

@@ -1,4 +1,4 @@
-"""`irfix train stage1` on a tiny synthetic data tree: runs, checkpoints, resumes."""
+"""`irfix-lab train stage1` on a tiny synthetic data tree: runs, checkpoints, resumes."""
 
 import json
 from pathlib import Path

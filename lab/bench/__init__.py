@@ -1,4 +1,4 @@
-"""``irfix bench``: the paper's matching (§4.1–4.2) and localization (§4.3) benchmarks.
+"""``irfix-lab bench``: the paper's matching (§4.1–4.2) and localization (§4.3) benchmarks.
 
 Modules, one per stage (pure functions on frozen dataclasses; file I/O only in ``datasets``
 and ``report``):

@@ -31,8 +31,9 @@ from lab.bench.metrics import (
     classify_negative,
     classify_positive,
 )
-from models.homography import HomographyConfig, estimate_homography
-from models.refine import RefineConfig, refine_homography
+from models.homography import HomographyConfig
+from models.refine import RefineConfig
+from models.register import RegisterConfig, register_frame
 from models.types import Features
 
 log = logging.getLogger(__name__)
@@ -144,20 +145,15 @@ def _estimate(method: Method, frame: Features, ref: Features, config: MatchingCo
     accepted homography goes through ``models.refine`` (its second-pass matching is the
     shared mutual-NN matcher, whatever the method's own matcher)."""
     t0 = time.perf_counter()
-    matches = method.match(frame, ref)
     cv2.setRNGSeed(config.seed)
-    result = estimate_homography(frame.xy[matches.index0].astype(np.float64),
-                                 ref.xy[matches.index1].astype(np.float64), config.homography)
-    if config.refine_passes > 0 and result.ok:
-        second = refine_homography(
-            lambda img, valid: method.extract(img, valid, budget), sample.image,
-            ref, result,
-            homography_config=config.homography,
-            config=RefineConfig(passes=config.refine_passes), valid=sample.valid)
-        if second.accepted:
-            result = second.homography
-    return len(matches), result.n_inliers, result.matrix, result.reason, \
-        time.perf_counter() - t0
+    reg = register_frame(
+        lambda img, valid: method.extract(img, valid, budget), sample.image, ref,
+        RegisterConfig(homography=config.homography,
+                       refine=RefineConfig(passes=config.refine_passes)
+                       if config.refine_passes > 0 else None),
+        valid=sample.valid, features=frame, matcher=method.match)
+    return reg.first_matches, reg.homography.n_inliers, reg.homography.matrix, \
+        reg.homography.reason, time.perf_counter() - t0
 
 
 def evaluate_positive(sample: Sample, h_est: geo.Matrix | None,

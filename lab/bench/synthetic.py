@@ -1,7 +1,7 @@
 """Synthetic test and demo imagery: a deterministic multi-scale texture that detectors like.
 
-Used by the test suite and by the self-serving ``irfix fuzz`` / ``irfix load`` commands, which
-need a reference with features but no real data.
+Used by the test suite and by the self-serving ``irfix-lab fuzz`` / ``irfix-lab load``
+commands, which need a reference with features but no real data.
 """
 
 from __future__ import annotations

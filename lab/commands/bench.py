@@ -1,9 +1,9 @@
-"""``irfix bench``: matching (paper §4.1–4.2) and localization (§4.3) benchmarks.
+"""``irfix-lab bench``: matching (paper §4.1–4.2) and localization (§4.3) benchmarks.
 
-    irfix bench matching      [--split test] [--datasets ...]     # real RGB–IR pairs
-    irfix bench localization  [--flights stgl landsat8]            # flights from thermal maps
-    irfix bench custom --pairs DIR                                  # your own pairs.json
-    irfix bench all                                                 # matching + localization
+    irfix-lab bench matching      [--split test] [--datasets ...]     # real RGB–IR pairs
+    irfix-lab bench localization  [--flights stgl landsat8]            # flights from thermal maps
+    irfix-lab bench custom --pairs DIR                                  # your own pairs.json
+    irfix-lab bench all                                                 # matching + localization
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -125,7 +125,7 @@ def _homography(args: argparse.Namespace) -> Any:
 
 
 def _err(msg: str) -> int:
-    print(f"irfix bench: error: {msg}", file=sys.stderr)
+    print(f"irfix-lab bench: error: {msg}", file=sys.stderr)
     return 2
 
 

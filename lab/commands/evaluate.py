@@ -1,4 +1,4 @@
-"""``irfix evaluate``: feature evidence for the model card (needs the 'train' extra).
+"""``irfix-lab evaluate``: feature evidence for the model card (needs the 'train' extra).
 
 Trained model vs the same network at random initialisation vs OpenCV SIFT on held-out real
 aerial crops with known random homographies, plus 640×512 extraction time (torch vs
@@ -104,7 +104,7 @@ def _methods(args: argparse.Namespace, tmp: Path,
         spec = MODELS.get(name)
         path = spec.path if spec else Path(name)
         if not path.is_file():
-            print(f"irfix evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
+            print(f"irfix-lab evaluate: skipping {name}: no weights at {path}", file=sys.stderr)
             continue
         masked = onnx_masked_extractor(path, args.max_keypoints)
         methods[name] = unmasked(masked)
@@ -168,28 +168,28 @@ def run(args: argparse.Namespace) -> int:
         )
         from lab.training.network import CONFIGS
     except ImportError as exc:
-        print(f"irfix evaluate: error: needs the 'train' extra: {exc}", file=sys.stderr)
+        print(f"irfix-lab evaluate: error: needs the 'train' extra: {exc}", file=sys.stderr)
         return 2
     if args.stretch_split is not None and not args.stretch_split >= 1.0:
-        print(f"irfix evaluate: error: --stretch-split must be >= 1, got {args.stretch_split}",
+        print(f"irfix-lab evaluate: error: --stretch-split must be >= 1, got {args.stretch_split}",
               file=sys.stderr)
         return 2
     if args.draws < 1 or args.first_draw < 0 or args.pairs < 1:
-        print(f"irfix evaluate: error: --pairs and --draws must be >= 1 and --first-draw >= 0, "
+        print(f"irfix-lab evaluate: error: --pairs and --draws must be >= 1 and --first-draw >= 0, "
               f"got {args.pairs}, {args.draws}, {args.first_draw}", file=sys.stderr)
         return 2
     unknown = sorted(set(args.suites or ()) - set(SUITES))
     if unknown:
-        print(f"irfix evaluate: error: unknown --suites {unknown}; the suites are "
+        print(f"irfix-lab evaluate: error: unknown --suites {unknown}; the suites are "
               f"{list(SUITES)}", file=sys.stderr)
         return 2
     if not (args.data / "train").is_dir():
-        print(f"irfix evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
+        print(f"irfix-lab evaluate: error: {args.data / 'train'} not found", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         methods, rotation = _methods(args, Path(tmp))
         if args.compare_to not in methods and args.compare_to not in rotation:
-            print(f"irfix evaluate: error: --compare-to {args.compare_to!r} is not a row; the "
+            print(f"irfix-lab evaluate: error: --compare-to {args.compare_to!r} is not a row; the "
                   f"rows are {sorted([*methods, *rotation])}", file=sys.stderr)
             return 2
         scored = score_all(args.data, methods, args.pairs, rotation_methods=rotation,

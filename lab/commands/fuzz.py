@@ -1,7 +1,7 @@
-"""``irfix fuzz``: schema fuzzing of the HTTP service with schemathesis (the ``test`` extra).
+"""``irfix-lab fuzz``: schema fuzzing of the HTTP service with schemathesis (the ``test`` extra).
 
-    irfix fuzz --examples 2000                       # serves a synthetic reference itself
-    irfix fuzz --examples 500 --url http://127.0.0.1:8080 [--spec openapi.yaml]
+    irfix-lab fuzz --examples 2000                       # serves a synthetic reference itself
+    irfix-lab fuzz --examples 500 --url http://127.0.0.1:8080 [--spec openapi.yaml]
 
 Every operation of the committed ``openapi.yaml`` gets generated requests, valid and invalid
 by the schema; every response must be no 5xx, have a documented status code and content type
@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 log = logging.getLogger("irfix.fuzz")
-PROG = "irfix fuzz"
+PROG = "irfix-lab fuzz"
 SPEC = Path(__file__).resolve().parents[2] / "openapi.yaml"
 
 

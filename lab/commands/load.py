@@ -1,7 +1,7 @@
-"""``irfix load``: many clients localizing frames at once; throughput, latency, and a check that
+"""``irfix-lab load``: many clients localizing frames at once; throughput, latency, and a check that
 no fix is lost, duplicated or out of timestamp order.
 
-    irfix load [--clients 8] [--frames 200] [--flights 4] [--url URL]
+    irfix-lab load [--clients 8] [--frames 200] [--flights 4] [--url URL]
                [--concurrency N] [--max-queue N] [--frame-px 128] [--seed 0] [--json]
 
 Without ``--url`` it builds a synthetic reference (textured GeoTIFF, SIFT cache) in a temporary
@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 log = logging.getLogger(__name__)
 
-PROG = "irfix load"
+PROG = "irfix-lab load"
 T0 = 1_717_000_000.0
 MAX_ATTEMPTS = 200
 MAX_RETRY_WAIT_S = 5.0

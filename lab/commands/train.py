@@ -1,4 +1,4 @@
-"""``irfix train stage1``: self-supervised LLFE training (needs the ``train`` extra)."""
+"""``irfix-lab train stage1``: self-supervised LLFE training (needs the ``train`` extra)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s1.add_argument("--data", type=Path, required=True,
                     help="training root holding naip_ca/, hit_uav_thermal/, "
                          "srif_nighttime_vis_thermal/ (e.g. ../shared/data/train), or a "
-                         "training pack written by 'irfix train pack'")
+                         "training pack written by 'irfix-lab train pack'")
     s1.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, log)")
     s1.add_argument("--net", default="llfe-fast", help="network configuration")
     s1.add_argument("--steps", type=int, default=2000)
@@ -135,7 +135,7 @@ def _input_error(data: Path, subdirs: tuple[str, ...], out: Path) -> str | None:
 
 def _missing_extra(what: str, exc: ImportError, includes: str = "") -> int:
     """Say that ``what`` needs the ``train`` extra; the exit status 2."""
-    print(f"irfix train: error: {what} needs the 'train' extra "
+    print(f"irfix-lab train: error: {what} needs the 'train' extra "
           f"(pip install '.[train]'{includes}): {exc}", file=sys.stderr)
     return 2
 
@@ -157,7 +157,7 @@ def run_stage1(args: argparse.Namespace) -> int:
     from lab.training.network import CONFIGS
 
     if args.net not in CONFIGS:
-        print(f"irfix train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
+        print(f"irfix-lab train: error: unknown --net {args.net!r}; known: {sorted(CONFIGS)}",
               file=sys.stderr)
         return 2
     error = _sources_error(args.data, args.out)
@@ -169,7 +169,7 @@ def run_stage1(args: argparse.Namespace) -> int:
         error = f"--workers must be >= 0, got {args.workers}"
     error = error or _tilt_error(args)
     if error:
-        print(f"irfix train: error: {error}", file=sys.stderr)
+        print(f"irfix-lab train: error: {error}", file=sys.stderr)
         return 2
     cfg = TrainConfig(net=args.net, steps=args.steps, batch_pairs=args.batch_pairs,
                       crop_px=args.crop, lr=args.lr, seed=args.seed,
@@ -180,7 +180,7 @@ def run_stage1(args: argparse.Namespace) -> int:
         path = train(args.data, args.out, cfg, resume=args.resume,
                      device=pick_device(args.device), init=args.init)
     except ValueError as exc:  # a bad pack (PackError) or a mix the data cannot give
-        print(f"irfix train: error: {exc}", file=sys.stderr)
+        print(f"irfix-lab train: error: {exc}", file=sys.stderr)
         return 2
     print(path)
     return 0
@@ -196,7 +196,7 @@ def run_pack(args: argparse.Namespace) -> int:
     if error is None and args.pseudo_labels is not None and not args.pseudo_labels.is_file():
         error = f"--pseudo-labels {args.pseudo_labels} is not a file"
     if error:
-        print(f"irfix train pack: error: {error}", file=sys.stderr)
+        print(f"irfix-lab train pack: error: {error}", file=sys.stderr)
         return 2
     try:
         pseudo = None
@@ -212,7 +212,7 @@ def run_pack(args: argparse.Namespace) -> int:
 
             report = write_pack(args.data, args.out, args.max_mib, pseudo, progress)
     except (ValueError, OSError) as exc:  # PackError is a ValueError
-        print(f"irfix train pack: error: {exc}", file=sys.stderr)
+        print(f"irfix-lab train pack: error: {exc}", file=sys.stderr)
         return 2
     print(describe(report.path))
     return 0
@@ -232,7 +232,7 @@ def run_head(args: argparse.Namespace) -> int:
         error = f"--crop must be >= 32 px, got {args.crop}"
     error = error or _sources_error(args.data, args.out) or _tilt_error(args)
     if error:
-        print(f"irfix train: error: {error}", file=sys.stderr)
+        print(f"irfix-lab train: error: {error}", file=sys.stderr)
         return 2
     cfg = HeadConfig(steps=args.steps, batch_pairs=args.batch_pairs, crop_px=args.crop,
                      seed=args.seed, max_minutes=args.max_minutes,
@@ -241,7 +241,7 @@ def run_head(args: argparse.Namespace) -> int:
         path = train_head(args.data, args.start, args.out, cfg, resume=args.resume,
                           device=pick_device(args.device))
     except ValueError as exc:  # a checkpoint of another backbone, or a bad pack
-        print(f"irfix train: error: {exc}", file=sys.stderr)
+        print(f"irfix-lab train: error: {exc}", file=sys.stderr)
         return 2
     print(path)
     return 0
@@ -256,20 +256,20 @@ def run_stage2(args: argparse.Namespace) -> int:
     except ImportError as exc:
         return _missing_extra("stage 2", exc, ", includes pycolmap")
     if not args.start.is_file():
-        print(f"irfix train: error: --from {args.start} is not a file", file=sys.stderr)
+        print(f"irfix-lab train: error: --from {args.start} is not a file", file=sys.stderr)
         return 2
     reproj_error = _reproj_error(args)
     if reproj_error:
-        print(f"irfix train: error: {reproj_error}", file=sys.stderr)
+        print(f"irfix-lab train: error: {reproj_error}", file=sys.stderr)
         return 2
     if args.iterations < 1 or args.steps_per_iteration < 1:
-        print("irfix train: error: --iterations and --steps-per-iteration must be >= 1",
+        print("irfix-lab train: error: --iterations and --steps-per-iteration must be >= 1",
               file=sys.stderr)
         return 2
     error = _input_error(args.data, ("train/naip_ca", "train/hit_uav_thermal",
                                      "train/srif_nighttime_vis_thermal", "cross_modal"), args.out)
     if error:
-        print(f"irfix train: error: {error}", file=sys.stderr)
+        print(f"irfix-lab train: error: {error}", file=sys.stderr)
         return 2
     import torch
 

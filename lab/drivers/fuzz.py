@@ -9,7 +9,7 @@ type and a body that validates against the documented schema.
         report = fuzz(live.url, Path("openapi.yaml"), examples=2000)
 
 ``synthetic_cache`` builds a tiny textured GeoTIFF reference and its SIFT tile cache, so a
-fuzz run needs no real data (``irfix fuzz`` without ``--url`` serves one).
+fuzz run needs no real data (``irfix-lab fuzz`` without ``--url`` serves one).
 """
 
 from __future__ import annotations

@@ -2,9 +2,9 @@
 
 Only the working tree travels to that machine (no ``../shared``, no rasterio, no pycolmap,
 no fastapi), so this entry point needs just torch, numpy, OpenCV, tqdm, onnx and onnxruntime
-and reads its data from a training pack (``irfix train pack``). On the dev machine::
+and reads its data from a training pack (``irfix-lab train pack``). On the dev machine::
 
-    irfix train pack --data ../shared/data/train --out .device/pack.zip \\
+    irfix-lab train pack --data ../shared/data/train --out .device/pack.zip \\
         --pseudo-labels lab/training/checkpoints/llfe-fast-stage2.labels.json
     echo /.device/ >> .git/info/exclude
 
@@ -16,7 +16,7 @@ then one device call (``carry: [".device"]``)::
 It writes ``checkpoint.pt``, ``train_log.jsonl``, ``config.json``, ``llfe.onnx`` (parity-checked
 against torch) and ``summary.json`` (device, steps, pairs/s, losses, sha256) under ``--out``:
 five files, within what a device call brings back. Evaluate back here with
-``irfix evaluate --models OUT/run/llfe.onnx`` before shipping anything.
+``irfix-lab evaluate --models OUT/run/llfe.onnx`` before shipping anything.
 """
 
 from __future__ import annotations

@@ -29,11 +29,17 @@ from lab.training.data import (
     naip_groups,
     read_naip,
 )
-from models.homography import HomographyConfig, estimate_homography, jacobian
+from models.homography import (
+    HomographyConfig,
+    HomographyResult,
+    estimate_homography,
+    jacobian,
+)
 from models.match import MatchConfig, match_features
 from models.preprocess import normalize, to_grey
-from models.refine import refine_homography
-from models.rotation import ROTATIONS_45, rotate_image, rotation_search
+from models.refine import RefineConfig
+from models.register import RegisterConfig, register_frame, verify
+from models.rotation import ROTATIONS_45, rotate_image
 from models.types import Features
 from tiles.extract import erode_mask
 
@@ -181,15 +187,17 @@ def stretch_suite(pair: EvalPair, threshold: float) -> str:
 
 
 def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[np.float64],
-                  size: int, hconfig: HomographyConfig) -> PairResult:
+                  size: int, hconfig: HomographyConfig,
+                  estimated: HomographyResult | None = None) -> PairResult:
     """MMA of matched points p1 → p2 under the true ``H`` and the corner error of the
-    homography estimated from them (``size`` = side of the square first image)."""
+    homography estimated from them (``estimated`` when already fitted; ``size`` = side of
+    the square first image)."""
     if len(p1) == 0:
         return PairResult(0, tuple(0.0 for _ in THRESHOLDS_PX), float("inf"))
     proj = cv2.perspectiveTransform(p1[None], H)[0]
     err = np.linalg.norm(proj - p2, axis=1)
     mma = tuple(float((err <= t).mean()) for t in THRESHOLDS_PX)
-    res = estimate_homography(p1, p2, hconfig)
+    res = estimated if estimated is not None else estimate_homography(p1, p2, hconfig)
     corner = float("inf")
     if res.matrix is not None:
         c = np.array([[0, 0], [size, 0], [size, size], [0, size]], np.float64)[None]
@@ -200,9 +208,8 @@ def score_matches(p1: NDArray[np.float64], p2: NDArray[np.float64], H: NDArray[n
 
 def score_pair(f1: Features, f2: Features, H: NDArray[np.float64], size: int,
                hconfig: HomographyConfig, match_config: MatchConfig | None = None) -> PairResult:
-    m = match_features(f1, f2, match_config)
-    return score_matches(f1.xy[m.index0].astype(np.float64), f2.xy[m.index1].astype(np.float64),
-                         H, size, hconfig)
+    v = verify(f1, f2, match_config, hconfig)
+    return score_matches(v.points0, v.points1, H, size, hconfig, v.homography)
 
 
 def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f2: Features,
@@ -210,20 +217,15 @@ def score_rotation_search(extract: MaskedExtractor, img1: NDArray[np.float32], f
                           rotations_deg: tuple[float, ...] = ROTATIONS_45,
                           scales: tuple[float, ...] = (1.0,), refine: bool = False,
                           match_config: MatchConfig | None = None) -> PairResult:
-    """``score_pair`` with the first image matched under every hypothesis (scales ×
-    rotations); the one with the most RANSAC inliers is scored (no ground truth used in the
-    choice), after the refinement pass when ``refine`` and it is accepted."""
-    best = rotation_search(extract, img1, f2, rotations_deg, homography_config=hconfig,
-                           scales=scales, match_config=match_config)
-    m = best.matches
-    p1 = best.features.xy[m.index0].astype(np.float64)
-    p2 = f2.xy[m.index1].astype(np.float64)
-    if refine and best.homography.ok:
-        second = refine_homography(extract, img1, f2, best.homography,
-                                   homography_config=hconfig, match_config=match_config)
-        if second.accepted:
-            p1, p2 = second.points0, second.points1
-    return score_matches(p1, p2, H, size, hconfig)
+    """``score_pair`` with the first image registered under every hypothesis (scales ×
+    rotations, ``models.register``); the one with the most RANSAC inliers is scored (no
+    ground truth used in the choice), after the refinement pass when ``refine`` and it is
+    accepted."""
+    config = RegisterConfig(match=match_config or MatchConfig(), homography=hconfig,
+                            refine=RefineConfig() if refine else None,
+                            rotations_deg=tuple(rotations_deg), scales=tuple(scales))
+    reg = register_frame(extract, img1, f2, config)
+    return score_matches(reg.points0, reg.points1, H, size, hconfig)
 
 
 def sift_extractor(max_keypoints: int) -> Extractor:

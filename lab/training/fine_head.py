@@ -96,7 +96,7 @@ def train_head(data_root: Path, base: Path, out_dir: Path, cfg: HeadConfig,
                resume: bool = False, device: torch.device | None = None,
                progress: bool = True) -> Path:
     """Train the head; returns the final checkpoint ``out_dir/checkpoint.pt`` (a full
-    ``cfg.net`` checkpoint that ``irfix export`` reads)."""
+    ``cfg.net`` checkpoint that ``irfix-lab export`` reads)."""
     device = device or pick_device()
     torch.manual_seed(cfg.seed)
     out_dir.mkdir(parents=True, exist_ok=True)

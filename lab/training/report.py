@@ -2,7 +2,7 @@
 
     python -m lab.training.report runs/bench/stage2-*/matching.json
 
-Reads the ``matching.json`` files written by ``irfix bench matching`` (test split) and prints
+Reads the ``matching.json`` files written by ``irfix-lab bench matching`` (test split) and prints
 one row per LLFE model (``llfe:iterK``) and baseline: F1 at 0/30/45° for 2K and 6K keypoints,
 their mean (the selection score), and F1 per dataset at 6K. A model seen in several files keeps
 its first rows (the benchmark is deterministic: the same model gives the same rows).

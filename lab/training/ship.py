@@ -3,8 +3,8 @@
     python -m lab.training.ship --evaluate held.json --bench matching.json \\
         --candidate runs/x/model.onnx [--default llfe-fast-fr] [--margin 0.01]
 
-``--evaluate`` is the ``--json`` output of ``irfix evaluate`` on the held-out split with both
-models in one run; ``--bench`` one or more ``matching.json`` of ``irfix bench matching`` (test
+``--evaluate`` is the ``--json`` output of ``irfix-lab evaluate`` on the held-out split with both
+models in one run; ``--bench`` one or more ``matching.json`` of ``irfix-lab bench matching`` (test
 split) holding both models and SIFT (the benchmark is deterministic, so runs combine).
 The rule:
 
@@ -78,13 +78,13 @@ def _matching_cell(matching: dict[str, Any], suite: str, model: str) -> dict[str
 def decide(evaluation: dict[str, Any], bench_rows: dict[str, list[dict[str, Any]]],
            candidate: str, default: str, margin: float = 0.01,
            bench_candidate: str | None = None) -> Verdict:
-    """The rule applied to an ``irfix evaluate --json`` document and test-split rows
+    """The rule applied to an ``irfix-lab evaluate --json`` document and test-split rows
     (``lab.training.report.load_rows``); ``bench_candidate`` is the candidate's name in the
     benchmark when it differs (e.g. ``llfe-fast-fr+desc-set3`` for the evaluation row
     ``llfe-fast-fr descriptors set3``). Raises ``ValueError`` naming what is missing."""
     matching = evaluation.get("matching")
     if not isinstance(matching, dict):
-        raise ValueError("the evaluation JSON has no 'matching' table (irfix evaluate --json)")
+        raise ValueError("the evaluation JSON has no 'matching' table (irfix-lab evaluate --json)")
     models = (candidate, default)
     cells = {m: {s: _matching_cell(matching, s, m) for s in SUITES} for m in models}
     in_bench = {candidate: bench_candidate or candidate, default: default, BASELINE: BASELINE}
@@ -103,7 +103,7 @@ def decide(evaluation: dict[str, Any], bench_rows: dict[str, list[dict[str, Any]
 
 
 def _finite(value: object) -> float:
-    """A JSON number, or inf for null (``irfix evaluate --json`` writes non-finite as null)."""
+    """A JSON number, or inf for null (``irfix-lab evaluate --json`` writes non-finite as null)."""
     return float(value) if isinstance(value, (int, float)) else math.inf
 
 
@@ -132,9 +132,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m lab.training.ship", description=__doc__.split(
         "\n")[0])
     p.add_argument("--evaluate", type=Path, required=True,
-                   help="irfix evaluate --json output (held-out split, both models)")
+                   help="irfix-lab evaluate --json output (held-out split, both models)")
     p.add_argument("--bench", type=Path, nargs="+", required=True,
-                   help="matching.json files of irfix bench matching (test split) holding "
+                   help="matching.json files of irfix-lab bench matching (test split) holding "
                         "both models and sift (the first file naming a method wins)")
     p.add_argument("--candidate", required=True, help="the candidate's method name in both")
     p.add_argument("--bench-candidate", default=None, metavar="NAME",

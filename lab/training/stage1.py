@@ -126,7 +126,7 @@ def make_sampler(data_root: Path, cfg: TrainConfig) -> PairSampler:
         raise ValueError(f"unknown mix {cfg.mix!r}: 'stage1' or 'stage2'")
     if not images.pseudo:
         raise ValueError(f"mix 'stage2' needs pseudo-labelled pairs; {data_root} has none "
-                         "(irfix train pack --pseudo-labels LABELS.json)")
+                         "(irfix-lab train pack --pseudo-labels LABELS.json)")
     return PairSampler(images, cfg.pairs(STAGE2_WEIGHTS), seed=cfg.seed)
 
 

@@ -325,7 +325,7 @@ def label_summary(labels: list[Label]) -> dict[str, Any]:
 def _export(checkpoint: Path, out: Path, net: str) -> Path:
     from lab.training.export import export_onnx, load_checkpoint
 
-    if not out.exists():  # a quick parity check: `irfix export` does the full one to ship
+    if not out.exists():  # a quick parity check: `irfix-lab export` does the full one to ship
         report = export_onnx(load_checkpoint(checkpoint, net), out, check_shapes=((128, 160),))
         log.info("exported %s (max |Δ| desc %.2e)", out, report.max_abs_diff_descriptors)
     return out

@@ -13,7 +13,6 @@ from numpy.typing import NDArray
 
 from models.errors import ModelError
 from models.homography import HomographyConfig
-from models.match import MatchConfig
 from models.registry import DEFAULT_MODEL
 from models.types import Features
 from service.imageio import ImageReadError, read_image
@@ -45,8 +44,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from models.refine import refine_homography
-    from models.rotation import rotation_hypotheses, rotation_search, scale_hypotheses
+    from models.refine import RefineConfig
+    from models.register import RegisterConfig, register_frame
+    from models.rotation import rotation_hypotheses, scale_hypotheses
     from models.runtime import load_model
 
     try:
@@ -74,19 +74,18 @@ def run(args: argparse.Namespace) -> int:
         return 2
     t0 = time.perf_counter()
     f_ref = model.extract(reference, max_keypoints=args.max_keypoints)
-    hconfig = HomographyConfig(threshold_px=args.threshold_px, refit_px=args.refit_px,
-                               min_inliers=args.min_inliers)
+    config = RegisterConfig(
+        homography=HomographyConfig(threshold_px=args.threshold_px, refit_px=args.refit_px,
+                                    min_inliers=args.min_inliers),
+        refine=RefineConfig() if args.refine else None, rotations_deg=rotations, scales=scales)
+
     def extract(img: NDArray[np.generic], valid: NDArray[np.bool_] | None) -> Features:
         return model.extract(img, valid=valid, max_keypoints=args.max_keypoints)
 
-    best = rotation_search(extract, frame, f_ref, rotations, homography_config=hconfig,
-                           scales=scales)
-    result, n_matches = best.homography, len(best.matches)
-    refined = False
-    if args.refine and result.ok:
-        second = refine_homography(extract, frame, f_ref, result, MatchConfig(), hconfig)
-        if second.accepted:
-            result, n_matches, refined = second.homography, len(second.points0), True
+    reg = register_frame(extract, frame, f_ref, config)
+    result = reg.homography
+    refined = reg.refined is not None and reg.refined.accepted
+    n_matches = reg.matches if refined else reg.first_matches
     elapsed = (time.perf_counter() - t0) * 1000
     out: dict[str, object] = {
         "homography": None if result.matrix is None else result.matrix.tolist(),
@@ -97,9 +96,9 @@ def run(args: argparse.Namespace) -> int:
     if result.ok:
         out["refined"] = refined
     if args.rotation_step:
-        out["rotation_deg"] = best.rotation_deg
+        out["rotation_deg"] = reg.rotation_deg
     if len(scales) > 1:
-        out["scale"] = best.scale
+        out["scale"] = reg.scale
     if result.reason:
         out["reason"] = result.reason
     print(json.dumps(out))
