@@ -7,16 +7,22 @@ The one place where ``Settings`` become the objects the engine runs with; the HT
 from __future__ import annotations
 
 import contextlib
+import logging
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
 from models.rotation import rotation_hypotheses, scale_hypotheses
-from service.engine import EngineConfig, Reference
+from service.engine import EngineConfig, PixelSource, Reference
 from service.errors import ConfigurationError
 from service.settings import Settings
 from tiles.errors import TilesError
 from tiles.extract import FeatureExtractor, load_extractor
-from tiles.store import open_store
+from tiles.grid import Bounds
+from tiles.raster import RasterPatch, open_reference
+from tiles.store import TileStore, open_store
+
+log = logging.getLogger(__name__)
 
 
 def engine_config(settings: Settings) -> EngineConfig:
@@ -31,7 +37,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         confident_inliers=settings.confident_inliers,
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
         scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
-        refine_passes=settings.refine_passes)
+        refine_passes=settings.refine_passes, dense=settings.dense)
 
 
 def indexing_extractor(settings: Settings) -> FeatureExtractor:
@@ -67,5 +73,26 @@ def open_references(stack: contextlib.ExitStack, caches: Sequence[Path],
             name += "+"
         names.add(name)
         store.spatial_index()
-        references.append(Reference(name, store))
+        references.append(Reference(name, store, reference_pixels(stack, store)))
     return references
+
+
+def reference_pixels(stack: contextlib.ExitStack, store: TileStore) -> PixelSource | None:
+    """A thread-safe reader of the cache's GeoTIFF on its working grid (for the dense stage),
+    or ``None`` with a warning when the file is gone or changed since it was indexed."""
+    ident = store.manifest.reference
+    try:
+        reader = stack.enter_context(open_reference(ident.path, frame=store.grid.frame))
+    except TilesError as exc:
+        log.warning("reference %s: dense stage off: %s", ident.path, exc)
+        return None
+    if (reader.info.identity.size_bytes, reader.info.identity.mtime_ns) != \
+            (ident.size_bytes, ident.mtime_ns) and not ident.sha256:
+        log.warning("reference %s changed since it was indexed: dense stage off", ident.path)
+        return None
+    lock = threading.Lock()
+
+    def read(bounds: Bounds) -> RasterPatch:
+        with lock:
+            return reader.read_bounds(bounds)
+    return read

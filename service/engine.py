@@ -32,13 +32,15 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from models.dense import DenseConfig, DenseResult, register_dense
+from models.errors import ImageInputError
 from models.homography import HomographyConfig, HomographyResult, jacobian
 from models.match import MatchConfig
 from models.refine import RefineConfig
@@ -53,13 +55,16 @@ from tiles.geodesy import (
     metres_to_map_units,
     parse_crs,
 )
-from tiles.grid import TileGrid, TileKey
+from tiles.grid import Bounds, TileGrid, TileKey
+from tiles.raster import RasterPatch
 from tiles.store import TileStore
 
 log = logging.getLogger(__name__)
 
 Status = Literal["ok", "low_confidence", "no_match", "out_of_coverage"]
 STATUSES: tuple[Status, ...] = ("ok", "low_confidence", "no_match", "out_of_coverage")
+DenseMode = Literal["fallback", "only", "off"]
+DENSE_MODES: tuple[DenseMode, ...] = ("fallback", "only", "off")
 Matrix = NDArray[np.float64]
 CHI2_2DOF_95 = 5.991
 
@@ -108,14 +113,22 @@ class EngineConfig:
     keypoint_sigma_floor_px: float = 0.3
     position_sigma_floor_px: float = 1.0
     match: MatchConfig = field(default_factory=MatchConfig)
+    dense: DenseMode = "fallback"  # dense registration: when sparse fails, instead, or never
+    dense_config: DenseConfig = field(default_factory=DenseConfig)
+    dense_sigma_floor_px: float = 8.0
+
+
+PixelSource = Callable[[Bounds], RasterPatch]
 
 
 @dataclass(frozen=True)
 class Reference:
-    """A loaded reference: its name and its open tile cache."""
+    """A loaded reference: its name, its open tile cache and, for the dense stage, a reader
+    of its pixels at the working GSD (map bounds in the working CRS → patch)."""
 
     name: str
     store: TileStore
+    pixels: PixelSource | None = None
 
     @property
     def grid(self) -> TileGrid:
@@ -524,6 +537,109 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
 
 
 # ---------------------------------------------------------------------------------------------
+# the dense stage (``models.dense``): when keypoints do not verify, e.g. night thermal
+
+
+@dataclass(frozen=True)
+class DenseEstimate:
+    """A dense placement in working-frame pixels and the frame it was found for."""
+
+    estimate: Estimate
+    prepared: PreparedFrame
+    result: DenseResult
+    window_px: tuple[int, int]
+
+
+def dense_rotations(prior: Prior, config: EngineConfig) -> tuple[tuple[float, DenseConfig], ...]:
+    """(rotation, dense config) pairs to try: the heading with the configured ±span; without
+    one, every configured rotation hypothesis with a span of half the gap between them."""
+    dc = config.dense_config
+    if prior.heading_deg is not None:
+        return ((prior.heading_deg % 360.0, dc),)
+    rotations = rotation_order(prior, config.rotations_deg)
+    gap = 360.0 / max(len(rotations), 1)
+    wide = dataclasses.replace(dc, heading_span_deg=gap / 2, heading_step_deg=gap / 4)
+    return tuple((r, wide) for r in rotations)
+
+
+def dense_window(reference: Reference, prior: Prior, radius_m: float) -> RasterPatch:
+    """Reference pixels of the square of half-side ``radius_m`` around the prior."""
+    assert reference.pixels is not None
+    f = reference.grid.frame
+    px, py = prior_xy(reference, prior)
+    r = metres_to_map_units(f.pyproj_crs, prior.lon, prior.lat, radius_m)
+    return reference.pixels(Bounds(px - r, py - r, px + r, py + r))
+
+
+def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radius_m: float,
+                   config: EngineConfig) -> DenseEstimate | str:
+    """The best dense placement of the frame in the window around the prior, or why none."""
+    if reference.pixels is None:
+        return "dense stage: no reference pixels (the indexed GeoTIFF is not readable)"
+    if prior.altitude_m is None or prior.hfov_deg is None:
+        return "dense stage: needs altitude_m and hfov_deg (the frame's scale)"
+    patch = dense_window(reference, prior, radius_m)
+    if not patch.valid.any():
+        return "dense stage: no reference pixels around the prior"
+    best: tuple[DenseResult, PreparedFrame] | None = None
+    for rotation, dc in dense_rotations(prior, config):
+        prepared = prepare_frame(image, prior, reference.gsd_m, rotation,
+                                 config.max_prepared_side_px)
+        if prepared.image.shape[0] > patch.height or prepared.image.shape[1] > patch.width:
+            return "dense stage: the frame is larger than the searched window"
+        try:
+            res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
+                                 window_valid=patch.valid, config=dc)
+        except ImageInputError as exc:
+            return f"dense stage: {exc}"
+        if res is not None and (best is None or res.peak > best[0].peak):
+            best = (res, prepared)
+    if best is None:
+        return "dense stage: the frame has no structure to correlate"
+    res, prepared = best
+    f = reference.grid.frame
+    ox = round((patch.transform.c - f.west) / f.gsd_m, 6)
+    oy = round((f.north - patch.transform.f) / f.gsd_m, 6)
+    to_working = np.array([[1.0, 0, ox], [0, 1.0, oy], [0, 0, 1.0]])
+    matrix = to_working @ res.matrix
+    h, w = prepared.image.shape[:2]
+    reason = plausibility(matrix, (w, h), config, True)
+    if reason:
+        return f"dense stage: {reason}"
+    src, dst = res.src, res.dst + np.array([ox, oy])
+    if len(src) < 4:  # too few agreeing sub-windows: the corners under the placement
+        src = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+        dst = _project(matrix, src)[0]
+    est = Estimate(reference.name, prepared.rotation_deg + res.rotation_deg, matrix, src, dst,
+                   res.subwindows, 0)
+    return DenseEstimate(est, prepared, res, (patch.width, patch.height))
+
+
+def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: EngineConfig,
+              diagnostics: dict[str, Any]) -> Fix:
+    """The fix of a dense placement: always ``low_confidence`` (no single-frame test separates
+    a right placement from a wrong one on real night thermal, docs/BENCHMARKS.md), with an
+    isotropic σ from the sub-windows' residuals and a registration floor."""
+    res = found.result
+    diagnostics["dense"] = {
+        "peak": round(res.peak, 4), "second": round(res.second, 4), "psr": round(res.psr, 2),
+        "subwindows_agree": res.subwindows_agree, "subwindows": res.subwindows,
+        "rotation_error_deg": res.rotation_deg, "scale_error": round(res.scale, 4),
+        "window_px": list(found.window_px)}
+    fix = make_fix(found.estimate, found.prepared, reference, prior, config, diagnostics)
+    rmse = res.rmse_px if math.isfinite(res.rmse_px) else 0.0
+    sigma_m = max(rmse, config.dense_sigma_floor_px) * reference.gsd_m
+    cov = ((sigma_m ** 2, 0.0), (0.0, sigma_m ** 2))
+    return dataclasses.replace(
+        fix, status="low_confidence",
+        reason="dense registration, not verified by keypoints "
+               f"(peak {res.peak:.3f}, {res.subwindows_agree}/{res.subwindows} sub-windows agree)",
+        inliers=res.subwindows_agree, matches=res.subwindows,
+        inlier_ratio=round(res.subwindows_agree / max(res.subwindows, 1), 4),
+        covariance_m=cov, sigma_m=round(sigma_m, 3))
+
+
+# ---------------------------------------------------------------------------------------------
 # the pipeline
 
 
@@ -607,7 +723,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     best: tuple[Estimate, PreparedFrame, Reference, ReferenceFeatures] | None = None
     diag: dict[str, Any] = {}
     last_reason = ""
-    for ref, radius, keys in near:
+    for ref, radius, keys in near if config.dense != "only" else ():
         t = time.perf_counter()
         f = ref.grid.frame
         px, py = prior_xy(ref, prior)
@@ -642,7 +758,15 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     diag["hypotheses"] = tried
     diag["frame_size"] = [w, h]
     if best is None:
+        fix = None
+        if config.dense != "off":
+            t = time.perf_counter()
+            fix, why = _dense_fallback(image, prior, near, config, diag)
+            lap("dense", t)
+            last_reason = "; ".join(r for r in (last_reason, why) if r)
         timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
+        if fix is not None:
+            return dataclasses.replace(fix, timings_ms=timings)
         return Fix("no_match", last_reason or "no hypothesis verified", diagnostics=diag,
                    matches=max((d["matches"] for d in tried), default=0), timings_ms=timings)
     est, prepared, ref, ref_feats = best
@@ -659,6 +783,25 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
     log.debug("fix %s %.6f %.6f inliers=%d", fix.status, fix.lat, fix.lon, fix.inliers)
     return dataclasses.replace(fix, timings_ms=timings)
+
+
+def _dense_fallback(image: NDArray[Any], prior: Prior,
+                    near: Sequence[tuple[Reference, float, list[TileKey]]],
+                    config: EngineConfig, diag: dict[str, Any]) -> tuple[Fix | None, str]:
+    """The dense stage over the covering references: the best placement's fix, or why none."""
+    best: tuple[DenseEstimate, Reference] | None = None
+    reasons = []
+    for ref, radius, _ in near:
+        diag.setdefault("search_radius_m", round(radius, 1))
+        found = dense_estimate(image, prior, ref, radius, config)
+        if isinstance(found, str):
+            reasons.append(found)
+        elif best is None or found.result.peak > best[0].result.peak:
+            best = (found, ref)
+    diag["frame_size"] = list(image.shape[:2][::-1])
+    if best is None:
+        return None, "; ".join(dict.fromkeys(reasons))
+    return dense_fix(best[0], best[1], prior, config, diag), ""
 
 
 def prior_xy(reference: Reference, prior: Prior) -> tuple[float, float]:

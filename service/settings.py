@@ -69,6 +69,12 @@ class Settings(BaseSettings):
                     "matched again (models.refine), each pass kept when it verifies at least "
                     "half as many inliers as the estimate before it; 0: off; each pass costs "
                     "about one more extraction and match")
+    dense: Literal["fallback", "only", "off"] = Field(
+        default="fallback",
+        description="dense registration of the frame in the window around the prior "
+                    "(models.dense; needs altitude_m, hfov_deg and the indexed GeoTIFF): "
+                    "fallback = when keypoints do not verify, only = instead of keypoints "
+                    "(night thermal), off = never; its fixes are low_confidence")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

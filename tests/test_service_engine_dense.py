@@ -1,0 +1,130 @@
+"""The engine's dense stage on a synthetic GeoTIFF: a contrast-inverted, blurred frame (another
+modality) placed through ``localize`` with the reference's pixels read from the GeoTIFF."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from service.compose import reference_pixels
+from service.engine import EngineConfig, Prior, Reference, frame_gsd_m, localize
+from tests.conftest_tiles import utm_geotiff
+from tiles.extract import SiftExtractor
+from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
+from tiles.index import IndexSettings, build_index
+from tiles.raster import open_reference
+from tiles.store import open_store
+
+GSD = 0.5
+HFOV = 60.0
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp("dense")
+    tif = utm_geotiff(tmp / "ref.tif", height=800, width=900, gsd_m=GSD, nodata_corner=False,
+                      seed=5)
+    extractor = SiftExtractor()
+    build_index(tif, tmp / "cache", extractor, IndexSettings(tile_px=256, overlap_px=32))
+    with open_reference(tif) as reader:
+        pixels = reader.read_bounds(reader.frame.bounds).pixels
+    with contextlib.ExitStack() as stack:
+        store = stack.enter_context(open_store(tmp / "cache"))
+        source = reference_pixels(stack, store)
+        assert source is not None
+        yield {"pixels": pixels, "store": store, "extractor": extractor,
+               "ref": Reference("synthetic", store, source),
+               "blind": Reference("synthetic", store)}
+
+
+def thermal_like(pixels: np.ndarray, col: float, row: float, size: int, turn_deg: float,
+                 ) -> np.ndarray:
+    """A frame around (col, row), its content turned counter-clockwise by ``turn_deg`` (the
+    frame's top edge faces ``turn_deg`` clockwise from north), grey, inverted and blurred."""
+    grey = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
+    m = cv2.getRotationMatrix2D((col, row), turn_deg, 1.0)
+    m[:, 2] += [size / 2 - col, size / 2 - row]
+    frame = cv2.warpAffine(grey, m, (size, size), borderMode=cv2.BORDER_REFLECT)
+    return cv2.GaussianBlur(255 - frame, (0, 0), 1.2)
+
+
+def latlon(store: Any, col: float, row: float) -> tuple[float, float]:
+    f = store.grid.frame
+    lon, lat = map_to_lonlat(parse_crs(f.crs), f.west + col * f.gsd_m, f.north - row * f.gsd_m)
+    return float(lat), float(lon)
+
+
+def prior_near(store: Any, col: float, row: float, size: int, **kw: Any) -> Prior:
+    lat, lon = latlon(store, col + 30, row - 24)  # 19 m off
+    altitude = GSD * size / (2 * math.tan(math.radians(HFOV) / 2))
+    return Prior(lat, lon, sigma_m=25.0, altitude_m=altitude, hfov_deg=HFOV, **kw)
+
+
+DENSE_ONLY = dataclasses.replace(EngineConfig(), dense="only")
+
+
+def test_dense_only_places_a_frame_sparse_matching_is_not_asked_about(
+        world: dict[str, Any]) -> None:
+    store, size = world["store"], 224
+    col, row = 470.0, 380.0
+    frame = thermal_like(world["pixels"], col, row, size, turn_deg=30.0)  # top faces 30°
+    prior = prior_near(store, col, row, size, heading_deg=36.0)  # 6° heading error
+    fix = localize(frame, prior, [world["ref"]], world["extractor"], DENSE_ONLY)
+    assert fix.status == "low_confidence", fix.reason
+    assert "dense registration" in fix.reason
+    assert fix.lat is not None and fix.lon is not None
+    err = haversine_m(*latlon(store, col, row), fix.lat, fix.lon)
+    assert err < 2.0, (err, fix.diagnostics)
+    assert fix.heading_deg is not None and abs((fix.heading_deg - 30.0 + 180) % 360 - 180) < 3
+    assert fix.homography is not None and fix.footprint is not None
+    assert fix.frame_gsd_m == pytest.approx(GSD, rel=0.05)
+    assert fix.sigma_m is not None and fix.sigma_m >= DENSE_ONLY.dense_sigma_floor_px * GSD
+    assert "dense" in fix.diagnostics and "dense" in fix.timings_ms
+    assert fix.diagnostics["hypotheses"] == []  # sparse matching did not run
+
+
+def test_fallback_keeps_a_verified_sparse_fix(world: dict[str, Any]) -> None:
+    store, size = world["store"], 256
+    col, row = 400.0, 420.0
+    grey = cv2.cvtColor(world["pixels"], cv2.COLOR_RGB2GRAY)
+    frame = grey[int(row) - size // 2:int(row) + size // 2, int(col) - size // 2:
+                 int(col) + size // 2]
+    prior = prior_near(store, col, row, size, heading_deg=0.0)
+    fix = localize(frame, prior, [world["ref"]], world["extractor"], EngineConfig())
+    assert fix.status == "ok"
+    assert "dense" not in fix.diagnostics and "dense" not in fix.timings_ms
+
+
+def test_dense_stage_says_why_it_could_not_run(world: dict[str, Any]) -> None:
+    store, size = world["store"], 224
+    frame = thermal_like(world["pixels"], 450.0, 400.0, size, 0.0)
+    no_scale = dataclasses.replace(prior_near(store, 450.0, 400.0, size), altitude_m=None)
+    fix = localize(frame, no_scale, [world["ref"]], world["extractor"], DENSE_ONLY)
+    assert fix.status == "no_match" and "needs altitude_m and hfov_deg" in fix.reason
+    fix = localize(frame, prior_near(store, 450.0, 400.0, size), [world["blind"]],
+                   world["extractor"], DENSE_ONLY)
+    assert fix.status == "no_match" and "no reference pixels" in fix.reason
+
+
+@pytest.mark.parametrize("kind", ["uniform", "noise-free flat gradient"])
+def test_featureless_frames_are_a_normal_no_match(world: dict[str, Any], kind: str) -> None:
+    size = 160
+    frame = np.full((size, size), 90, np.uint8) if kind == "uniform" else \
+        np.tile(np.linspace(80, 82, size).astype(np.uint8), (size, 1))
+    prior = prior_near(world["store"], 450.0, 400.0, size, heading_deg=0.0)
+    fix = localize(frame, prior, [world["ref"]], world["extractor"], EngineConfig())
+    assert fix.status in ("no_match", "low_confidence")
+    assert fix.status == "no_match", fix.reason
+    assert fix.reason
+
+
+def test_frame_gsd_helper_matches_the_prior_used_here() -> None:
+    altitude = GSD * 224 / (2 * math.tan(math.radians(HFOV) / 2))
+    assert frame_gsd_m(224, altitude, HFOV) == pytest.approx(GSD)
