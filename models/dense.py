@@ -6,9 +6,9 @@ correlated over the window the prior gives:
 
 1. ``structure_map`` — a modality-invariant dense map of each image: channel features of
    oriented gradients (CFOG, Ye et al., IEEE TGRS 2019: absolute oriented gradients in
-   ``bins`` directions, smoothed in space and across orientation, L2-normalised per pixel) or
-   the LLFE network's dense descriptors projected onto their leading principal axes
-   (``llfe_map``).
+   ``bins`` directions, smoothed in space and across orientation, L2-normalised per pixel).
+   The LLFE network's dense descriptors in its place were less accurate and twice as slow
+   (docs/BENCHMARKS.md, "Night thermal").
 2. ``correlate`` — zero-mean normalised cross-correlation of a masked template over the whole
    window by FFT, all channels summed.
 3. ``register_dense`` — the correlation for a small grid of heading and scale errors around the
@@ -120,35 +120,6 @@ def structure_map(image01: NDArray[np.float32], bins: int = 9,
     norm = np.sqrt((out ** 2).sum(axis=0, keepdims=True))
     floor = max(float(np.percentile(norm, 10)), 1e-6)
     return (out / np.maximum(norm, floor)).astype(np.float32)
-
-
-def llfe_map(dense: Callable[[NDArray[np.float32]], NDArray[np.float32]],
-             channels: int = 16) -> Callable[[NDArray[np.float32], NDArray[np.float32]],
-                                             tuple[NDArray[np.float32], NDArray[np.float32]]]:
-    """A pair-map function from a network's dense descriptors: ``dense(image01) → (D, H, W)``
-    at the image's resolution. The pair is projected onto the ``channels`` leading principal
-    axes of the window's descriptors (the same projection for both)."""
-    def pair(frame01: NDArray[np.float32], window01: NDArray[np.float32],
-             ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        a, b = _resized(dense(frame01), frame01.shape), _resized(dense(window01), window01.shape)
-        flat = b.reshape(b.shape[0], -1)
-        sample = flat[:, :: max(1, flat.shape[1] // 20000)]
-        mean = sample.mean(axis=1, keepdims=True)
-        _, _, vt = np.linalg.svd((sample - mean).T, full_matrices=False)
-        axes = vt[:channels].astype(np.float32)
-
-        def project(m: NDArray[np.float32]) -> NDArray[np.float32]:
-            flat_m = m.reshape(m.shape[0], -1) - mean
-            return (axes @ flat_m).reshape(-1, *m.shape[1:]).astype(np.float32)
-        return project(a), project(b)
-    return pair
-
-
-def _resized(values: NDArray[np.float32], shape: tuple[int, ...]) -> NDArray[np.float32]:
-    if values.shape[1:] == tuple(shape[:2]):
-        return values
-    return np.stack([cv2.resize(c, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
-                     for c in values]).astype(np.float32)
 
 
 def cfog_pair(config: DenseConfig) -> Callable[[NDArray[np.float32], NDArray[np.float32]],
@@ -346,7 +317,8 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
         frame: (h, w[, C]) frame on the window's pixel grid up to the searched errors.
         window: (H, W[, C]) reference window, larger than the frame.
         frame_valid, window_valid: masks of pixels with data (e.g. a rotated frame's corners).
-        maps: pair-map function (``cfog_pair`` by default, ``llfe_map`` for the network's).
+        maps: pair-map function (``cfog_pair`` by default): (frame, window) normalised images
+            at the base stride → their (C, h, w) and (C, H, W) maps.
     """
     if min(frame.shape[:2]) < MIN_FRAME_PX:
         raise ImageInputError(f"frame {frame.shape[1]}×{frame.shape[0]} px is smaller than "

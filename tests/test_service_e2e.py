@@ -82,7 +82,8 @@ def fly(tmp: Path, extractor: FeatureExtractor, reference: Path, frames: list[di
                 IndexSettings(tile_px=tile_px, overlap_px=tile_px // 8))
     settings = Settings(caches=(tmp / "cache",), db=tmp / "service.sqlite")
     telemetry = [{k: v for k, v in f.items() if k in (
-        "file", "timestamp", "lat", "lon", "prior_sigma_m", "heading_deg")} for f in frames]
+        "file", "timestamp", "lat", "lon", "prior_sigma_m", "heading_deg", "altitude_m",
+        "hfov_deg")} for f in frames]
     files: list[tuple[str, tuple[str, bytes, str]]] = [
         ("files", (f["file"], f["data"], "image/png")) for f in frames[::-1]]
     files.append(("telemetry", ("telemetry.json", json.dumps(telemetry).encode(),
@@ -185,10 +186,11 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
     assert np.median(speed) == pytest.approx(np.hypot(22, 18) / 2.0, rel=0.25)
 
 
-STGL_XFAIL = ("LLFE cannot yet localize real night-time thermal against the satellite image: "
-              "with every model so far, the shipped llfe-fast-fr (sha256 9b90feda…) and "
-              "llfe-fast (f449f840…) included, "
-              "0/8 frames verify, all no_match (docs/BENCHMARKS.md, 'Localization service')")
+STGL_XFAIL = ("night thermal: the dense stage (llfe-fast-fr 9b90feda…, CFOG maps) places 6 of 8 "
+              "frames within 10 m (fix errors 182, 17.6, 4.4, 4.8, 6.8, 3.6, 9.7, 2.1 m), all "
+              "low_confidence, but the smoothed track's median error is 12.2 m: the first "
+              "fix, 182 m off, drags the start of the track (40, 29, 18 m) — the trajectory "
+              "does not yet reject a placement the flight's motion contradicts")
 
 
 @pytest.mark.xfail(strict=True, reason=STGL_XFAIL)
@@ -212,6 +214,7 @@ def test_stgl_thermal_flight_against_satellite(tmp_path: Path, report: dict[str,
         plat, plon = to_latlon(cx - 20, cy + 20, 1.0)
         frames.append({"file": f"thermal_{i:02d}.png", "timestamp": T0 + 2.0 * i,
                        "heading_deg": 0.0, "lat": plat, "lon": plon, "prior_sigma_m": 40.0,
+                       "altitude_m": fw / (2 * np.tan(np.radians(25.0))), "hfov_deg": 50.0,
                        "data": png.tobytes(), "true_lat": lat, "true_lon": lon})
     result = fly(tmp_path, extractor, ref, frames, tile_px=512)
     report.update(model=extractor.name, statuses=result["statuses"],

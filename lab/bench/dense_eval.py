@@ -192,8 +192,8 @@ def index_reference(tmp: Path, name: str, satellite: NDArray[np.uint8],
 
 METHODS: dict[str, tuple[str, str]] = {  # name → (extractor, dense mode)
     "sift": ("sift", "off"),
-    "llfe (sparse)": ("llfe-fast-fr", "off"),
-    "dense (CFOG)": ("llfe-fast-fr", "only"),
+    "llfe-sparse": ("llfe-fast-fr", "off"),
+    "dense-cfog": ("llfe-fast-fr", "only"),
 }
 
 
@@ -285,9 +285,8 @@ def markdown(summary: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="irfix-lab bench dense",
-                                     description=__doc__.split("\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's options (shared with ``irfix-lab bench dense``)."""
     parser.add_argument("--data", type=Path, default=Path("../shared/data"),
                         help="data root holding cross_modal/stgl_boson")
     parser.add_argument("--offsets", type=float, nargs="+", default=[25.0, 50.0, 100.0],
@@ -297,8 +296,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame and prior errors")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/dense"),
                         help="write dense.md and dense.json here")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run with parsed options: the table to stdout, markdown and JSON to ``--out``."""
     try:
         with tempfile.TemporaryDirectory() as tmp:
             rows = run(args.data, args.offsets, args.methods, Path(tmp), args.seed)
@@ -314,6 +315,15 @@ def main(argv: list[str] | None = None) -> int:
         encoding="utf-8")
     sys.stdout.write(table + "\n")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="irfix-lab bench dense",
+                                     description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    return run_command(args)
 
 
 if __name__ == "__main__":

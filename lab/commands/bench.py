@@ -4,6 +4,7 @@
     irfix-lab bench localization  [--flights stgl landsat8]            # flights from thermal maps
     irfix-lab bench custom --pairs DIR                                  # your own pairs.json
     irfix-lab bench all                                                 # matching + localization
+    irfix-lab bench dense         [--offsets 25 50 100]                 # night thermal, engine
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -102,7 +103,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     a.add_argument("--frames", type=int, default=20)
     _matching_flags(a)
     _common(a)
+    d = bsub.add_parser("dense", help="night-thermal flights through the engine: SIFT, "
+                                      "sparse LLFE and the dense stage (lab.bench.dense_eval)")
+    from lab.bench.dense_eval import add_arguments
+
+    add_arguments(d)
     p.set_defaults(handler=run)
+
+
+def _run_dense(args: argparse.Namespace) -> int:
+    from lab.bench.dense_eval import run_command
+
+    return run_command(args)
 
 
 def _setup(args: argparse.Namespace, methods: Sequence[Any], homography: Any) -> str:
@@ -311,6 +323,8 @@ def run(args: argparse.Namespace) -> int:
     from lab.bench.catalogue import build_methods, known_method_names
     from lab.bench.datasets import BenchDataError, custom_pairs, split_pairs
 
+    if args.bench_command == "dense":
+        return _run_dense(args)
     if args.limit is not None and args.limit < 1:
         return _err("--limit must be >= 1")
     if any(k < 8 for k in args.keypoints):
