@@ -37,6 +37,7 @@ from models.preprocess import normalize
 Matrix = NDArray[np.float64]
 MapFn = Callable[[NDArray[np.float32]], NDArray[np.float32]]
 MIN_FRAME_PX = 32
+MIN_TEXTURED_FRACTION = 0.05  # of the frame's valid pixels with a visible gradient
 
 
 @dataclass(frozen=True)
@@ -326,7 +327,7 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
     s = config.base_stride
     f01, fv = _reduced(frame, frame_valid, s)
     w01, wv = _reduced(window, window_valid, s)
-    if not fv.any() or float(f01[fv].std()) < 1e-3:
+    if textured_fraction(f01, fv) < MIN_TEXTURED_FRACTION:
         return None  # uniform or featureless
     f_map, w_map = (maps or cfog_pair(config))(f01, w01)
     w_map = w_map * wv[None]
@@ -347,6 +348,16 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
         return None
     best = max(fine, key=lambda p: p.psr)
     return _with_homography(best, f_map, fv, fine_spec, config)
+
+
+def textured_fraction(image01: NDArray[np.float32], valid: NDArray[np.bool_]) -> float:
+    """Share of valid pixels whose gradient is at least 2 % of the stretched range (a uniform
+    frame, or one with a few flat steps, has almost none)."""
+    if not valid.any():
+        return 0.0
+    gx = cv2.Sobel(image01, cv2.CV_32F, 1, 0, ksize=3) / 8
+    gy = cv2.Sobel(image01, cv2.CV_32F, 0, 1, ksize=3) / 8
+    return float((np.hypot(gx, gy)[valid] >= 0.02).mean())
 
 
 def _reduced(image: NDArray[np.generic], valid: NDArray[np.bool_] | None,
