@@ -35,7 +35,6 @@ from models.errors import ImageInputError
 from models.preprocess import normalize
 
 Matrix = NDArray[np.float64]
-MapFn = Callable[[NDArray[np.float32]], NDArray[np.float32]]
 MIN_FRAME_PX = 32
 MIN_TEXTURED_FRACTION = 0.05  # of the frame's valid pixels with a visible gradient
 
@@ -65,8 +64,7 @@ class DenseResult:
 
     Attributes:
         matrix: (3, 3) frame px → window px (homography through the sub-windows when at least
-            ``min_subwindows`` agree, else the similarity of the global peak).
-        similarity: (3, 3) frame px → window px of the global peak alone.
+            6 agree, else the similarity of the global peak).
         rotation_deg, scale: heading and scale error of the best hypothesis (the frame was
             turned clockwise by ``rotation_deg`` and scaled by ``scale``).
         peak: NCC at the best placement, in [-1, 1].
@@ -79,7 +77,6 @@ class DenseResult:
     """
 
     matrix: Matrix
-    similarity: Matrix
     rotation_deg: float
     scale: float
     peak: float
@@ -450,7 +447,6 @@ def _with_homography(best: _Placement, f_map: NDArray[np.float32], fv: NDArray[n
 def _fit(best: _Placement, sim: Matrix, src: NDArray[np.float64], dst: NDArray[np.float64],
          tried: int, config: DenseConfig) -> DenseResult:
     s = config.base_stride
-    up = _scaling(s) @ sim @ _scaling(1.0 / s)  # full-res frame px → full-res window px
     thr = config.subwindow_inlier_px / s
     matrix = sim
     inl = np.zeros(len(src), bool)
@@ -467,7 +463,7 @@ def _fit(best: _Placement, sim: Matrix, src: NDArray[np.float64], dst: NDArray[n
         np.zeros(0)
     full = _scaling(s) @ matrix @ _scaling(1.0 / s)
     return DenseResult(
-        matrix=full / full[2, 2], similarity=up / up[2, 2], rotation_deg=best.rotation_deg,
+        matrix=full / full[2, 2], rotation_deg=best.rotation_deg,
         scale=best.scale, peak=best.peak, second=best.second, psr=best.psr,
         subwindows_agree=int(inl.sum()), subwindows=tried, src=src[inl] * s, dst=dst[inl] * s,
         rmse_px=float(np.sqrt((res ** 2).mean()) * s) if res.size else float("nan"))
