@@ -24,7 +24,7 @@ from typing import Any
 from service.engine import Prior
 from service.errors import InvalidImageError, StoreError
 from service.store import PendingFrame, Store
-from service.trajectory import Observation, predict_prior
+from service.trajectory import Observation, observations, predict_prior
 
 log = logging.getLogger(__name__)
 
@@ -34,19 +34,6 @@ LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
 PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg")
 MIN_CARRIED_SIGMA_M = 15.0
 MAX_CARRIED_SIGMA_M = 500.0
-
-
-def observations(fixes: list[dict[str, Any]]) -> list[Observation]:
-    """Stored fixes → filter observations."""
-    out = []
-    for f in fixes:
-        cov = f.get("covariance_m")
-        heading = f.get("heading_deg")
-        out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
-                               f.get("lon"), None if cov is None else
-                               ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1])),
-                               None if heading is None else float(heading)))
-    return out
 
 
 def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],

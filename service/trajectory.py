@@ -241,6 +241,24 @@ def assemble(observations: Sequence[Observation], accel_sigma: float = 1.5,
     return Track(tuple(obs), tuple(points), f"EPSG:{crs.to_epsg()}")
 
 
+def observations(fixes: Sequence[dict[str, Any]]) -> list[Observation]:
+    """Stored fix dictionaries (``Store.fixes``) → filter observations."""
+    out = []
+    for f in fixes:
+        cov = f.get("covariance_m")
+        heading = f.get("heading_deg")
+        out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
+                               f.get("lon"), None if cov is None else
+                               ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1])),
+                               None if heading is None else float(heading)))
+    return out
+
+
+def flight_track(fixes: Sequence[dict[str, Any]], accel_sigma: float = 1.5) -> Track:
+    """A flight's track from its stored fix dictionaries (what ``GET /trajectory`` serves)."""
+    return assemble(observations(fixes), accel_sigma)
+
+
 def predict_prior(observations: Sequence[Observation], t: float, accel_sigma: float = 1.5,
                   ) -> tuple[float, float, float] | None:
     """(lat, lon, 1-σ m) at time ``t`` from the filtered past (the last good fix carried forward

@@ -65,7 +65,7 @@ from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
 from service.store import NewFrame
-from service.trajectory import FORMATS, assemble, point_dict, to_csv, to_geojson, to_gpx
+from service.trajectory import FORMATS, flight_track, point_dict, to_csv, to_geojson, to_gpx
 from tiles.errors import TilesError
 
 log = logging.getLogger(__name__)
@@ -295,7 +295,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise InvalidParameterError(f"format {format[:20]!r} is not one of "
                                         f"{', '.join(FORMATS)}")
         fixes = store.fixes(flight)
-        track = assemble(observations(fixes), settings.accel_sigma_mps2)
+        track = flight_track(fixes, settings.accel_sigma_mps2)
         if format == "geojson":
             return JSONResponse(to_geojson(track, fixes), media_type="application/geo+json")
         if format == "gpx":
