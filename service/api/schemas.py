@@ -77,8 +77,11 @@ class TrackPointOut(BaseModel):
     sigma_m: float
     position_cov_m2: list[list[float]]
     velocity_cov: list[list[float]] = Field(description="2×2 (m/s)²")
-    measured: bool
-    gated: bool
+    measured: bool = Field(description="this frame's fix was used")
+    gated: bool = Field(description="this frame's fix was rejected: it disagrees with the flight")
+    source: Literal["fix", "odometry", "prior", "predicted"] = Field(
+        description="what placed the point: its own fix; the frame-to-frame odometry to its "
+                    "neighbours; only its telemetry position; only the motion model")
 
 
 class TrajectoryOut(BaseModel):
