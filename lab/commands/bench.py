@@ -5,6 +5,7 @@
     irfix-lab bench custom --pairs DIR                                  # your own pairs.json
     irfix-lab bench all                                                 # matching + localization
     irfix-lab bench dense         [--offsets 25 50 100]                 # night thermal, engine
+    irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -108,6 +109,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from lab.bench.dense_eval import add_arguments
 
     add_arguments(d)
+    o = bsub.add_parser("odometry", help="frame-to-frame odometry on the real DJI H20T thermal "
+                                         "sequence vs GNSS (lab.bench.odometry_eval)")
+    from lab.bench.odometry_eval import add_arguments as odometry_arguments
+
+    odometry_arguments(o)
     p.set_defaults(handler=run)
 
 
@@ -325,6 +331,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.bench_command == "dense":
         return _run_dense(args)
+    if args.bench_command == "odometry":
+        from lab.bench.odometry_eval import run_command as run_odometry
+
+        return run_odometry(args)
     if args.limit is not None and args.limit < 1:
         return _err("--limit must be >= 1")
     if any(k < 8 for k in args.keypoints):

@@ -1,0 +1,317 @@
+"""Frame-to-frame visual odometry: the motion of one frame relative to the previous one.
+
+``frame_motion(a, b)`` registers two overlapping frames of the same camera and modality: a
+joint radiometric stretch (the same temperature maps to the same grey in both), SIFT on a
+downscaled copy (``OdometryConfig.scale``), mutual nearest neighbours with a ratio test, USAC
+MAGSAC++ with a least-squares refit (``models.homography``). ``ground_displacement`` turns the
+pixel motion into metres east/north with the frame's heading and ground sample distance.
+
+Conventions: pixel coordinates x = column (right), y = row (down), origin at the top-left
+pixel *corner*; a frame's centre is (W/2, H/2). A heading is the direction the frame's top
+edge faces, degrees clockwise from north.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models.errors import ImageInputError
+from models.homography import HomographyConfig, estimate_homography, jacobian, residuals_px
+from models.keypoints import DetectorConfig, detect
+from models.match import MatchConfig, match_features
+from models.types import Features
+
+log = logging.getLogger(__name__)
+MIN_SIDE_PX = 32
+_SAMPLE = 200_000  # pixels used for the percentiles of the joint stretch
+
+
+class DenseModel(Protocol):
+    """What ``frame_motion`` needs from an LLFE model (``models.runtime.LLFEModel``)."""
+
+    def dense(self, image01: NDArray[np.float32]) -> tuple[NDArray[np.float32],
+                                                           NDArray[np.float32]]: ...
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Frame-to-frame registration settings.
+
+    Attributes:
+        scale: features are found on the frames resized by this factor (0.5: 640×512 → 320×256).
+        max_keypoints: feature budget per frame.
+        ratio: ratio test of the matcher (≥ 1 disables it).
+        percentiles: (low, high) percentiles of the joint stretch of non-8-bit frames.
+        homography: RANSAC settings (thresholds in full-resolution pixels).
+        max_scale_change: pairs whose pixel size ratio is outside [1/x, x] are refused.
+        jackknife_cells: the inliers are grouped in a cells × cells grid over frame b for the
+            delete-one-cell jackknife of the shift covariance.
+    """
+
+    scale: float = 0.5
+    max_keypoints: int = 1000
+    ratio: float = 0.9
+    percentiles: tuple[float, float] = (1.0, 99.0)
+    homography: HomographyConfig = field(default_factory=HomographyConfig)
+    max_scale_change: float = 1.5
+    jackknife_cells: int = 4
+
+
+@dataclass(frozen=True)
+class FrameMotion:
+    """Frame b relative to frame a, in a's pixels.
+
+    Attributes:
+        matrix: (3, 3) homography mapping b's pixels to a's pixels.
+        shift_px: (2,) where b's centre lands in a minus a's centre (x right, y down).
+        rotation_deg: b's rotation relative to a, clockwise positive (b's top edge faces this
+            many degrees clockwise from a's top edge; b's heading = a's heading + this).
+        scale: size of one of b's pixels in a's pixels (at b's centre).
+        shift_cov_px2: (2, 2) covariance of ``shift_px`` (px²): the larger of a
+            delete-one-cell jackknife over the inliers and the least-squares covariance
+            σ²(JᵀJ)⁻¹ from the inlier residuals.
+        inliers: number of RANSAC inliers.
+        rmse_px: RMS inlier residual in a's pixels.
+    """
+
+    matrix: NDArray[np.float64]
+    shift_px: NDArray[np.float64]
+    rotation_deg: float
+    scale: float
+    shift_cov_px2: NDArray[np.float64]
+    inliers: int
+    rmse_px: float
+
+
+@dataclass(frozen=True)
+class GroundStep:
+    """Ground displacement of frame b's centre relative to frame a's centre.
+
+    Attributes:
+        d_east_m: metres east.
+        d_north_m: metres north.
+        cov_m2: (2, 2) covariance of (east, north), m².
+    """
+
+    d_east_m: float
+    d_north_m: float
+    cov_m2: NDArray[np.float64]
+
+
+def gsd_from_range(width_px: int, range_m: float, hfov_deg: float) -> float:
+    """Ground sample distance (m/px) of a nadir frame: footprint width / pixels."""
+    return 2.0 * range_m * math.tan(math.radians(hfov_deg) / 2.0) / width_px
+
+
+def joint_stretch(a: NDArray[np.generic], b: NDArray[np.generic],
+                  percentiles: tuple[float, float] = (1.0, 99.0),
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Two (H, W) frames → float32 in [0, 1] with one stretch for both.
+
+    uint8 frames are divided by 255; any other dtype is stretched between the ``percentiles``
+    of the finite pixels of both frames together, so one temperature maps to one grey.
+    Non-finite pixels become 0; a constant pair maps to zeros.
+    """
+    fa, fb = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    if np.asarray(a).dtype == np.uint8 and np.asarray(b).dtype == np.uint8:
+        return fa / 255.0, fb / 255.0
+    values = np.concatenate([fa[np.isfinite(fa)], fb[np.isfinite(fb)]])
+    if values.size > _SAMPLE:
+        values = values[:: values.size // _SAMPLE]
+    if values.size == 0:
+        return np.zeros_like(fa), np.zeros_like(fb)
+    low, high = np.percentile(values, percentiles)
+    span = float(high - low) if high > low else 1.0
+
+    def stretch(x: NDArray[np.float32]) -> NDArray[np.float32]:
+        out = np.clip((np.nan_to_num(x, nan=low, posinf=low, neginf=low) - low) / span, 0, 1)
+        return out.astype(np.float32)
+
+    return stretch(fa), stretch(fb)
+
+
+def _resized(image01: NDArray[np.float32], scale: float) -> NDArray[np.float32]:
+    if scale == 1.0:
+        return image01
+    h, w = image01.shape
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return np.asarray(cv2.resize(image01, size, interpolation=cv2.INTER_AREA), np.float32)
+
+
+def _features(image01: NDArray[np.float32], config: OdometryConfig,
+              model: DenseModel | None) -> Features:
+    """Keypoints (full-resolution pixel-corner coordinates) and unit descriptors."""
+    h, w = image01.shape
+    small = _resized(image01, config.scale)
+    fx, fy = small.shape[1] / w, small.shape[0] / h
+    if model is not None:
+        desc, heat = model.dense(small)
+        f = detect(desc, heat, DetectorConfig(max_keypoints=config.max_keypoints))
+        xy = (f.xy / np.array([fx, fy], np.float32)).astype(np.float32)
+        return Features(xy, f.scores, f.descriptors, (w, h))
+    sift = cv2.SIFT_create(nfeatures=config.max_keypoints)  # type: ignore[attr-defined]
+    kps, desc = sift.detectAndCompute((small * 255).astype(np.uint8), None)
+    if not kps or desc is None:
+        return Features.empty(128, (w, h))
+    xy = (np.array([k.pt for k in kps], np.float32) + 0.5) / np.array([fx, fy], np.float32)
+    d = desc.astype(np.float32)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return Features(xy, np.ones(len(kps), np.float32), d, (w, h))
+
+
+def _check_frame(x: NDArray[np.generic], name: str) -> None:
+    if x.ndim != 2 or min(x.shape) < MIN_SIDE_PX:
+        raise ImageInputError(f"frame {name} must be a 2-D array with sides >= {MIN_SIDE_PX} "
+                              f"px, got shape {x.shape}")
+
+
+def _point_jacobian(matrix: NDArray[np.float64], x: NDArray[np.float64],
+                    y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 2, 8) derivative of the mapped points w.r.t. the 8 parameters (h₃₃ = 1)."""
+    w = matrix[2, 0] * x + matrix[2, 1] * y + matrix[2, 2]
+    u = (matrix[0, 0] * x + matrix[0, 1] * y + matrix[0, 2]) / w
+    v = (matrix[1, 0] * x + matrix[1, 1] * y + matrix[1, 2]) / w
+    z, one = np.zeros_like(x), np.ones_like(x)
+    du = np.stack([x, y, one, z, z, z, -u * x, -u * y], axis=1) / w[:, None]
+    dv = np.stack([z, z, z, x, y, one, -v * x, -v * y], axis=1) / w[:, None]
+    return np.stack([du, dv], axis=1)
+
+
+def _lsq_cov(matrix: NDArray[np.float64], pb: NDArray[np.float64], res2: float,
+             centre: NDArray[np.float64]) -> NDArray[np.float64]:
+    """σ²·Jc(JᵀJ)⁻¹Jcᵀ: least-squares covariance of the mapped centre, σ² from residuals."""
+    m = matrix / matrix[2, 2]
+    jac = _point_jacobian(m, pb[:, 0], pb[:, 1]).reshape(-1, 8)
+    dof = max(jac.shape[0] - 8, 1)
+    sigma2 = res2 / dof
+    info_inv = np.linalg.pinv(jac.T @ jac)
+    jc = _point_jacobian(m, centre[:1], centre[1:])[0]
+    out: NDArray[np.float64] = sigma2 * jc @ info_inv @ jc.T
+    return out
+
+
+def _map_centre(matrix: NDArray[np.float64], centre: NDArray[np.float64]) -> NDArray[np.float64]:
+    p = matrix @ np.array([centre[0], centre[1], 1.0])
+    out: NDArray[np.float64] = p[:2] / p[2]
+    return out
+
+
+def _jackknife_cov(pb: NDArray[np.float64], pa: NDArray[np.float64],
+                   centre: NDArray[np.float64], size: tuple[int, int],
+                   cells: int) -> NDArray[np.float64] | None:
+    """Delete-one-cell jackknife covariance of the mapped centre (spatially correlated
+    residuals, e.g. parallax of a 3-D scene); None with fewer than 4 occupied cells."""
+    w, h = size
+    cx = np.clip((pb[:, 0] / w * cells).astype(int), 0, cells - 1)
+    cy = np.clip((pb[:, 1] / h * cells).astype(int), 0, cells - 1)
+    cell = cy * cells + cx
+    occupied = np.unique(cell)
+    if occupied.size < 4:
+        return None
+    centres = []
+    for c in occupied:
+        keep = cell != c
+        if keep.sum() < 8:
+            continue
+        found, _ = cv2.findHomography(pb[keep], pa[keep], 0)
+        if found is not None and np.all(np.isfinite(found)):
+            centres.append(_map_centre(np.asarray(found, np.float64), centre))
+    g = len(centres)
+    if g < 4:
+        return None
+    d = np.array(centres) - np.mean(centres, axis=0)
+    out: NDArray[np.float64] = (g - 1) / g * d.T @ d
+    return out
+
+
+def _shift_cov(matrix: NDArray[np.float64], pb: NDArray[np.float64], pa: NDArray[np.float64],
+               size_b: tuple[int, int], cells: int) -> tuple[NDArray[np.float64], float]:
+    """Covariance of b's mapped centre (px²) and the inlier RMSE (px)."""
+    centre = np.array([size_b[0] / 2, size_b[1] / 2], np.float64)
+    res = residuals_px(matrix, pb, pa)
+    lsq = _lsq_cov(matrix, pb, float(np.sum(res ** 2)), centre)
+    jack = _jackknife_cov(pb, pa, centre, size_b, cells)
+    cov = lsq if jack is None or np.trace(jack) < np.trace(lsq) else jack
+    return 0.5 * (cov + cov.T), float(np.sqrt(np.mean(res ** 2)))
+
+
+def frame_motion(a: NDArray[np.generic], b: NDArray[np.generic],
+                 config: OdometryConfig = OdometryConfig(), *,
+                 model: DenseModel | None = None) -> FrameMotion | str:
+    """Motion of frame b relative to frame a, or the reason the pair does not verify.
+
+    Args:
+        a, b: (H, W) frames of one camera, any numeric dtype (uint8, raw uint16, float).
+        config: registration settings.
+        model: an LLFE model for the features instead of SIFT (``models.runtime.load_model``).
+
+    Raises:
+        ImageInputError: a frame is not 2-D or has a side under ``MIN_SIDE_PX``.
+    """
+    arr_a, arr_b = np.asarray(a), np.asarray(b)
+    _check_frame(arr_a, "a")
+    _check_frame(arr_b, "b")
+    a01, b01 = joint_stretch(arr_a, arr_b, config.percentiles)
+    fa, fb = _features(a01, config, model), _features(b01, config, model)
+    if min(len(fa), len(fb)) < config.homography.min_inliers:
+        return f"featureless: {len(fa)} and {len(fb)} keypoints"
+    matches = match_features(fb, fa, MatchConfig(ratio=config.ratio))
+    pb = fb.xy[matches.index0].astype(np.float64)
+    pa = fa.xy[matches.index1].astype(np.float64)
+    found = estimate_homography(pb, pa, config.homography)
+    if found.matrix is None:
+        return found.reason
+    return _motion(found.matrix, pb[found.inliers], pa[found.inliers], arr_b.shape, arr_a.shape,
+                   config)
+
+
+def _motion(matrix: NDArray[np.float64], pb: NDArray[np.float64], pa: NDArray[np.float64],
+            shape_b: tuple[int, ...], shape_a: tuple[int, ...],
+            config: OdometryConfig) -> FrameMotion | str:
+    """FrameMotion of a verified homography b → a, or why it is implausible."""
+    size_b = (int(shape_b[1]), int(shape_b[0]))
+    centre_b = np.array([size_b[0] / 2, size_b[1] / 2])
+    jac = jacobian(matrix, float(centre_b[0]), float(centre_b[1]))
+    det = float(np.linalg.det(jac))
+    if det <= 0:
+        return "degenerate: the homography mirrors the frame"
+    scale = math.sqrt(det)
+    if not 1 / config.max_scale_change <= scale <= config.max_scale_change:
+        return f"implausible scale change {scale:.2f} between consecutive frames"
+    cov, rmse = _shift_cov(matrix, pb, pa, size_b, config.jackknife_cells)
+    shift = _map_centre(matrix, centre_b) - np.array([shape_a[1] / 2, shape_a[0] / 2])
+    rotation = math.degrees(math.atan2(jac[1, 0], jac[0, 0]))
+    log.debug("frame motion: shift %s px, rotation %.2f°, scale %.3f, %d inliers",
+              np.round(shift, 1), rotation, scale, len(pb))
+    return FrameMotion(matrix, shift, rotation, scale, cov, len(pb), rmse)
+
+
+def ground_displacement(motion: FrameMotion, heading_deg: float, gsd_m: float, *,
+                        heading_sigma_deg: float, gsd_rel_sigma: float) -> GroundStep:
+    """Ground displacement (m east, north) of b's centre relative to a's centre.
+
+    Args:
+        motion: ``frame_motion(a, b)``.
+        heading_deg: a's heading (its top edge faces this many degrees clockwise from north).
+        gsd_m: a's ground sample distance, metres per pixel.
+        heading_sigma_deg: 1σ of ``heading_deg``: a spread perpendicular to the step, ∝ its
+            length.
+        gsd_rel_sigma: relative 1σ of ``gsd_m``: a spread along the step, ∝ its length.
+    """
+    h = math.radians(heading_deg)
+    c, s = math.cos(h), math.sin(h)
+    # image right → (cos h, −sin h) east/north, image down → (−sin h, −cos h)
+    lin = gsd_m * np.array([[c, -s], [-s, -c]])
+    d = lin @ np.asarray(motion.shift_px, np.float64)
+    perp = np.array([d[1], -d[0]])  # ∂d/∂heading (rad)
+    cov = (lin @ motion.shift_cov_px2 @ lin.T
+           + math.radians(heading_sigma_deg) ** 2 * np.outer(perp, perp)
+           + gsd_rel_sigma ** 2 * np.outer(d, d))
+    return GroundStep(float(d[0]), float(d[1]), cov)
