@@ -442,7 +442,7 @@ def _sources(p: Problem, w: Weights) -> list[tuple[Source, bool, bool]]:
     prior_used = [False] * p.n
     odo_used = [False] * p.n
     for i, a in enumerate(p.absolutes):
-        used = w.absolute[i] > 0
+        used = bool(w.absolute[i] > 0)
         if a.kind == "fix":
             fix_used[a.k] |= used
             fix_gated[a.k] |= not used
