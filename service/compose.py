@@ -37,7 +37,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         confident_inliers=settings.confident_inliers,
         rotations_deg=rotation_hypotheses(settings.rotation_step_deg),
         scales_without_altitude=scale_hypotheses(settings.max_unknown_scale),
-        refine_passes=settings.refine_passes, dense=settings.dense)
+        refine_passes=settings.refine_passes, dense=settings.dense,
+        frame_budget_s=settings.frame_budget_s)
 
 
 def indexing_extractor(settings: Settings) -> FeatureExtractor:

@@ -23,6 +23,11 @@ Stages, each a pure function with frozen dataclasses between them:
 A frame that cannot be localized is a normal ``Fix`` with ``status`` ``no_match`` /
 ``out_of_coverage`` and a ``reason``; only programming or configuration errors raise.
 
+Every frame has a time budget (``EngineConfig.frame_budget_s``): the hypotheses run in order
+of likelihood (``hypothesis_order``), and no hypothesis, refinement or dense stage starts once
+the budget is spent; a hypothesis already started runs to its end. ``diagnostics["budget"]``
+says how much was spent and tried.
+
 Pixel coordinates everywhere have their origin at the top-left pixel *corner*.
 """
 
@@ -116,6 +121,63 @@ class EngineConfig:
     dense: DenseMode = "fallback"  # dense registration: when sparse fails, instead, or never
     dense_config: DenseConfig = field(default_factory=DenseConfig)
     dense_sigma_floor_px: float = 8.0
+    frame_budget_s: float = 5.0  # no new hypothesis or stage starts after this (wall clock)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.frame_budget_s) and self.frame_budget_s > 0):
+            raise ValueError(f"frame_budget_s must be a finite number of seconds > 0, "
+                             f"got {self.frame_budget_s}")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A frame's time budget: ``budget_s`` seconds of ``time.monotonic`` from ``start_s``."""
+
+    budget_s: float
+    start_s: float
+
+    @property
+    def deadline_s(self) -> float:
+        return self.start_s + self.budget_s
+
+    def spent_s(self) -> float:
+        return time.monotonic() - self.start_s
+
+    def over(self) -> bool:
+        """The deadline has passed: start nothing new."""
+        return time.monotonic() >= self.deadline_s
+
+
+@dataclass
+class Progress:
+    """How far a frame's search got within its budget: hypotheses started and planned, and
+    the stages the deadline cut short (the one mutable record, filled as the search runs)."""
+
+    budget: Budget
+    tried: int = 0
+    total: int = 0
+    cut: list[str] = field(default_factory=list)
+
+    def allows(self, stage: str) -> bool:
+        """Whether work of ``stage`` may start now; if not, ``stage`` is recorded as cut."""
+        if not self.budget.over():
+            return True
+        if stage not in self.cut:
+            self.cut.append(stage)
+        return False
+
+    @property
+    def exhausted(self) -> bool:
+        return bool(self.cut)
+
+    def reason(self) -> str:
+        return (f"time budget of {self.budget.budget_s:g} s spent after {self.tried} of "
+                f"{self.total} hypotheses")
+
+    def diagnostics(self) -> dict[str, Any]:
+        return {"budget_s": self.budget.budget_s, "spent_s": round(self.budget.spent_s(), 3),
+                "exhausted": self.exhausted, "hypotheses_tried": self.tried,
+                "hypotheses_total": self.total, "cut": list(self.cut)}
 
 
 PixelSource = Callable[[Bounds], RasterPatch]
@@ -571,9 +633,21 @@ def dense_window(reference: Reference, prior: Prior, radius_m: float) -> RasterP
     return reference.pixels(Bounds(px - r, py - r, px + r, py + r))
 
 
+def dense_hypotheses(prior: Prior, reference: Reference, config: EngineConfig) -> int:
+    """How many rotation hypotheses the dense stage would try for ``prior`` on ``reference``
+    (0 when it cannot run: no reference pixels, or no altitude and FOV)."""
+    if reference.pixels is None or prior.altitude_m is None or prior.hfov_deg is None:
+        return 0
+    return len(dense_rotations(prior, config))
+
+
 def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radius_m: float,
-                   config: EngineConfig) -> DenseEstimate | str:
-    """The best dense placement of the frame in the window around the prior, or why none."""
+                   config: EngineConfig, progress: Progress | None = None,
+                   ) -> DenseEstimate | str:
+    """The best dense placement of the frame in the window around the prior, or why none.
+
+    With ``progress``, no rotation hypothesis starts once its budget is spent, and each one
+    started is counted there."""
     if reference.pixels is None:
         return "dense stage: no reference pixels (the indexed GeoTIFF is not readable)"
     if prior.altitude_m is None or prior.hfov_deg is None:
@@ -582,7 +656,13 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
     if not patch.valid.any():
         return "dense stage: no reference pixels around the prior"
     best: tuple[DenseResult, PreparedFrame] | None = None
+    started = 0
     for rotation, dc in dense_rotations(prior, config):
+        if progress is not None:
+            if not progress.allows("dense"):
+                break
+            progress.tried += 1
+        started += 1
         prepared = prepare_frame(image, prior, reference.gsd_m, rotation,
                                  config.max_prepared_side_px)
         if prepared.image.shape[0] > patch.height or prepared.image.shape[1] > patch.width:
@@ -594,6 +674,8 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
             return f"dense stage: {exc}"
         if res is not None and (best is None or res.peak > best[0].peak):
             best = (res, prepared)
+    if best is None and started < len(dense_rotations(prior, config)):
+        return f"dense stage: time budget spent after {started} rotation hypotheses"
     if best is None:
         return "dense stage: the frame has no structure to correlate"
     res, prepared = best
@@ -661,6 +743,20 @@ def rotation_order(prior: Prior, hypotheses: Sequence[float]) -> tuple[float, ..
     return (hint, *rest)
 
 
+def hypothesis_order(prior: Prior, config: EngineConfig,
+                     expect_unit_scale: bool) -> tuple[tuple[float, float], ...]:
+    """(scale, rotation) hypotheses in order of likelihood: scale 1 first, the others by their
+    distance from it, each under every rotation of ``rotation_order``; a heading hint's
+    rotation goes first at every scale (the hint is evidence, scale 1 only a default)."""
+    rotations = rotation_order(prior, config.rotations_deg)
+    scales = (1.0,) if expect_unit_scale else (config.scales_without_altitude or (1.0,))
+    nearest = sorted(scales, key=lambda s: round(abs(math.log(s)), 6))  # ties: as configured
+    pairs = [(sc, rot) for sc in nearest for rot in rotations]
+    if prior.heading_deg is None and prior.heading_hint_deg is not None:
+        pairs.sort(key=lambda p: p[1] != rotations[0])  # stable: scale order kept
+    return tuple(pairs)
+
+
 def validate_prior(prior: Prior) -> list[str]:
     """Problems with a prior (empty when it is usable)."""
     problems = []
@@ -695,54 +791,68 @@ def covering(references: Sequence[Reference], prior: Prior, frame_size: tuple[in
     return out
 
 
-def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
-             extractor: FeatureExtractor, config: EngineConfig = EngineConfig(), *,
-             timings_ms: Mapping[str, float] | None = None) -> Fix:
-    """Localize one frame (H, W[, C], any dtype) near ``prior``; see the module docstring."""
-    t_all = time.perf_counter()
-    timings: dict[str, float] = dict(timings_ms or {})
-    h, w = image.shape[:2]
+Best = tuple[Estimate, PreparedFrame, Reference, ReferenceFeatures]
+Near = Sequence[tuple[Reference, float, list[TileKey]]]
 
-    def lap(name: str, t0: float) -> float:
-        now = time.perf_counter()
-        timings[name] = round(timings.get(name, 0.0) + (now - t0) * 1000, 2)
-        return now
 
-    t = time.perf_counter()
-    near = covering(references, prior, (w, h), config)
-    t = lap("candidates", t)
-    if not near:
-        timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
-        return Fix("out_of_coverage", "no reference tile within the search radius of the prior",
-                   diagnostics={"references": [r.name for r in references]}, timings_ms=timings)
-    rotations = rotation_order(prior, config.rotations_deg)
+@dataclass(frozen=True)
+class Search:
+    """What the keypoint hypotheses gave: the best accepted estimate (if any), one diagnostics
+    row per hypothesis tried, and the last rejection's reason."""
+
+    best: Best | None
+    tried: tuple[dict[str, Any], ...]
+    last_reason: str
+
+
+def _lap(timings: dict[str, float], name: str, t0: float) -> float:
+    """Add the time since ``t0`` to ``timings[name]`` (ms); the time now."""
+    now = time.perf_counter()
+    timings[name] = round(timings.get(name, 0.0) + (now - t0) * 1000, 2)
+    return now
+
+
+def _reference_union(ref: Reference, prior: Prior, radius_m: float, keys: list[TileKey],
+                     diag: dict[str, Any]) -> ReferenceFeatures:
+    """The candidate tiles' features within the search circle (first reference's in ``diag``)."""
+    f = ref.grid.frame
+    px, py = prior_xy(ref, prior)
+    r_px = metres_to_map_units(f.pyproj_crs, prior.lon, prior.lat, radius_m) / f.gsd_m
+    feats = gather_reference(ref, keys, ((px - f.west) / f.gsd_m, (f.north - py) / f.gsd_m, r_px))
+    diag.setdefault("search_radius_m", round(radius_m, 1))
+    diag.setdefault("candidate_tiles", [str(k) for k in feats.tiles])
+    diag.setdefault("reference_keypoints", len(feats.features))
+    return feats
+
+
+def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: FeatureExtractor,
+                    config: EngineConfig, progress: Progress, diag: dict[str, Any],
+                    timings: dict[str, float]) -> Search:
+    """The (scale, rotation) hypotheses over the covering references in order of likelihood,
+    until one has ``early_accept_inliers`` or the budget is spent."""
     expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
-    scales = (1.0,) if expect_unit else (config.scales_without_altitude or (1.0,))
-    hypotheses = [(sc, rot) for sc in scales for rot in rotations]
+    hypotheses = hypothesis_order(prior, config, expect_unit)
+    progress.total += len(hypotheses) * len(near)
     tried: list[dict[str, Any]] = []
-    best: tuple[Estimate, PreparedFrame, Reference, ReferenceFeatures] | None = None
-    diag: dict[str, Any] = {}
+    best: Best | None = None
     last_reason = ""
-    for ref, radius, keys in near if config.dense != "only" else ():
+    for ref, radius, keys in near:
+        if not progress.allows("hypotheses"):
+            break
         t = time.perf_counter()
-        f = ref.grid.frame
-        px, py = prior_xy(ref, prior)
-        r_px = metres_to_map_units(f.pyproj_crs, prior.lon, prior.lat, radius) / f.gsd_m
-        ref_feats = gather_reference(ref, keys, ((px - f.west) / f.gsd_m,
-                                                 (f.north - py) / f.gsd_m, r_px))
-        t = lap("load_tiles", t)
-        diag.setdefault("search_radius_m", round(radius, 1))
-        diag.setdefault("candidate_tiles", [str(k) for k in ref_feats.tiles])
-        diag.setdefault("reference_keypoints", len(ref_feats.features))
+        ref_feats = _reference_union(ref, prior, radius, keys, diag)
+        _lap(timings, "load_tiles", t)
         for scale, rotation in hypotheses:
+            if not progress.allows("hypotheses"):
+                break
+            progress.tried += 1
             t = time.perf_counter()
             prepared = prepare_frame(image, prior, ref.gsd_m, rotation,
                                      config.max_prepared_side_px, scale)
-            t = lap("prepare", t)
+            t = _lap(timings, "prepare", t)
             feats = extract_frame(extractor, prepared, config)
-            t = lap("extract", t)
+            _lap(timings, "extract", t)
             est = estimate(prepared, feats, ref_feats, config, expect_unit, timings)
-            t = time.perf_counter()
             tried.append({"reference": ref.name, "rotation_deg": rotation,
                           "scale": round(prepared.scale, 4),
                           "frame_keypoints": est.frame_keypoints, "matches": est.matches,
@@ -752,48 +862,88 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
             elif best is None or est.inliers > best[0].inliers:
                 best = (est, prepared, ref, ref_feats)
             if best is not None and best[0].inliers >= config.early_accept_inliers:
-                break
-        if best is not None and best[0].inliers >= config.early_accept_inliers:
-            break
-    diag["hypotheses"] = tried
-    diag["frame_size"] = [w, h]
-    if best is None:
-        fix = None
-        if config.dense != "off":
-            t = time.perf_counter()
-            fix, why = _dense_fallback(image, prior, near, config, diag)
-            lap("dense", t)
-            last_reason = "; ".join(r for r in (last_reason, why) if r)
+                return Search(best, tuple(tried), last_reason)
+    return Search(best, tuple(tried), last_reason)
+
+
+def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
+             extractor: FeatureExtractor, config: EngineConfig = EngineConfig(), *,
+             timings_ms: Mapping[str, float] | None = None) -> Fix:
+    """Localize one frame (H, W[, C], any dtype) near ``prior`` within the frame's time
+    budget; see the module docstring."""
+    progress = Progress(Budget(config.frame_budget_s, time.monotonic()))
+    t_all = time.perf_counter()
+    timings: dict[str, float] = dict(timings_ms or {})
+    h, w = image.shape[:2]
+
+    def done(fix: Fix) -> Fix:
         timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
-        if fix is not None:
-            return dataclasses.replace(fix, timings_ms=timings)
-        return Fix("no_match", last_reason or "no hypothesis verified", diagnostics=diag,
-                   matches=max((d["matches"] for d in tried), default=0), timings_ms=timings)
-    est, prepared, ref, ref_feats = best
-    if config.refine_passes > 0:
+        diagnostics = {**fix.diagnostics, "budget": progress.diagnostics()}
+        return dataclasses.replace(fix, diagnostics=diagnostics, timings_ms=timings)
+
+    t = time.perf_counter()
+    near = covering(references, prior, (w, h), config)
+    _lap(timings, "candidates", t)
+    if not near:
+        return done(Fix("out_of_coverage",
+                        "no reference tile within the search radius of the prior",
+                        diagnostics={"references": [r.name for r in references]}))
+    diag: dict[str, Any] = {}
+    search = Search(None, (), "")
+    if config.dense != "only":
+        search = keypoint_search(image, prior, near, extractor, config, progress, diag,
+                                 timings)
+    diag["hypotheses"] = list(search.tried)
+    diag["frame_size"] = [w, h]
+    if search.best is None:
+        return done(_without_keypoints(image, prior, near, config, progress, search, diag,
+                                       timings))
+    est, prepared, ref, ref_feats = search.best
+    if config.refine_passes > 0 and progress.allows("refinement"):
         t = time.perf_counter()
+        expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
         est, diag["refinement"] = refine_estimate(extractor, prepared, est, ref_feats, config,
                                                   expect_unit)
-        t = lap("refine", t)
+        _lap(timings, "refine", t)
     t = time.perf_counter()
     diag["rotation_deg"] = prepared.rotation_deg
     diag["rescale"] = round(prepared.scale, 4)
     fix = make_fix(est, prepared, ref, prior, config, diag)
-    lap("geometry", t)
-    timings["total"] = round((time.perf_counter() - t_all) * 1000, 2)
+    _lap(timings, "geometry", t)
     log.debug("fix %s %.6f %.6f inliers=%d", fix.status, fix.lat, fix.lon, fix.inliers)
-    return dataclasses.replace(fix, timings_ms=timings)
+    return done(fix)
 
 
-def _dense_fallback(image: NDArray[Any], prior: Prior,
-                    near: Sequence[tuple[Reference, float, list[TileKey]]],
-                    config: EngineConfig, diag: dict[str, Any]) -> tuple[Fix | None, str]:
+def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,
+                       progress: Progress, search: Search, diag: dict[str, Any],
+                       timings: dict[str, float]) -> Fix:
+    """No keypoint hypothesis verified: the dense stage's fix when it finds one, else
+    ``no_match`` saying why (the budget first when it cut the search short)."""
+    fix, why = None, ""
+    if config.dense != "off":
+        progress.total += sum(dense_hypotheses(prior, ref, config) for ref, _, _ in near)
+        t = time.perf_counter()
+        fix, why = _dense_fallback(image, prior, near, config, diag, progress)
+        _lap(timings, "dense", t)
+    if fix is not None:
+        return fix
+    reasons = (progress.reason() if progress.exhausted else "", search.last_reason, why)
+    return Fix("no_match", "; ".join(r for r in reasons if r) or "no hypothesis verified",
+               diagnostics=diag, matches=max((d["matches"] for d in search.tried), default=0))
+
+
+def _dense_fallback(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,
+                    diag: dict[str, Any], progress: Progress | None = None,
+                    ) -> tuple[Fix | None, str]:
     """The dense stage over the covering references: the best placement's fix, or why none."""
     best: tuple[DenseEstimate, Reference] | None = None
     reasons = []
     for ref, radius, _ in near:
         diag.setdefault("search_radius_m", round(radius, 1))
-        found = dense_estimate(image, prior, ref, radius, config)
+        if progress is not None and not progress.allows("dense"):
+            reasons.append("dense stage: not started (time budget spent)")
+            break
+        found = dense_estimate(image, prior, ref, radius, config, progress)
         if isinstance(found, str):
             reasons.append(found)
         elif best is None or found.result.peak > best[0].result.peak:

@@ -72,6 +72,15 @@ class OverloadedError(ServiceError):
     """Every inference slot is busy and the wait queue is full (429 with Retry-After)."""
 
 
+class BusyError(ServiceError):
+    """No inference slot came free within the bounded wait of an HTTP request (503; retry
+    after ``retry_after_s``)."""
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
 # The one table: exception class → (HTTP status, problem title). Looked up along the MRO, so
 # subclasses inherit their base's entry unless they have their own.
 HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
@@ -87,6 +96,7 @@ HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     UnauthorizedError: (401, "Unauthorized"),
     NotReadyError: (503, "Service not ready"),
     OverloadedError: (429, "Too many requests"),
+    BusyError: (503, "Service busy"),
     ConfigurationError: (500, "Server configuration error"),
     StoreError: (500, "Storage error"),
     IncompleteCacheError: (503, "Reference cache incomplete"),
@@ -106,6 +116,13 @@ def http_status(exc: BaseException) -> tuple[int, str]:
         if cls in HTTP_STATUS:
             return HTTP_STATUS[cls]
     return 500, "Internal server error"
+
+
+def problem_headers(exc: BaseException) -> dict[str, str]:
+    """Extra response headers of a problem document: ``Retry-After`` for errors that say when
+    to come back (``retry_after_s``)."""
+    retry = getattr(exc, "retry_after_s", None)
+    return {"Retry-After": str(retry)} if isinstance(retry, int) else {}
 
 
 def problem_type(exc: BaseException) -> str:

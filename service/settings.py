@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal
 
@@ -75,6 +76,12 @@ class Settings(BaseSettings):
                     "(models.dense; needs altitude_m, hfov_deg and the indexed GeoTIFF): "
                     "fallback = when keypoints do not verify, only = instead of keypoints "
                     "(night thermal), off = never; its fixes are low_confidence")
+    frame_budget_s: float = Field(
+        default=5.0,
+        description="time budget of one frame (s): its hypotheses run in order of likelihood "
+                    "and none, nor the refinement or dense stage, starts once it is spent (the "
+                    "answer says so in diagnostics.budget); an HTTP request waits at most twice "
+                    "this for an inference slot, else 503 with Retry-After")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,
@@ -94,6 +101,14 @@ class Settings(BaseSettings):
         default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
     log_format: Literal["text", "json"] = Field(
         default="text", description="log lines: text, or JSON lines (one object a line)")
+
+    @field_validator("frame_budget_s")
+    @classmethod
+    def _positive_budget(cls, v: float) -> float:
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"frame_budget_s must be a finite number of seconds > 0 (the time "
+                             f"one frame may take), got {v}")
+        return v
 
     @field_validator("rotation_step_deg")
     @classmethod

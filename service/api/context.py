@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -12,7 +13,7 @@ from typing import Any
 
 from service.compose import engine_config, indexing_extractor, open_references, query_extractor
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
-from service.errors import NotReadyError
+from service.errors import BusyError, NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
 from service.settings import Settings
@@ -21,6 +22,10 @@ from service.trajectory import iso
 from tiles.extract import FeatureExtractor
 
 log = logging.getLogger(__name__)
+
+SLOT_WAIT_BUDGETS = 2.0
+"""An HTTP request waits at most this many frame budgets for an inference slot: the frame in
+flight ends within its budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
 
 
 @dataclass
@@ -50,7 +55,7 @@ class ServiceContext:
         self.store = self._stack.enter_context(Store(s.db))
         if not start_jobs:
             return
-        self.runner = JobRunner(self.store, self.localize_bytes, accel_sigma=s.accel_sigma_mps2)
+        self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)
         log.info("ready: model %s, %d reference(s), %d job(s) resumed",
@@ -78,16 +83,39 @@ class ServiceContext:
     def covered(self, prior: Prior, frame_size: tuple[int, int] = (640, 512)) -> bool:
         return bool(covering(self.references, prior, frame_size, self.config))
 
+    @property
+    def slot_wait_s(self) -> float:
+        """The longest an HTTP request waits for an inference slot."""
+        return SLOT_WAIT_BUDGETS * self.config.frame_budget_s
+
     def localize_bytes(self, data: bytes, name: str, prior: Prior,
                        extra: dict[str, Any]) -> dict[str, Any]:
-        """Decode and localize one frame; the fix as a JSON-ready dict merged with ``extra``."""
+        """Decode and localize one frame of an HTTP request; the fix as a JSON-ready dict
+        merged with ``extra``. ``BusyError`` (503) when no slot comes free in ``slot_wait_s``."""
+        return self._localize(data, name, prior, extra, self.slot_wait_s)
+
+    def localize_queued(self, data: bytes, name: str, prior: Prior,
+                        extra: dict[str, Any]) -> dict[str, Any]:
+        """As ``localize_bytes`` for the background job runner: waits for a slot as long as it
+        takes (a queued flight has no client waiting on the socket)."""
+        return self._localize(data, name, prior, extra, None)
+
+    def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
+                  wait_s: float | None) -> dict[str, Any]:
         extractor, _ = self.require_ready()
         t0 = time.perf_counter()
         image, how = decode_image(data, name, max_pixels=self.settings.max_frame_pixels)
         decode_ms = round((time.perf_counter() - t0) * 1000, 2)
-        with self._slots:
+        if not self._slots.acquire(timeout=wait_s):
+            retry = max(math.ceil(self.config.frame_budget_s), 1)
+            raise BusyError(f"no inference slot came free within {wait_s:g} s (concurrency "
+                            f"{self.settings.concurrency}, a frame's time budget "
+                            f"{self.config.frame_budget_s:g} s); retry in {retry} s", retry)
+        try:
             fix = localize(image, prior, self.references, extractor, self.config,
                            timings_ms={"decode": decode_ms})
+        finally:
+            self._slots.release()
         out = fix_to_dict(fix)
         out["diagnostics"] = {**out["diagnostics"], "decoder": how,
                               "frame_dtype": str(image.dtype),
