@@ -21,56 +21,92 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from numpy.typing import NDArray
+
+from models.odometry import OdometryConfig
 from service.engine import Prior
 from service.errors import InvalidImageError, StoreError
+from service.odometry import (
+    DEFAULT_ODOMETRY,
+    SequenceFrame,
+    frame_geometry,
+    grey,
+    odometry_step,
+    predicted_heading,
+)
 from service.store import PendingFrame, Store
-from service.trajectory import Observation, observations, predict_prior
+from service.trajectory import Observation, Step, observations, predict_prior
+from tiles.geodesy import haversine_m
 
 log = logging.getLogger(__name__)
 
 LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
 """(frame bytes, frame name, prior, extra fields for the fix) → fix dictionary."""
+DecodeFn = Callable[[bytes, str], NDArray[Any]]
+"""(frame bytes, frame name) → pixels (raises ``InvalidImageError``)."""
 
 PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg")
 MIN_CARRIED_SIGMA_M = 15.0
 MAX_CARRIED_SIGMA_M = 500.0
+DEFAULT_TELEMETRY_SIGMA_M = 60.0
 
 
 def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
-                  history: list[Observation], t: float, accel_sigma: float,
-                  ) -> tuple[Prior | None, str]:
-    """The prior of one frame of a job and where its position came from: the frame's own
-    telemetry, else the motion model over the flight's fixes so far, else the upload's
-    defaults. (None, reason) when there is no position at all.
+                  history: list[Observation], t: float, accel_sigma: float, *,
+                  heading_hint_deg: float | None = None) -> tuple[Prior | None, str]:
+    """The prior of one frame of a job and where its position came from:
 
-    Without a heading, the heading of the flight's last fix becomes the prior's
-    ``heading_hint_deg``: tried first, so the rotation search usually stops at one hypothesis.
+    - ``track``: the flight's smoothed track (fixes and odometry so far) predicts the frame
+      more tightly than its own telemetry and agrees with it — the search is narrowed;
+    - ``telemetry``: the frame's own position;
+    - ``motion_model``: no telemetry position; the track carried forward;
+    - ``upload_defaults``: the upload's default position.
+
+    (None, reason) when there is no position at all. Without a heading, ``heading_hint_deg``
+    (the previous frame's heading turned by the measured frame-to-frame rotation) or else the
+    heading of the flight's last fix is tried first.
     """
     merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
+    predicted = predict_prior(history, t, accel_sigma)
     source = "telemetry"
-    if "lat" not in own or "lon" not in own:
-        predicted = predict_prior(history, t, accel_sigma)
-        if predicted is not None:
-            lat, lon, sigma = predicted
-            own = {**own, "lat": lat, "lon": lon,
-                   "prior_sigma_m": min(max(3.0 * sigma, MIN_CARRIED_SIGMA_M),
-                                        MAX_CARRIED_SIGMA_M)}
-            source = "motion_model"
-        elif "lat" in merged and "lon" in merged:
-            source = "upload_defaults"
-        else:
-            return None, "no prior position: no telemetry, no earlier fix, no flight default"
+    if "lat" in own and "lon" in own:
+        if predicted is not None and _narrower(own, predicted):
+            own = {**own, **_carried(predicted)}
+            source = "track"
+    elif predicted is not None:
+        own = {**own, **_carried(predicted)}
+        source = "motion_model"
+    elif "lat" in merged and "lon" in merged:
+        source = "upload_defaults"
+    else:
+        return None, "no prior position: no telemetry, no earlier fix, no flight default"
     merged.update(own)
     hint = None
     if merged.get("heading_deg") is None:
-        hint = next((o.heading_deg for o in reversed(history)
-                     if o.usable and o.heading_deg is not None), None)
+        hint = heading_hint_deg if heading_hint_deg is not None else next(
+            (o.heading_deg for o in reversed(history) if o.usable and o.heading_deg is not None),
+            None)
     return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
                  sigma_m=_opt(merged.get("prior_sigma_m")),
                  altitude_m=_opt(merged.get("altitude_m")),
                  heading_deg=_opt(merged.get("heading_deg")),
                  hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint), source
+
+
+def _carried(predicted: tuple[float, float, float]) -> dict[str, float]:
+    lat, lon, sigma = predicted
+    return {"lat": lat, "lon": lon,
+            "prior_sigma_m": min(max(3.0 * sigma, MIN_CARRIED_SIGMA_M), MAX_CARRIED_SIGMA_M)}
+
+
+def _narrower(own: dict[str, Any], predicted: tuple[float, float, float]) -> bool:
+    """The track's prediction is tighter than the telemetry and consistent with it (3σ)."""
+    lat, lon, sigma = predicted
+    own_sigma = float(own.get("prior_sigma_m") or DEFAULT_TELEMETRY_SIGMA_M)
+    carried = max(3.0 * sigma, MIN_CARRIED_SIGMA_M)
+    apart = haversine_m(lat, lon, float(own["lat"]), float(own["lon"]))
+    return carried < own_sigma and apart <= 3.0 * math.hypot(own_sigma, sigma)
 
 
 def _opt(v: Any) -> float | None:
@@ -80,10 +116,16 @@ def _opt(v: Any) -> float | None:
 class JobRunner:
     """One worker thread that drains a queue of job ids (resumes unfinished ones at start)."""
 
-    def __init__(self, store: Store, localize: LocalizeFn, *, accel_sigma: float = 1.5) -> None:
+    def __init__(self, store: Store, localize: LocalizeFn, *, accel_sigma: float = 1.5,
+                 decode: DecodeFn | None = None,
+                 odometry: OdometryConfig | None = DEFAULT_ODOMETRY) -> None:
+        """``decode`` and ``odometry`` (both set): consecutive frames of a job are registered
+        to each other and the step is stored with the later frame's fix."""
         self.store = store
         self.localize = localize
         self.accel_sigma = accel_sigma
+        self.decode = decode
+        self.odometry = odometry
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -137,29 +179,64 @@ class JobRunner:
             log.exception("job %s: cannot record the failure", job_id)
 
     def run_job(self, job_id: str) -> None:
-        """Localize the job's pending frames in timestamp order."""
+        """Localize the job's pending frames in timestamp order, each with the odometry step
+        from the frame before it."""
         job = self.store.job(job_id)
         if job is None or job["state"] in ("done", "failed"):
             return
         flight = job["flight_id"]
         defaults = job["defaults"]
         self.store.set_job_state(job_id, "running")
+        previous: SequenceFrame | None = None
         for frame in self.store.pending_frames(job_id):
             if self._stop.is_set():
                 log.info("job %s paused at frame %s (shutdown)", job_id, frame.frame_id)
                 return
             history = observations(self.store.recent_fixes(flight, frame.t))
-            fix = self._one(frame, defaults, history)
+            image, record = self._step(frame, previous)
+            hint = None
+            if previous is not None and record is not None and "d_east_m" in record:
+                history.append(Observation(frame.frame_id, frame.t, "pending", odometry=Step(
+                    previous.frame_id, record["d_east_m"], record["d_north_m"],
+                    _cov2(record["cov_m2"]))))
+                hint = predicted_heading(previous, record)
+            fix = self._one(frame, defaults, history, hint)
+            if record is not None:
+                fix["odometry"] = record
+            if image is not None:
+                telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
+                previous = SequenceFrame(frame.frame_id, grey(image),
+                                         frame_geometry(fix, telemetry, int(image.shape[1])))
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
         self.store.set_job_state(job_id, "done")
         log.info("job %s done (%d frames)", job_id, job["total"])
 
-    def _one(self, frame: PendingFrame, defaults: dict[str, Any],
-             history: list[Observation]) -> dict[str, Any]:
-        prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma)
-        extra = {"frame_id": frame.frame_id, "t": frame.t, "prior_source": source}
+    def _step(self, frame: PendingFrame, previous: SequenceFrame | None,
+              ) -> tuple[NDArray[Any] | None, dict[str, Any] | None]:
+        """(the frame's pixels, the odometry record from ``previous``); Nones when odometry is
+        off or the frame does not decode."""
+        if self.decode is None or self.odometry is None:
+            return None, None
+        try:
+            image = self.decode(frame.data, frame.frame_id)
+        except InvalidImageError:
+            return None, None
+        if previous is None:
+            return image, None
+        return image, odometry_step(previous, image, self.odometry)
+
+    def _one(self, frame: PendingFrame, defaults: dict[str, Any], history: list[Observation],
+             hint: float | None = None) -> dict[str, Any]:
+        prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
+                                      heading_hint_deg=hint)
+        extra: dict[str, Any] = {"frame_id": frame.frame_id, "t": frame.t,
+                                 "prior_source": source}
+        own = frame.prior or {}
+        if own.get("lat") is not None and own.get("lon") is not None:
+            extra["telemetry"] = {"lat": own["lat"], "lon": own["lon"],
+                                  "sigma_m": own.get("prior_sigma_m")}
         if prior is None:
             return {**extra, "status": "no_match", "reason": source}
         extra["prior"] = {k: v for k, v in prior.__dict__.items()
@@ -168,3 +245,7 @@ class JobRunner:
             return self.localize(frame.data, frame.frame_id, prior, extra)
         except InvalidImageError as exc:  # validated at upload; a decoder change could still
             return {**extra, "status": "no_match", "reason": str(exc)}
+
+
+def _cov2(v: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    return ((float(v[0][0]), float(v[0][1])), (float(v[1][0]), float(v[1][1])))

@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 
 FLIGHT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 JobState = Literal["queued", "running", "done", "failed"]
+TRACK_FIELDS = ("covariance_m", "heading_deg", "odometry", "telemetry", "prior", "prior_source")
+"""The fields of a stored fix that the trajectory reads (``service.trajectory.observations``)."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS flights (
@@ -226,8 +228,7 @@ class Store:
         for frame_id, t, status, lat, lon, result in reversed(rows):
             fix = json.loads(result)
             out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
-                        "covariance_m": fix.get("covariance_m"),
-                        "heading_deg": fix.get("heading_deg")})
+                        **{k: fix.get(k) for k in TRACK_FIELDS}})
         return out
 
     # jobs ----------------------------------------------------------------------------------

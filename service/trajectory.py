@@ -493,8 +493,10 @@ def _step(v: Any) -> Step | None:
 
 def _prior(fix: dict[str, Any]) -> tuple[float, float, float] | None:
     """The frame's own telemetry position (not one the service derived from the track)."""
-    prior = fix.get("prior")
-    if fix.get("prior_source") != "telemetry" or not isinstance(prior, dict):
+    prior = fix.get("telemetry")
+    if not isinstance(prior, dict) and fix.get("prior_source") == "telemetry":
+        prior = fix.get("prior")
+    if not isinstance(prior, dict):
         return None
     if prior.get("lat") is None or prior.get("lon") is None:
         return None

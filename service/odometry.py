@@ -1,0 +1,115 @@
+"""Flight odometry: consecutive frames of a flight registered to each other
+(``models.odometry``), the step turned into metres east/north with the earlier frame's heading and
+ground sample distance, as the record stored with the later frame's fix (its ``odometry`` field,
+read by ``service.trajectory``).
+
+The earlier frame's geometry comes from its own fix when it has one (heading and GSD from the
+homography: tight) and from its telemetry otherwise (heading, altitude and field of view).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.errors import ImageInputError
+from models.odometry import OdometryConfig, frame_motion, ground_displacement, gsd_from_range
+
+log = logging.getLogger(__name__)
+
+FIX_HEADING_SIGMA_DEG = 1.0
+TELEMETRY_HEADING_SIGMA_DEG = 2.0
+FIX_GSD_REL_SIGMA = 0.02
+TELEMETRY_GSD_REL_SIGMA = 0.03
+DEFAULT_ODOMETRY = OdometryConfig()
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """A frame's heading (deg clockwise from north) and ground sample distance (m/px), 1-σ."""
+
+    heading_deg: float
+    heading_sigma_deg: float
+    gsd_m: float
+    gsd_rel_sigma: float
+
+
+@dataclass(frozen=True)
+class SequenceFrame:
+    """What the odometry keeps of a flight's latest frame: its pixels (grey) and geometry."""
+
+    frame_id: str
+    image: NDArray[Any]
+    geometry: Geometry | None
+
+
+def grey(image: NDArray[Any]) -> NDArray[Any]:
+    """(H, W[, C]) → (H, W): the mean of the colour bands (dtype kept for integer frames)."""
+    if image.ndim == 2:
+        return image
+    return image[..., :3].mean(axis=2).astype(image.dtype if image.dtype.kind in "ui"
+                                               else np.float32)
+
+
+def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None,
+                   width_px: int) -> Geometry | None:
+    """The frame's geometry from its fix, else from its telemetry (``prior`` fields); None when
+    neither gives both a heading and a scale."""
+    heading = gsd = None
+    h_sigma = g_sigma = 0.0
+    if fix.get("status") in ("ok", "low_confidence"):
+        if fix.get("heading_deg") is not None:
+            heading, h_sigma = float(fix["heading_deg"]), FIX_HEADING_SIGMA_DEG
+        if fix.get("frame_gsd_m"):
+            gsd, g_sigma = float(fix["frame_gsd_m"]), FIX_GSD_REL_SIGMA
+    p = prior or {}
+    if heading is None and p.get("heading_deg") is not None:
+        heading, h_sigma = float(p["heading_deg"]), TELEMETRY_HEADING_SIGMA_DEG
+    if gsd is None and p.get("altitude_m") and p.get("hfov_deg"):
+        gsd = gsd_from_range(width_px, float(p["altitude_m"]), float(p["hfov_deg"]))
+        g_sigma = TELEMETRY_GSD_REL_SIGMA
+    if heading is None or gsd is None or not (math.isfinite(heading) and math.isfinite(gsd)):
+        return None
+    return Geometry(heading % 360.0, h_sigma, gsd, g_sigma)
+
+
+def odometry_step(previous: SequenceFrame, image: NDArray[Any],
+                  config: OdometryConfig = DEFAULT_ODOMETRY) -> dict[str, Any]:
+    """The odometry record of ``image`` relative to ``previous``: the step in metres with its
+    covariance, or a ``reason`` when the pair does not verify or has no metric geometry."""
+    t0 = time.perf_counter()
+    record: dict[str, Any] = {"from_frame": previous.frame_id}
+    try:
+        motion = frame_motion(previous.image, grey(image), config)
+    except ImageInputError as exc:
+        motion = str(exc)
+    record["ms"] = round((time.perf_counter() - t0) * 1000, 1)
+    if isinstance(motion, str):
+        return {**record, "reason": motion}
+    record.update(shift_px=[round(float(v), 3) for v in motion.shift_px],
+                  rotation_deg=round(motion.rotation_deg, 3), scale=round(motion.scale, 5),
+                  inliers=motion.inliers, rmse_px=round(motion.rmse_px, 3))
+    geo = previous.geometry
+    if geo is None:
+        return {**record, "reason": "no heading and scale for the previous frame (no fix, "
+                                    "no heading_deg/altitude_m/hfov_deg telemetry)"}
+    step = ground_displacement(motion, geo.heading_deg, geo.gsd_m,
+                               heading_sigma_deg=geo.heading_sigma_deg,
+                               gsd_rel_sigma=geo.gsd_rel_sigma)
+    cov = np.asarray(step.cov_m2, np.float64)
+    return {**record, "d_east_m": round(step.d_east_m, 4), "d_north_m": round(step.d_north_m, 4),
+            "cov_m2": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
+            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}
+
+
+def predicted_heading(previous: SequenceFrame, record: dict[str, Any]) -> float | None:
+    """The new frame's heading as the previous frame's plus the measured rotation."""
+    if previous.geometry is None or record.get("rotation_deg") is None:
+        return None
+    return (previous.geometry.heading_deg + float(record["rotation_deg"])) % 360.0

@@ -1,0 +1,151 @@
+"""A batch job as a sequence: consecutive frames registered to each other, the step stored with
+the fix, the track bridging frames without a fix, and the track narrowing the next search.
+
+Frames are real pixels (crops of a synthetic texture along a turning path, PNG-encoded and
+decoded by the service's decoder); the absolute fixes come from a stand-in engine that knows the
+truth (the engine itself is tested elsewhere), so what is tested is the sequence logic.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyproj
+import pytest
+
+from lab.bench.synthetic import texture
+from service.engine import Prior
+from service.imageio import decode_image
+from service.jobs import JobRunner
+from service.store import NewFrame, Store
+from service.trajectory import flight_track
+from tiles.geodesy import haversine_m, lonlat_to_map, map_to_lonlat, utm_epsg
+
+LAT0, LON0 = 51.366, 12.309
+CRS = pyproj.CRS.from_epsg(utm_epsg(LON0, LAT0))
+X0, Y0 = lonlat_to_map(CRS, LON0, LAT0)
+GSD_M = 0.5  # ground metres per pixel of the texture and of the frames (nadir, no rescale)
+WIDTH, HEIGHT = 320, 256
+HFOV_DEG = math.degrees(2 * math.atan(WIDTH * GSD_M / 2 / 100.0))  # at 100 m altitude
+T0 = 1_700_000_000.0
+
+
+def _latlon(e: float, n: float) -> tuple[float, float]:
+    lon, lat = map_to_lonlat(CRS, X0 + e, Y0 + n)
+    return float(lat), float(lon)
+
+
+def _path(n: int) -> list[tuple[float, float, float]]:
+    """(east m, north m, heading deg): 8 m steps north, then a 90° turn to the east."""
+    out, e, nn, heading = [], 0.0, 0.0, 0.0
+    for i in range(n):
+        out.append((e, nn, heading))
+        if 5 <= i < 11:
+            heading = min(heading + 15.0, 90.0)
+        e += 8.0 * math.sin(math.radians(heading))
+        nn += 8.0 * math.cos(math.radians(heading))
+    return out
+
+
+def _frame(ground: np.ndarray, e: float, n: float, heading_deg: float) -> bytes:
+    """The camera's view: ground pixels around (e, n), the frame's top edge facing heading."""
+    h, w = ground.shape
+    cx, cy = w / 2 + e / GSD_M, h / 2 - n / GSD_M
+    m = cv2.getRotationMatrix2D((cx, cy), heading_deg, 1.0)  # ground turned under the camera
+    m[:, 2] += (WIDTH / 2 - cx, HEIGHT / 2 - cy)
+    crop = cv2.warpAffine(ground, m, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR)
+    ok, png = cv2.imencode(".png", crop)
+    assert ok
+    return bytes(png.tobytes())
+
+
+def _engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
+            seen: list[Prior]) -> Any:
+    """Stand-in for the engine: the truth ±0.5 m as an ok fix, no_match inside the gap."""
+    rng = np.random.default_rng(0)
+
+    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
+        seen.append(prior)
+        if name in gap:
+            return {**extra, "status": "no_match", "reason": "stand-in gap"}
+        e, n, heading = truth[name]
+        lat, lon = _latlon(e + rng.normal(0, 0.5), n + rng.normal(0, 0.5))
+        return {**extra, "status": "ok", "lat": lat, "lon": lon, "heading_deg": heading,
+                "frame_gsd_m": GSD_M, "covariance_m": [[0.25, 0.0], [0.0, 0.25]]}
+    return localize
+
+
+def _decode(data: bytes, name: str) -> np.ndarray:
+    return decode_image(data, name)[0]
+
+
+@pytest.fixture(scope="module")
+def ground() -> np.ndarray:
+    return np.asarray(texture(900, 900, bands=1, seed=4)[0])
+
+
+def _run(tmp_path: Path, ground: np.ndarray, n: int, gap: set[str], *,
+         telemetry: bool) -> tuple[list[dict[str, Any]], list[Prior],
+                                   list[tuple[float, float, float]]]:
+    path = _path(n)
+    truth = {f"f{i:02d}": p for i, p in enumerate(path)}
+    rng = np.random.default_rng(1)
+    frames = []
+    for i, (e, nn, heading) in enumerate(path):
+        prior: dict[str, Any] = {"altitude_m": 100.0, "hfov_deg": HFOV_DEG,
+                                 "heading_deg": heading + rng.normal(0, 1.0)}
+        if telemetry or i == 0:
+            lat, lon = _latlon(e + 35.0, nn - 20.0)
+            prior |= {"lat": lat, "lon": lon, "prior_sigma_m": 50.0}
+        frames.append(NewFrame(f"f{i:02d}", T0 + i, prior, _frame(ground, e, nn, heading)))
+    seen: list[Prior] = []
+    with Store(tmp_path / "s.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        JobRunner(store, _engine(truth, gap, seen), decode=_decode).run_job("j")
+        return store.fixes("fl"), seen, path
+
+
+def test_each_frame_carries_its_step_from_the_one_before(tmp_path: Path,
+                                                         ground: np.ndarray) -> None:
+    fixes, _, path = _run(tmp_path, ground, 8, set(), telemetry=True)
+    assert "odometry" not in fixes[0]
+    for k in range(1, 8):
+        odo = fixes[k]["odometry"]
+        assert odo["from_frame"] == f"f{k - 1:02d}"
+        true_step = np.subtract(path[k][:2], path[k - 1][:2])
+        assert math.hypot(odo["d_east_m"] - true_step[0],
+                          odo["d_north_m"] - true_step[1]) < 0.6, odo
+        assert odo["rotation_deg"] == pytest.approx(path[k][2] - path[k - 1][2], abs=1.0)
+
+
+def test_a_gap_without_fixes_is_bridged_by_odometry(tmp_path: Path, ground: np.ndarray) -> None:
+    gap = {f"f{i:02d}" for i in range(4, 14)}  # ten frames, through the turn
+    fixes, _, path = _run(tmp_path, ground, 18, gap, telemetry=True)
+    track = flight_track(fixes)
+    assert len(track.points) == 18
+    assert {p.source for p in track.points if p.frame_id in gap} == {"odometry"}
+    for p, (e, n, _) in zip(track.points, path, strict=True):
+        lat, lon = _latlon(e, n)
+        err = haversine_m(lat, lon, p.lat, p.lon)
+        assert err < 3.0, (p.frame_id, err)
+        assert err < 3.0 * p.sigma_m + 0.5
+
+
+def test_the_track_narrows_the_search_and_fills_missing_telemetry(tmp_path: Path,
+                                                                  ground: np.ndarray) -> None:
+    """Priors 40 m off with σ 50 m: from the second frame on, the track (fix + step) is the
+    tighter prior; frames with no telemetry position at all are placed by it too."""
+    fixes, seen, path = _run(tmp_path, ground, 8, set(), telemetry=False)
+    assert fixes[0]["prior_source"] == "telemetry"
+    assert {f["prior_source"] for f in fixes[1:]} == {"motion_model"}
+    for prior, (e, n, _) in zip(seen[1:], path[1:], strict=True):
+        lat, lon = _latlon(e, n)
+        assert haversine_m(lat, lon, prior.lat, prior.lon) < 5.0
+        assert prior.sigma_m is not None and prior.sigma_m < 20.0
+    fixes, seen, _ = _run(tmp_path / "b", ground, 8, set(), telemetry=True)
+    assert {f["prior_source"] for f in fixes[1:]} == {"track"}
+    assert all(p.sigma_m is not None and p.sigma_m < 20.0 for p in seen[1:])
