@@ -987,9 +987,20 @@ components:
         measured:
           type: "boolean"
           title: "Measured"
+          description: "this frame's fix was used"
         gated:
           type: "boolean"
           title: "Gated"
+          description: "this frame's fix was rejected: it disagrees with the flight"
+        source:
+          type: "string"
+          enum:
+            - "fix"
+            - "odometry"
+            - "prior"
+            - "predicted"
+          title: "Source"
+          description: "what placed the point: its own fix; the frame-to-frame odometry to its neighbours; only its telemetry position; only the motion model"
       type: "object"
       required:
         - "frame_id"
@@ -1005,6 +1016,7 @@ components:
         - "velocity_cov"
         - "measured"
         - "gated"
+        - "source"
       title: "TrackPointOut"
     TrajectoryOut:
       properties:

@@ -11,6 +11,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from numpy.typing import NDArray
+
 from service.compose import engine_config, indexing_extractor, open_references, query_extractor
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
 from service.errors import BusyError, NotReadyError
@@ -55,7 +57,8 @@ class ServiceContext:
         self.store = self._stack.enter_context(Store(s.db))
         if not start_jobs:
             return
-        self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2)
+        self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2,
+                                decode=self.decode)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)
         log.info("ready: model %s, %d reference(s), %d job(s) resumed",
@@ -87,6 +90,10 @@ class ServiceContext:
     def slot_wait_s(self) -> float:
         """The longest an HTTP request waits for an inference slot."""
         return SLOT_WAIT_BUDGETS * self.config.frame_budget_s
+
+    def decode(self, data: bytes, name: str) -> NDArray[Any]:
+        """A frame's pixels, as ``localize_bytes`` decodes them (for the flight odometry)."""
+        return decode_image(data, name, max_pixels=self.settings.max_frame_pixels)[0]
 
     def localize_bytes(self, data: bytes, name: str, prior: Prior,
                        extra: dict[str, Any]) -> dict[str, Any]:
