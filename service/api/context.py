@@ -4,6 +4,7 @@ database and the job runner; and the one function that turns uploaded bytes into
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import math
 import threading
@@ -28,6 +29,8 @@ log = logging.getLogger(__name__)
 SLOT_WAIT_BUDGETS = 2.0
 """An HTTP request waits at most this many frame budgets for an inference slot: the frame in
 flight ends within its budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
+_WAIT_ON: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_wait_on", default=False)
+"""Set by ``localize_queued``: this call waits for a slot without a bound."""
 
 
 @dataclass
@@ -103,12 +106,19 @@ class ServiceContext:
 
     def localize_queued(self, data: bytes, name: str, prior: Prior,
                         extra: dict[str, Any]) -> dict[str, Any]:
-        """As ``localize_bytes`` for the background job runner: waits for a slot as long as it
-        takes (a queued flight has no client waiting on the socket)."""
-        return self._localize(data, name, prior, extra, None)
+        """``localize_bytes`` for the background job runner, waiting for a slot as long as it
+        takes (a queued flight has no client waiting on the socket). It goes through
+        ``self.localize_bytes``, so an instance override (the metrics) sees job frames too."""
+        token = _WAIT_ON.set(True)
+        try:
+            return self.localize_bytes(data, name, prior, extra)
+        finally:
+            _WAIT_ON.reset(token)
 
     def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
                   wait_s: float | None) -> dict[str, Any]:
+        if _WAIT_ON.get():
+            wait_s = None
         extractor, _ = self.require_ready()
         t0 = time.perf_counter()
         image, how = decode_image(data, name, max_pixels=self.settings.max_frame_pixels)
