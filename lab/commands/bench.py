@@ -6,6 +6,7 @@
     irfix-lab bench all                                                 # matching + localization
     irfix-lab bench dense         [--offsets 25 50 100]                 # night thermal, engine
     irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
+    irfix-lab bench flights       [--methods llfe sift] [--flights ...] # tracking vs cold
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -114,6 +115,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from lab.bench.odometry_eval import add_arguments as odometry_arguments
 
     odometry_arguments(o)
+    fl = bsub.add_parser("flights", help="simulated flights with turns, missing telemetry and a "
+                                         "reference gap: tracking vs cold (lab.bench.flights)")
+    from lab.bench.flights import add_arguments as flight_arguments
+
+    flight_arguments(fl)
     p.set_defaults(handler=run)
 
 
@@ -335,6 +341,10 @@ def run(args: argparse.Namespace) -> int:
         from lab.bench.odometry_eval import run_command as run_odometry
 
         return run_odometry(args)
+    if args.bench_command == "flights":
+        from lab.bench.flights import run_command as run_flights
+
+        return run_flights(args)
     if args.limit is not None and args.limit < 1:
         return _err("--limit must be >= 1")
     if any(k < 8 for k in args.keypoints):
