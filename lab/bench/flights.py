@@ -11,9 +11,9 @@ STGL image the fast ones at 250 m (233 × 187 m) — at 25 m/s a 40 s flight cov
 Per method (``llfe`` = the default LLFE model, ``sift`` = the OpenCV baseline; each with its
 own index of the same references) and flight, two runs:
 
-* tracking: the whole flight as one batch job (``Store.create_job`` + ``JobRunner.run_job``
-  with ``ServiceContext.localize_bytes``: the service's code), priors from telemetry or, for
-  frames without, from the track; then ``trajectory.flight_track`` over the stored fixes;
+* tracking: the whole flight as one batch job (``Store.create_job`` + the service's own
+  ``JobRunner.run_job``, odometry and all), priors from telemetry or from the track; then
+  ``trajectory.flight_track`` over the stored fixes; ms per frame from commit to commit;
 * cold: every frame alone through ``localize_bytes`` with its own telemetry; a frame without
   gets the previous frame's truth + 50 m (σ 100 m, no heading).
 
@@ -39,6 +39,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -61,7 +62,6 @@ from lab.bench.flightsim import (
 )
 from models.registry import DEFAULT_MODEL
 from service.engine import Prior
-from service.jobs import JobRunner
 from service.settings import Settings
 from service.store import NewFrame
 from service.trajectory import Track, flight_track
@@ -262,24 +262,24 @@ def frame_id(plan: FlightPlan, frame: SimFrame) -> str:
 
 def run_tracking(ctx: ServiceContext, plan: FlightPlan, frames: Sequence[SimFrame],
                  blobs: Sequence[bytes]) -> tuple[list[dict[str, Any]], dict[str, float]]:
-    """The flight as one batch job through ``JobRunner.run_job``: its stored fixes and the
-    wall time of each frame's localization (ms, by frame id)."""
-    if ctx.store is None:
+    """The flight as one batch job run by the service's own job runner (``run_job``, called
+    here rather than from its thread): the stored fixes and each frame's wall time (ms, by
+    frame id: from the previous frame's commit to its own, prior, odometry and all)."""
+    if ctx.store is None or ctx.runner is None:
         raise RuntimeError("service context not open")
-    ms: dict[str, float] = {}
-
-    def timed(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
-        t = time.perf_counter()
-        out = ctx.localize_bytes(data, name, prior, extra)
-        ms[name] = (time.perf_counter() - t) * 1000
-        return out
-
     job = f"job-{plan.name}"
     ctx.store.create_job(job, plan.name, [
         NewFrame(frame_id(plan, f), T0 + f.t_s, f.telemetry, b)
         for f, b in zip(frames, blobs, strict=True)], defaults=flight_defaults(plan))
-    JobRunner(ctx.store, timed, accel_sigma=ctx.settings.accel_sigma_mps2).run_job(job)
-    return ctx.store.fixes(plan.name), ms
+    start = datetime.now(UTC)
+    ctx.runner.run_job(job)
+    fixes = ctx.store.fixes(plan.name)
+    ms, last = {}, start
+    for fx in sorted(fixes, key=lambda f: str(f["received_utc"])):
+        done = datetime.fromisoformat(str(fx["received_utc"]).replace("Z", "+00:00"))
+        ms[str(fx["frame_id"])] = (done - last).total_seconds() * 1000
+        last = done
+    return fixes, ms
 
 
 def flight_defaults(plan: FlightPlan) -> dict[str, Any]:
