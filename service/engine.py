@@ -745,16 +745,13 @@ def rotation_order(prior: Prior, hypotheses: Sequence[float]) -> tuple[float, ..
 
 def hypothesis_order(prior: Prior, config: EngineConfig,
                      expect_unit_scale: bool) -> tuple[tuple[float, float], ...]:
-    """(scale, rotation) hypotheses in order of likelihood: scale 1 first, the others by their
-    distance from it, each under every rotation of ``rotation_order``; a heading hint's
-    rotation goes first at every scale (the hint is evidence, scale 1 only a default)."""
+    """(scale, rotation) hypotheses in order of likelihood: scale 1 first and the others by
+    their distance from it, each under every rotation of ``rotation_order`` (a heading hint
+    first). Scale-major also keeps the costly ×2 frames (4× the pixels) last."""
     rotations = rotation_order(prior, config.rotations_deg)
     scales = (1.0,) if expect_unit_scale else (config.scales_without_altitude or (1.0,))
     nearest = sorted(scales, key=lambda s: round(abs(math.log(s)), 6))  # ties: as configured
-    pairs = [(sc, rot) for sc in nearest for rot in rotations]
-    if prior.heading_deg is None and prior.heading_hint_deg is not None:
-        pairs.sort(key=lambda p: p[1] != rotations[0])  # stable: scale order kept
-    return tuple(pairs)
+    return tuple((sc, rot) for sc in nearest for rot in rotations)
 
 
 def validate_prior(prior: Prior) -> list[str]:

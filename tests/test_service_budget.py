@@ -128,15 +128,18 @@ def test_a_frame_done_in_time_says_the_budget_was_not_exhausted(world: dict[str,
     assert far.status == "out_of_coverage" and far.diagnostics["budget"]["exhausted"] is False
 
 
-def test_the_heading_hint_runs_first_at_every_scale() -> None:
+def test_hypotheses_run_the_hint_first_and_scale_one_first() -> None:
     config = EngineConfig()
     hint = Prior(0.0, 0.0, heading_hint_deg=100.0)
     order = hypothesis_order(hint, config, expect_unit_scale=False)
-    assert [rot for _, rot in order[:5]] == [100.0] * 5
-    assert [sc for sc, _ in order[:5]] == pytest.approx(config.scales_without_altitude)
-    assert order[5] == (1.0, 90.0) and len(order) == 5 * 9
+    assert order[:3] == ((1.0, 100.0), (1.0, 90.0), (1.0, 135.0)) and len(order) == 5 * 9
+    assert [sc for sc, _ in order[::9]] == pytest.approx(config.scales_without_altitude)
+    assert all(rot == 100.0 for _, rot in order[::9])  # the hint first at every scale
     plain = hypothesis_order(Prior(0.0, 0.0), config, expect_unit_scale=False)
     assert plain[:8] == tuple((1.0, r) for r in config.rotations_deg)  # scale 1 first
+    shuffled = EngineConfig(scales_without_altitude=(2.0, 0.5, 1.0))
+    assert [sc for sc, _ in hypothesis_order(Prior(0.0, 0.0), shuffled, False)[::8]] == [
+        1.0, 2.0, 0.5]
     assert hypothesis_order(Prior(0.0, 0.0, heading_deg=30.0, heading_hint_deg=100.0), config,
                             expect_unit_scale=True) == ((1.0, 30.0),)
 
