@@ -166,7 +166,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "409":
-          description: "flight id held by another API key"
+          description: "flight id held by another API key, or a frame id already in the flight (send replace=true)"
           content:
             "application/problem+json":
               schema:
@@ -350,7 +350,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "409":
-          description: "flight id held by another API key"
+          description: "flight id held by another API key, or a frame id already in the flight (send replace=true)"
           content:
             "application/problem+json":
               schema:
@@ -529,6 +529,11 @@ components:
             - type: "null"
           title: "Frame Id"
           description: "id of the frame in its flight"
+        replace:
+          type: "boolean"
+          title: "Replace"
+          description: "replace the flight's fix of the same frame_id (else 409)"
+          default: false
       type: "object"
       required:
         - "frame"
@@ -586,6 +591,11 @@ components:
             - type: "number"
             - type: "null"
           title: "Hfov Deg"
+        replace:
+          type: "boolean"
+          title: "Replace"
+          description: "replace fixes of frame ids the flight already has (else 409)"
+          default: false
       type: "object"
       title: "Body_upload_flight_flights__flight__frames_post"
     FixOut:

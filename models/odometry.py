@@ -45,7 +45,10 @@ class OdometryConfig:
     """Frame-to-frame registration settings.
 
     Attributes:
-        scale: features are found on the frames resized by this factor (0.5: 640×512 → 320×256).
+        scale: features are found on the frames resized by this factor (0.5: 640×512 → 320×256),
+            but never narrower than ``min_width_px``.
+        sift_contrast: SIFT's contrast threshold (OpenCV's default is 0.04; thermal frames are
+            low in contrast).
         max_keypoints: feature budget per frame.
         ratio: ratio test of the matcher (≥ 1 disables it).
         percentiles: (low, high) percentiles of the joint stretch of non-8-bit frames.
@@ -56,6 +59,8 @@ class OdometryConfig:
     """
 
     scale: float = 0.5
+    min_width_px: int = 320
+    sift_contrast: float = 0.02
     max_keypoints: int = 1000
     ratio: float = 0.9
     percentiles: tuple[float, float] = (1.0, 99.0)
@@ -115,13 +120,12 @@ def joint_stretch(a: NDArray[np.generic], b: NDArray[np.generic],
                   ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Two (H, W) frames → float32 in [0, 1] with one stretch for both.
 
-    uint8 frames are divided by 255; any other dtype is stretched between the ``percentiles``
-    of the finite pixels of both frames together, so one temperature maps to one grey.
+    Any dtype (a low-contrast 8-bit thermal frame as much as a raw 16-bit one) is stretched
+    between the ``percentiles`` of the finite pixels of both frames together, so one
+    temperature maps to one grey.
     Non-finite pixels become 0; a constant pair maps to zeros.
     """
     fa, fb = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    if np.asarray(a).dtype == np.uint8 and np.asarray(b).dtype == np.uint8:
-        return fa / 255.0, fb / 255.0
     values = np.concatenate([fa[np.isfinite(fa)], fb[np.isfinite(fb)]])
     if values.size > _SAMPLE:
         values = values[:: values.size // _SAMPLE]
@@ -149,14 +153,15 @@ def _features(image01: NDArray[np.float32], config: OdometryConfig,
               model: DenseModel | None) -> Features:
     """Keypoints (full-resolution pixel-corner coordinates) and unit descriptors."""
     h, w = image01.shape
-    small = _resized(image01, config.scale)
+    small = _resized(image01, min(1.0, max(config.scale, config.min_width_px / w)))
     fx, fy = small.shape[1] / w, small.shape[0] / h
     if model is not None:
         desc, heat = model.dense(small)
         f = detect(desc, heat, DetectorConfig(max_keypoints=config.max_keypoints))
         xy = (f.xy / np.array([fx, fy], np.float32)).astype(np.float32)
         return Features(xy, f.scores, f.descriptors, (w, h))
-    sift = cv2.SIFT_create(nfeatures=config.max_keypoints)  # type: ignore[attr-defined]
+    sift = cv2.SIFT_create(nfeatures=config.max_keypoints,  # type: ignore[attr-defined]
+                           contrastThreshold=config.sift_contrast)
     kps, desc = sift.detectAndCompute((small * 255).astype(np.uint8), None)
     if not kps or desc is None:
         return Features.empty(128, (w, h))

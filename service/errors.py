@@ -52,6 +52,10 @@ class FlightUnavailableError(ServiceError):
     """The flight id is taken by another API key (409; the flight itself stays invisible)."""
 
 
+class FrameExistsError(ServiceError):
+    """A frame id is already in the flight (409 unless the request says ``replace=true``)."""
+
+
 class UnauthorizedError(ServiceError):
     """No API key, or an unknown one, on a server that requires keys."""
 
@@ -93,6 +97,7 @@ HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     UnknownFlightError: (404, "Unknown flight"),
     UnknownJobError: (404, "Unknown job"),
     FlightUnavailableError: (409, "Flight id not available"),
+    FrameExistsError: (409, "Frame already in the flight"),
     UnauthorizedError: (401, "Unauthorized"),
     NotReadyError: (503, "Service not ready"),
     OverloadedError: (429, "Too many requests"),

@@ -59,11 +59,13 @@ def grey(image: NDArray[Any]) -> NDArray[Any]:
 
 def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None,
                    width_px: int) -> Geometry | None:
-    """The frame's geometry from its fix, else from its telemetry (``prior`` fields); None when
-    neither gives both a heading and a scale."""
+    """The frame's geometry from its verified fix (``ok``: the homography's heading and scale),
+    else from its telemetry (``prior`` fields); None when neither gives both a heading and a
+    scale. A ``low_confidence`` fix's heading and scale are those of a coarse search
+    (±10°, ±10 %) and are not used."""
     heading = gsd = None
     h_sigma = g_sigma = 0.0
-    if fix.get("status") in ("ok", "low_confidence"):
+    if fix.get("status") == "ok":
         if fix.get("heading_deg") is not None:
             heading, h_sigma = float(fix["heading_deg"]), FIX_HEADING_SIGMA_DEG
         if fix.get("frame_gsd_m"):

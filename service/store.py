@@ -207,6 +207,15 @@ class Store:
                    (flight_id, frame_id, t, utc_now(), job_id, fix["status"], fix.get("lat"),
                     fix.get("lon"), json.dumps(fix, allow_nan=False)))
 
+    def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
+        """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
+        of its unfinished jobs."""
+        wanted = set(frame_ids)
+        rows = self._query("SELECT frame_id FROM fixes WHERE flight_id=? UNION "
+                           "SELECT f.frame_id FROM job_frames f JOIN jobs j ON j.id=f.job_id "
+                           "WHERE j.flight_id=? AND f.done=0", (flight_id, flight_id))
+        return sorted(r[0] for r in rows if r[0] in wanted)
+
     def fixes(self, flight_id: str) -> list[dict[str, Any]]:
         """A flight's fixes in timestamp order (whatever order they arrived in)."""
         rows = self._query("SELECT frame_id, t, received_utc, job_id, result FROM fixes "

@@ -6,7 +6,8 @@ The smoother is a linear least-squares problem over one state (east, north, v_ea
 frame, with four kinds of factors:
 
 - **fixes**: the engine's absolute position and covariance (``low_confidence`` inflated);
-- **telemetry priors**: the frame's own prior position and ``prior_sigma_m`` (weak);
+- **telemetry positions**: the frame's own prior position and ``prior_sigma_m``, when it is
+  GNSS-grade (≤ ``GNSS_GRADE_SIGMA_M``) or the flight has no fix;
 - **odometry**: the frame's displacement from the previous frame, measured frame to frame;
 - **motion**: a constant-velocity model with white acceleration between consecutive frames.
 
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 
 from tiles.geodesy import lonlat_to_map, map_to_lonlat, utm_epsg
 
-REJECT_CHI2_2DOF = 18.42  # χ²(2 dof) at 0.9999: a leave-one-out residual beyond this is rejected
+REJECT_CHI2_2DOF = 13.82  # χ²(2 dof) at 0.999: a leave-one-out residual beyond this is rejected
 READMIT_CHI2_2DOF = 9.21  # χ²(2 dof) at 0.99: a rejected measurement agreeing this well returns
 HUBER_2DOF = math.sqrt(5.991)  # Huber threshold on a 2-dof normalised residual (χ² 0.95)
 MANOEUVRE_SCALE = 3.0  # a manoeuvre: process noise 3× the nominal acceleration σ …
@@ -44,6 +45,7 @@ LOW_CONFIDENCE_INFLATION = 4.0
 MIN_POSITION_SIGMA_M = 0.5
 INITIAL_SPEED_SIGMA_MPS = 20.0
 DEFAULT_PRIOR_SIGMA_M = 60.0
+GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good always enters the track
 DUPLICATE_DT_S = 1.0  # frames sharing a timestamp: the motion between them is that of ≤ 1 s
 MAX_ITERATIONS = 60
 WEIGHT_TOLERANCE = 0.005  # IRLS stops when no weight moves more than this
@@ -294,23 +296,32 @@ def _chi2(res: Vec, cov: Mat) -> float:
         return math.inf
 
 
-def _loo_cov(r_eff: Mat, p_model: Mat, used: bool) -> Mat | None:
-    """Covariance of a measurement's leave-one-out residual: R − HPH^T when it was used (None
-    when the solution rests on it alone: it cannot be checked), R + HPH^T when it was not."""
+def loo_chi2(res: Vec, r: Mat, r_eff: Mat, p_model: Mat, used: bool) -> float:
+    """Leave-one-out test of a 2-dof measurement: the Mahalanobis² of its residual against the
+    solution without it, with its nominal covariance ``r``.
+
+    ``res``: measurement − model; ``r_eff``: the covariance it was solved with (Huber-inflated);
+    ``p_model``: the covariance of the modelled quantity in that solution. A measurement that
+    was not used is already left out. One that alone determines the quantity cannot be checked
+    (0)."""
     if not used:
-        return r_eff + p_model
+        return _chi2(res, r + p_model)
     c = r_eff - p_model
-    return c if float(np.linalg.eigvalsh(c).min()) > 1e-6 * float(np.trace(r_eff)) else None
+    if float(np.linalg.eigvalsh(0.5 * (c + c.T)).min()) <= 1e-6 * float(np.trace(r_eff)):
+        return 0.0
+    gain = r_eff @ np.linalg.inv(c)
+    res_loo = gain @ res  # residual against the solution without the measurement
+    p_loo = gain @ p_model  # covariance of that solution's prediction
+    return _chi2(res_loo, r + 0.5 * (p_loo + p_loo.T))
 
 
 def _abs_residual(p: Problem, w: Weights, sol: Solution, i: int) -> tuple[float, float]:
-    """(Huber d² with the current weight's R, leave-one-out d²) of absolute factor i."""
+    """(d² against the nominal covariance, leave-one-out d²) of absolute factor i."""
     a = p.absolutes[i]
     res = a.z - sol.x[a.k, :2]
     used = w.absolute[i] > 0
     r_eff = a.r / (w.absolute[i] if used else 1.0)
-    loo = _loo_cov(r_eff, sol.cov[a.k, :2, :2], used)
-    return _chi2(res, a.r), (0.0 if loo is None else _chi2(res, loo))
+    return _chi2(res, a.r), loo_chi2(res, a.r, r_eff, sol.cov[a.k, :2, :2], bool(used))
 
 
 def _rel_residual(p: Problem, w: Weights, sol: Solution, i: int) -> tuple[float, float]:
@@ -320,8 +331,7 @@ def _rel_residual(p: Problem, w: Weights, sol: Solution, i: int) -> tuple[float,
     p_model = sol.cov[o.k, :2, :2] + sol.cov[o.k - 1, :2, :2] - c - c.T
     used = w.relative[i] > 0
     r_eff = o.r / (w.relative[i] if used else 1.0)
-    loo = _loo_cov(r_eff, p_model, used)
-    return _chi2(res, o.r), (0.0 if loo is None else _chi2(res, loo))
+    return _chi2(res, o.r), loo_chi2(res, o.r, r_eff, p_model, bool(used))
 
 
 def _motion_d2(p: Problem, sol: Solution, k: int) -> float:
@@ -405,8 +415,9 @@ def build_problem(obs: Sequence[Observation], crs: pyproj.CRS, accel_sigma: floa
     absolutes: list[Absolute] = []
     relatives: list[Relative] = []
     origin: Vec | None = None
+    any_fix = any(o.usable for o in obs)
     for k, o in enumerate(obs):
-        for kind, lonlat, r in _positions(o):
+        for kind, lonlat, r in _positions(o, any_fix):
             xy = np.array(lonlat_to_map(crs, lonlat[0], lonlat[1]), np.float64)
             if origin is None:
                 origin = xy
@@ -421,11 +432,16 @@ def build_problem(obs: Sequence[Observation], crs: pyproj.CRS, accel_sigma: floa
             np.zeros(2) if origin is None else origin)
 
 
-def _positions(o: Observation) -> list[tuple[Literal["fix", "prior"], tuple[float, float], Mat]]:
+def _positions(o: Observation, any_fix: bool,
+               ) -> list[tuple[Literal["fix", "prior"], tuple[float, float], Mat]]:
+    """The frame's absolute positions: its fix, and its telemetry position when that is
+    GNSS-grade or the flight has no fix at all (a looser one is usually a drifting INS whose
+    error is shared by consecutive frames: as independent measurements they would average into
+    a false certainty, so they only seed the search)."""
     out: list[tuple[Literal["fix", "prior"], tuple[float, float], Mat]] = []
     if o.usable and o.lat is not None and o.lon is not None:
         out.append(("fix", (o.lon, o.lat), measurement_cov(o)))
-    if o.prior is not None:
+    if o.prior is not None and (not any_fix or o.prior[2] <= GNSS_GRADE_SIGMA_M):
         lat, lon, sigma = o.prior
         out.append(("prior", (lon, lat), np.eye(2) * max(sigma, MIN_POSITION_SIGMA_M) ** 2))
     return out

@@ -225,6 +225,23 @@ def test_batch_upload_errors_write_nothing(client: TestClient, world: dict[str, 
                      data={"lat": str(lat), "lon": str(lon), "prior_sigma_m": "60"})
     assert ok.status_code == 202
     assert wait_job(client, ok.json()["job_id"])["state"] == "done"
+    # the same frames again: 409 naming them, nothing replaced; replace=true replaces
+    before = client.get("/trajectory/f2").json()["fixes"]
+    is_problem(client.post("/flights/f2/frames", files=files,
+                           data={"lat": str(lat), "lon": str(lon)}), 409, frames[0][0])
+    assert client.get("/trajectory/f2").json()["fixes"] == before
+    again = client.post("/flights/f2/frames", files=files,
+                        data={"lat": str(lat), "lon": str(lon), "replace": "true"})
+    assert again.status_code == 202
+    assert wait_job(client, again.json()["job_id"])["state"] == "done"
+    after = client.get("/trajectory/f2").json()["fixes"]
+    assert [f["frame_id"] for f in after] == [f["frame_id"] for f in before]
+    assert {f["job_id"] for f in after} == {again.json()["job_id"]}
+    one = {"lat": str(lat), "lon": str(lon), "flight_id": "f2", "frame_id": frames[0][0]}
+    is_problem(client.post("/localize", files={"frame": (frames[0][0], frames[0][3])},
+                           data=one), 409, "replace=true")
+    assert client.post("/localize", files={"frame": (frames[0][0], frames[0][3])},
+                       data={**one, "replace": "true"}).status_code == 200
 
 
 def test_cache_of_another_extractor_refuses_to_start(world: dict[str, Any],

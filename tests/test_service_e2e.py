@@ -114,6 +114,7 @@ def fly(tmp: Path, extractor: FeatureExtractor, reference: Path, frames: list[di
             nees.append(float(np.array([e, n]) @ np.linalg.solve(cov, np.array([e, n]))))
     track_err = [haversine_m(*truth[p["frame_id"]], p["lat"], p["lon"]) for p in traj["track"]]
     return {"statuses": statuses, "fix_err": fix_err, "track_err": track_err, "nees": nees,
+            "fixes": traj["fixes"],
             "track": traj["track"], "job": job, "gpx": gpx}
 
 
@@ -186,15 +187,18 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
     assert np.median(speed) == pytest.approx(np.hypot(22, 18) / 2.0, rel=0.25)
 
 
-STGL_XFAIL = ("night thermal: the dense stage (llfe-fast-fr 9b90feda…, CFOG maps) places 6 of 8 "
-              "frames within 10 m (fix errors 182, 17.6, 4.4, 4.8, 6.8, 3.6, 9.7, 2.1 m), all "
-              "low_confidence, but the smoothed track's median error is 12.2 m: the first "
-              "fix, 182 m off, drags the start of the track (40, 29, 18 m) — the trajectory "
-              "does not yet reject a placement the flight's motion contradicts")
+STGL_FIX_XFAIL = ("night thermal, frame by frame: the dense stage (llfe-fast-fr 9b90feda…, CFOG "
+                  "maps) places 4 of 8 frames within 10 m (fix errors 182, 17.6, 4.4, 4.8, 6.8, "
+                  "14.3, 14.9, 2.3 m), all low_confidence — the per-frame goal of the dense "
+                  "stage (most frames within 10 m) is not met; the flight's track is (see "
+                  "test_stgl_thermal_flight_track_against_satellite)")
 
 
-@pytest.mark.xfail(strict=True, reason=STGL_XFAIL)
-def test_stgl_thermal_flight_against_satellite(tmp_path: Path, report: dict[str, Any]) -> None:
+@pytest.fixture(scope="module")
+def stgl_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The STGL night-thermal flight, uploaded once as one batch: 8 frames of the real FLIR
+    Boson map along a diagonal path, priors 28 m off (σ 40 m), heading, altitude and FOV."""
+    tmp_path = tmp_path_factory.mktemp("stgl")
     base = need(SHARED / "cross_modal" / "stgl_boson")
     extractor = load_extractor(trained_model())
     sat = cv2.cvtColor(cv2.imread(str(base / "satellite_1536.png")), cv2.COLOR_BGR2RGB)
@@ -217,10 +221,31 @@ def test_stgl_thermal_flight_against_satellite(tmp_path: Path, report: dict[str,
                        "altitude_m": fw / (2 * np.tan(np.radians(25.0))), "hfov_deg": 50.0,
                        "data": png.tobytes(), "true_lat": lat, "true_lon": lon})
     result = fly(tmp_path, extractor, ref, frames, tile_px=512)
-    report.update(model=extractor.name, statuses=result["statuses"],
-                  fix_err=result["fix_err"], track_err=result["track_err"])
-    good = [s for s in result["statuses"] if s in ("ok", "low_confidence")]
-    assert len(good) >= 6, result["statuses"]
-    # ±8 px ground truth (GT.json): 10 m is the honest bar
-    assert statistics.median(result["fix_err"]) < 10.0, result["fix_err"]
-    assert statistics.median(result["track_err"]) < 10.0, result["track_err"]
+    result["model"] = extractor.name
+    return result
+
+
+def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any],
+                                                     report: dict[str, Any]) -> None:
+    """The flight's track: every frame placed within 10 m (±8 px ground truth, GT.json), the
+    placement the frame-to-frame odometry contradicts rejected, no wrong ``ok``, and every
+    point within 3σ of the truth."""
+    r = stgl_flight
+    report.update(model=r["model"], statuses=r["statuses"], fix_err=r["fix_err"],
+                  track_err=r["track_err"])
+    assert "ok" not in r["statuses"] or all(
+        e <= 20.0 for e, s in zip(r["fix_err"], r["statuses"], strict=False) if s == "ok")
+    assert max(r["track_err"]) < 10.0, r["track_err"]
+    for fx, err in zip(r["fixes"], r["fix_err"], strict=True):
+        point = next(p for p in r["track"] if p["frame_id"] == fx["frame_id"])
+        assert point["gated"] == (err > 50.0), (fx["frame_id"], err)  # the 182 m placement
+        assert err > 50.0 or point["source"] == "fix"
+    for p, err in zip(r["track"], r["track_err"], strict=True):
+        assert err < 3.0 * p["sigma_m"], (p["frame_id"], err, p["sigma_m"])
+    steps = [fx["odometry"] for fx in r["fixes"][1:]]
+    assert all("d_east_m" in s for s in steps), steps
+
+
+@pytest.mark.xfail(strict=True, reason=STGL_FIX_XFAIL)
+def test_stgl_thermal_fixes_frame_by_frame(stgl_flight: dict[str, Any]) -> None:
+    assert statistics.median(stgl_flight["fix_err"]) < 10.0, stgl_flight["fix_err"]

@@ -51,6 +51,7 @@ from service.api.uploads import (
 )
 from service.engine import Prior
 from service.errors import (
+    FrameExistsError,
     InvalidImageError,
     InvalidParameterError,
     OutOfCoverageError,
@@ -64,7 +65,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
-from service.store import NewFrame
+from service.store import NewFrame, Store
 from service.trajectory import FORMATS, flight_track, point_dict, to_csv, to_geojson, to_gpx
 from tiles.errors import TilesError
 
@@ -82,7 +83,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
                        (503, "model or references not loaded"))
 }
 ERRORS[429] = RESPONSE_429
-ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key"}
+ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key, or a frame "
+                                             "id already in the flight (send replace=true)"}
 
 
 def problem(status: int, title: str, detail: str, type_: str, instance: str) -> JSONResponse:
@@ -246,6 +248,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         timestamp: Annotated[str | None, Form(description="ISO 8601 or epoch seconds")] = None,
         frame_id: Annotated[str | None, Form(description="id of the frame in its flight")]
         = None,
+        replace: Annotated[bool, Form(description="replace the flight's fix of the same "
+                                                  "frame_id (else 409)")] = False,
     ) -> dict[str, Any]:
         """Localize one frame near a prior position."""
         _, store = ctx.require_ready()
@@ -261,6 +265,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             store.check_flight_owner(flight_id, owner)
         if frame_id is not None:
             check_name(frame_id, "frame_id")
+            if flight_id is not None and not replace:
+                _check_new_frames(store, flight_id, [frame_id])
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
         name = check_name(frame.filename or "frame", "frame file name")
@@ -322,6 +328,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         altitude_m: Annotated[float | None, Form()] = None,
         heading_deg: Annotated[float | None, Form()] = None,
         hfov_deg: Annotated[float | None, Form()] = None,
+        replace: Annotated[bool, Form(description="replace fixes of frame ids the flight "
+                                                  "already has (else 409)")] = False,
     ) -> dict[str, Any]:
         """Upload a whole flight; frames are localized in the background in timestamp order
         (202 + a job id; poll ``GET /jobs/{id}``)."""
@@ -356,6 +364,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         for tf in tele_files:
             rows.update(parse_telemetry(tf.name, tf.data))
         batch = _batch(frames, rows, defaults, settings.max_frame_pixels)
+        if not replace:
+            _check_new_frames(store, flight, [f.frame_id for f in batch])
         first = batch[0]
         history = observations(store.recent_fixes(flight, first.t))
         prior, why = resolve_prior(first.prior, defaults, history, first.t,
@@ -396,6 +406,16 @@ def _own_job(ctx: ServiceContext, job_id: str | None) -> str | None:
     if job_id is None or owner is None or ctx.store is None:
         return job_id
     return job_id if ctx.store.job(job_id, owner) is not None else None
+
+
+def _check_new_frames(store: Store, flight: str, frame_ids: list[str]) -> None:
+    """409 when the flight already has any of these frame ids (nothing is stored)."""
+    taken = store.existing_frames(flight, frame_ids)
+    if taken:
+        more = f" and {len(taken) - 3} more" if len(taken) > 3 else ""
+        raise FrameExistsError(f"flight {flight!r} already has frame(s) "
+                               f"{', '.join(repr(t[:80]) for t in taken[:3])}{more}: send "
+                               "replace=true to replace their fixes")
 
 
 def _batch(frames: list[UploadedFile], rows: dict[str, TelemetryRow],
