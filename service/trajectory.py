@@ -34,7 +34,7 @@ import numpy as np
 import pyproj
 from numpy.typing import NDArray
 
-from tiles.geodesy import lonlat_to_map, map_to_lonlat, utm_epsg
+from tiles.geodesy import ground_to_map, lonlat_to_map, map_to_lonlat, utm_epsg
 
 REJECT_CHI2_2DOF = 13.82  # χ²(2 dof) at 0.999: a leave-one-out residual beyond this is rejected
 READMIT_CHI2_2DOF = 9.21  # χ²(2 dof) at 0.99: a rejected measurement agreeing this well returns
@@ -410,26 +410,31 @@ def order(observations: Sequence[Observation]) -> list[Observation]:
 
 
 def build_problem(obs: Sequence[Observation], crs: pyproj.CRS, accel_sigma: float,
-                  ) -> tuple[Problem, Vec]:
-    """Factors of time-ordered observations in local metres; also the origin (map units)."""
+                  ) -> tuple[Problem, Vec, Mat]:
+    """Factors of time-ordered observations in the local map frame (UTM metres, centred on the
+    first position, which is also returned); measurements in true east/north metres (fix and
+    odometry covariances, steps) are turned into the map's grid (``ground_to_map``)."""
     absolutes: list[Absolute] = []
     relatives: list[Relative] = []
     origin: Vec | None = None
     any_fix = any(o.usable for o in obs)
+    jac = np.eye(2)
     for k, o in enumerate(obs):
         for kind, lonlat, r in _positions(o, any_fix):
             xy = np.array(lonlat_to_map(crs, lonlat[0], lonlat[1]), np.float64)
             if origin is None:
                 origin = xy
-            absolutes.append(Absolute(k, kind, xy - origin, r))
+                jac = ground_to_map(crs, lonlat[0], lonlat[1])
+            absolutes.append(Absolute(k, kind, xy - origin, jac @ r @ jac.T))
+    for k, o in enumerate(obs):
         step = o.odometry
         if step is not None and k > 0 and step.from_frame == obs[k - 1].frame_id:
             cov = np.array(step.cov_m2, np.float64)
-            relatives.append(Relative(k, np.array([step.d_east_m, step.d_north_m]),
-                                      0.5 * (cov + cov.T) + np.eye(2) * 1e-4))
+            cov = jac @ (0.5 * (cov + cov.T) + np.eye(2) * 1e-4) @ jac.T
+            relatives.append(Relative(k, jac @ np.array([step.d_east_m, step.d_north_m]), cov))
     dts = np.diff(np.array([o.t for o in obs], np.float64))
     return (Problem(len(obs), dts, tuple(absolutes), tuple(relatives), accel_sigma),
-            np.zeros(2) if origin is None else origin)
+            np.zeros(2) if origin is None else origin, jac)
 
 
 def _positions(o: Observation, any_fix: bool,
@@ -481,15 +486,17 @@ def assemble(observations: Sequence[Observation], accel_sigma: float = 1.5) -> T
     crs = local_crs(obs)
     if crs is None:
         return Track(tuple(obs), (), None)
-    problem, origin = build_problem(obs, crs, accel_sigma)
+    problem, origin, jac = build_problem(obs, crs, accel_sigma)
     sol, w = robust_solve(problem)
+    back = np.linalg.inv(jac)  # map grid → true east/north metres
     points = []
     for o, x, p, (src, measured, gated) in zip(obs, sol.x, sol.cov, _sources(problem, w),
                                                strict=True):
         lon, lat = map_to_lonlat(crs, float(origin[0] + x[0]), float(origin[1] + x[1]))
+        v = back @ x[2:]
         points.append(TrackPoint(o.frame_id, o.t, float(lat), float(lon),
-                                 (float(x[2]), float(x[3])), _pair(p[:2, :2]), _pair(p[2:, 2:]),
-                                 measured, gated, src))
+                                 (float(v[0]), float(v[1])), _pair(back @ p[:2, :2] @ back.T),
+                                 _pair(back @ p[2:, 2:] @ back.T), measured, gated, src))
     return Track(tuple(obs), tuple(points), f"EPSG:{crs.to_epsg()}")
 
 
@@ -546,7 +553,7 @@ def predict_prior(observations: Sequence[Observation], t: float, accel_sigma: fl
     crs = local_crs(past)
     if crs is None:
         return None
-    problem, origin = build_problem(past, crs, accel_sigma)
+    problem, origin, _ = build_problem(past, crs, accel_sigma)
     sol, _ = robust_solve(problem)
     f, q = transition(max(t - past[-1].t, 0.0), accel_sigma)
     x = f @ sol.x[-1]

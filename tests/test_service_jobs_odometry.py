@@ -25,7 +25,7 @@ from service.store import NewFrame, Store
 from service.trajectory import flight_track
 from tiles.geodesy import haversine_m, lonlat_to_map, map_to_lonlat, utm_epsg
 
-LAT0, LON0 = 51.366, 12.309
+LAT0, LON0 = 51.366, 15.0  # on a UTM central meridian: grid north is true north
 CRS = pyproj.CRS.from_epsg(utm_epsg(LON0, LAT0))
 X0, Y0 = lonlat_to_map(CRS, LON0, LAT0)
 GSD_M = 0.5  # ground metres per pixel of the texture and of the frames (nadir, no rescale)

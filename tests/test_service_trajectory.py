@@ -217,11 +217,16 @@ def test_odometry_bridges_a_gap_with_a_growing_covariance() -> None:
 
 def test_a_telemetry_prior_and_odometry_alone_give_every_frame_a_position() -> None:
     """The GNSS-denied case: the first frame's last GNSS fix as a prior, then steps only."""
-    truth = [(0.6 * i, 6.0 * i) for i in range(24)]
+    import pyproj
+
+    from tiles.geodesy import ground_to_map
+
+    truth = [(0.6 * i, 6.0 * i) for i in range(24)]  # UTM grid metres
     lon, lat = _lonlat(0.0, 0.0)
+    to_true = np.linalg.inv(ground_to_map(pyproj.CRS(CRS), lon, lat))  # odometry is true E/N
     obs = [Observation("f000", 1000.0, "out_of_coverage", prior=(lat, lon, 2.0))]
     for i in range(1, 24):
-        d = np.subtract(truth[i], truth[i - 1])
+        d = to_true @ np.subtract(truth[i], truth[i - 1])
         obs.append(Observation(f"f{i:03d}", 1000.0 + 1.6 * i, "out_of_coverage",
                                odometry=Step(f"f{i - 1:03d}", float(d[0]), float(d[1]),
                                              ((0.04, 0.0), (0.0, 0.04)))))

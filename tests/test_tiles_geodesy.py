@@ -151,3 +151,24 @@ def test_local_utm_frame_round_trip_anywhere(lon: float, lat: float, dx: float,
     # the local UTM frame is metric: ground distance ≈ map distance
     dist = haversine_m(lat, lon, float(lat2[0]), float(lon2[0]))
     assert dist == pytest.approx(math.hypot(dx, dy), rel=1e-2, abs=1e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(lon=st.floats(-179.0, 179.0), lat=st.floats(-75.0, 75.0))
+def test_ground_to_map_is_the_grid_convergence_and_scale(lon: float, lat: float) -> None:
+    """1 m true north maps to the UTM grid turned by the meridian convergence and scaled by the
+    point scale factor (pyproj's own factors)."""
+    import math
+
+    import pyproj
+
+    from tiles.geodesy import ground_to_map, utm_epsg
+
+    crs = pyproj.CRS.from_epsg(utm_epsg(lon, lat))
+    jac = ground_to_map(crs, lon, lat)
+    factors = pyproj.Proj(crs).get_factors(lon, lat)
+    north = jac[:, 1]
+    assert math.hypot(*north) == pytest.approx(factors.meridional_scale, abs=2e-5)
+    turn = math.degrees(math.atan2(north[0], north[1]))  # grid azimuth of true north
+    assert abs(turn) == pytest.approx(abs(factors.meridian_convergence), abs=0.01)
+    assert np.cross(jac[:, 0], jac[:, 1]) > 0  # no mirror

@@ -161,3 +161,19 @@ def metres_to_map_units(crs: pyproj.CRS, lon: float, lat: float, distance_m: flo
     scale = max(factors.meridional_scale, factors.parallel_scale)
     unit = crs.axis_info[0].unit_conversion_factor if crs.axis_info else 1.0
     return distance_m * scale / unit
+
+
+_GEOD = pyproj.Geod(ellps="WGS84")
+
+
+def ground_to_map(crs: pyproj.CRS, lon: float, lat: float) -> NDArray[np.float64]:
+    """(2, 2) Jacobian taking a small displacement in metres true east/north at (lon, lat) to
+    map units of a projected ``crs`` (x, y): the meridian convergence and the scale factor,
+    e.g. ~2° of rotation at 2.7° of longitude from a UTM zone's central meridian at 51°N."""
+    x0, y0 = lonlat_to_map(crs, lon, lat)
+    cols = []
+    for azimuth in (90.0, 0.0):  # 1 m true east, 1 m true north
+        lon1, lat1, _ = _GEOD.fwd(lon, lat, azimuth, 1.0)
+        x1, y1 = lonlat_to_map(crs, lon1, lat1)
+        cols.append((x1 - x0, y1 - y0))
+    return np.array(cols, np.float64).T

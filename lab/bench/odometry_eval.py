@@ -276,7 +276,8 @@ def run(data: Path, features: Sequence[str], sigmas: tuple[float, float],
     """Our odometry (each feature type × the telemetry variants), the plain baselines and the
     image heading the data implies (diagnostic)."""
     seq = load_sequence(data)
-    tracks = [chain_plain_sift(PLAIN_JPEG, seq.shown, seq.telemetry, HEADLINE),
+    tracks = [service_track(data, seq),
+              chain_plain_sift(PLAIN_JPEG, seq.shown, seq.telemetry, HEADLINE),
               chain_plain_sift("plain SIFT (raw, per-frame 8-bit)",
                                [per_frame_8bit(r) for r in seq.raw], seq.telemetry, HEADLINE)]
     implied = math.nan
@@ -294,6 +295,56 @@ def run(data: Path, features: Sequence[str], sigmas: tuple[float, float],
             tracks.append(chain_ours(_label(feature, fields), motions, seq.telemetry, fields,
                                      sigmas, ms))
     return tracks, seq, implied
+
+
+SERVICE = "service: one batch upload (GimbalYawDegree, LRFTargetDistance)"
+GNSS_SIGMA_M = 3.0  # the last GNSS fix before denial, as the first frame's prior
+
+
+def service_track(data: Path, seq: Sequence_) -> Track:
+    """The product's path: the flight as one batch job (``service.jobs.JobRunner``, the frames'
+    R-JPEG bytes, the first frame's GNSS fix as its prior, every frame its heading, range and
+    FOV), no reference (every frame out of coverage), then ``flight_track``: the positions the
+    service serves, placed by the odometry alone."""
+    import tempfile
+
+    from service.engine import fix_to_dict as to_dict
+    from service.engine import localize
+    from service.imageio import decode_image
+    from service.jobs import JobRunner
+    from service.store import NewFrame, Store
+    from service.trajectory import flight_track
+    from tiles.extract import SiftExtractor
+
+    base = data / SEQUENCE
+    frames = []
+    for k, row in enumerate(seq.telemetry):
+        prior: dict[str, Any] = {"heading_deg": field(row, HEADLINE[0]),
+                                 "altitude_m": field(row, HEADLINE[1]), "hfov_deg": HFOV_DEG}
+        if k == 0:
+            prior |= {"lat": float(row["GpsLatitude"]), "lon": float(row["GpsLongitude"]),
+                      "prior_sigma_m": GNSS_SIGMA_M}
+        frames.append(NewFrame(row["file"], 1.6 * k, prior, (base / row["file"]).read_bytes()))
+    extractor = SiftExtractor()
+
+    def engine(blob: bytes, name: str, prior: Any, extra: dict[str, Any]) -> dict[str, Any]:
+        image = decode_image(blob, name)[0]
+        return {**to_dict(localize(image, prior, [], extractor)), **extra}
+
+    ms: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp, Store(Path(tmp) / "s.sqlite") as store:
+        store.create_job("h20t", "h20t", frames, {})
+        JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0]).run_job("h20t")
+        fixes = store.fixes("h20t")
+    ms = [float(f["odometry"]["ms"]) for f in fixes if f.get("odometry")]
+    track = flight_track(fixes)
+    lat0, lon0 = float(seq.telemetry[0]["GpsLatitude"]), float(seq.telemetry[0]["GpsLongitude"])
+    k = math.pi / 180 * EARTH_M
+    en = np.array([[(p.lon - lon0) * k * math.cos(math.radians(lat0)), (p.lat - lat0) * k]
+                   for p in track.points])
+    cov = np.array([p.position_cov_m2 for p in track.points])
+    failures = sum(1 for f in fixes[1:] if "d_east_m" not in (f.get("odometry") or {}))
+    return Track(SERVICE, en, cov, statistics.median(ms) if ms else math.nan, failures)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -324,7 +375,7 @@ def run_command(args: argparse.Namespace) -> int:
     tables = [per_frame(t, seq.gnss_en_m) for t in tracks]
     summary = [summarize(t, f) for t, f in zip(tracks, tables, strict=True)]
     headline = _label(args.features[0], HEADLINE)
-    shown = [i for i, t in enumerate(tracks) if t.name in (PLAIN_JPEG, headline)]
+    shown = [i for i, t in enumerate(tracks) if t.name in (SERVICE, PLAIN_JPEG, headline)]
     text = (f"HFOV {HFOV_DEG:.2f}°; σ heading {args.heading_sigma:g}°, σ GSD "
             f"{100 * args.gsd_sigma:g} %; features at scale {args.scale:g}. Diagnostic: the "
             f"image motion agrees with the GNSS track for a top-edge heading of {implied:.1f}° "
