@@ -81,7 +81,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "503":
-          description: "model or references not loaded"
+          description: "model or references not loaded, or no inference slot came free within two frame budgets (Retry-After)"
           content:
             "application/problem+json":
               schema:
@@ -214,7 +214,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "503":
-          description: "model or references not loaded"
+          description: "model or references not loaded, or no inference slot came free within two frame budgets (Retry-After)"
           content:
             "application/problem+json":
               schema:
@@ -398,7 +398,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "503":
-          description: "model or references not loaded"
+          description: "model or references not loaded, or no inference slot came free within two frame budgets (Retry-After)"
           content:
             "application/problem+json":
               schema:

@@ -244,8 +244,6 @@ def test_a_busy_error_says_when_to_retry() -> None:
     assert problem_headers(ValueError("x")) == {}
 
 
-@pytest.mark.xfail(strict=True, reason="service/api/app.py's on_error does not send "
-                                       "service.errors.problem_headers(exc) yet")
 def test_the_busy_answer_carries_retry_after(world: dict[str, Any], tmp_path: Path) -> None:
     with TestClient(create_app(settings_for(world, tmp_path))) as c:
         ctx: ServiceContext = c.app.state.ctx  # type: ignore[attr-defined]

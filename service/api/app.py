@@ -60,6 +60,7 @@ from service.errors import (
     UnknownFlightError,
     UnknownJobError,
     http_status,
+    problem_headers,
     problem_type,
 )
 from service.imageio import decode_image
@@ -80,18 +81,21 @@ ERRORS: dict[int | str, dict[str, Any]] = {
                        (400, "malformed multipart body, or a form field over 1 MiB"),
                        (415, "not multipart/form-data, not an image, or a corrupt one"),
                        (422, "invalid field, or a prior outside every reference"),
-                       (503, "model or references not loaded"))
+                       (503, "model or references not loaded, or no inference slot came "
+                             "free within two frame budgets (Retry-After)"))
 }
 ERRORS[429] = RESPONSE_429
 ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key, or a frame "
                                              "id already in the flight (send replace=true)"}
 
 
-def problem(status: int, title: str, detail: str, type_: str, instance: str) -> JSONResponse:
+def problem(status: int, title: str, detail: str, type_: str, instance: str,
+            headers: dict[str, str] | None = None) -> JSONResponse:
     rid = current_request_id()
+    extra = {**(headers or {}), **({REQUEST_ID_HEADER: rid} if rid else {})}
     return JSONResponse({"type": type_, "title": title, "status": status, "detail": detail,
                          "instance": instance, "request_id": rid}, status_code=status,
-                        media_type=PROBLEM_JSON, headers={REQUEST_ID_HEADER: rid} if rid else None)
+                        media_type=PROBLEM_JSON, headers=extra or None)
 
 
 class BodyLimit:
@@ -175,7 +179,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         # our own errors carry messages written for the client; anything else may carry
         # library internals (paths, source lines), which stay in the server log
         detail = (str(exc) or title) if ours else "unexpected server error (see the server log)"
-        return problem(status, title, detail, problem_type(exc), request.url.path)
+        return problem(status, title, detail, problem_type(exc), request.url.path,
+                       problem_headers(exc))
 
     for base in (ServiceError, TilesError, ModelError, Exception):
         app.add_exception_handler(base, on_error)
