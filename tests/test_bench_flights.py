@@ -194,7 +194,7 @@ def _row(i: int, **kw: object) -> fb.FrameRow:
     base: dict[str, object] = dict(
         method="sift", flight="f", mode="tracking", frame=i, in_gap=False, has_telemetry=True,
         status="ok", stage="keypoints", prior_source="telemetry", fix_error_m=1.0,
-        track_error_m=1.0, nees=2.0, ms=100.0, budget_s=None, spent_s=None)
+        track_error_m=1.0, nees=2.0, ms=100.0, engine_ms=80.0, budget_s=None, spent_s=None)
     return fb.FrameRow(**{**base, **kw})  # type: ignore[arg-type]
 
 

@@ -23,7 +23,8 @@ footprints (the frames themselves come from the original imagery).
 Reported: share of frames placed; fix and smoothed-track error (median, p95, max, m); the
 smoothed error inside the gap; NEES of the smoothed track (mean of eᵀP⁻¹e with P the point's
 ``position_cov_m2``; 2 when honest, with the χ²(2N)/N 95 % band) and the share beyond 3σ
-(eᵀP⁻¹e > 11.83); p50 ms per frame; frames over their time budget (where fixes report one).
+(eᵀP⁻¹e > 11.83); p50 ms per frame (in brackets: the engine alone); frames over their time
+budget (where fixes report one); then the issue's goals, ✓ or ✗.
 """
 
 from __future__ import annotations
@@ -123,6 +124,7 @@ class FrameRow:
     track_error_m: float | None
     nees: float | None
     ms: float | None
+    engine_ms: float | None  # the fix's own timings_ms.total (localize alone)
     budget_s: float | None
     spent_s: float | None
 
@@ -159,6 +161,7 @@ class RunSummary:
     nees_band: tuple[float, float] | None
     beyond_3sigma_share: float | None
     ms_p50: float | None
+    engine_ms_p50: float | None
     over_budget: int | None
 
 
@@ -347,8 +350,13 @@ def score(method: str, plan: FlightPlan, mode: str, frames: Sequence[SimFrame],
                              f.telemetry is not None, str(fx["status"]), stage,
                              fx.get("prior_source"),
                              None if fix_err is None else float(fix_err), track_err, n,
-                             ms.get(name), budget, spent))
+                             ms.get(name), _engine_ms(fx), budget, spent))
     return rows
+
+
+def _engine_ms(fix: dict[str, Any]) -> float | None:
+    total = (fix.get("timings_ms") or {}).get("total")
+    return None if total is None else float(total)
 
 
 def summarize(rows: Sequence[FrameRow]) -> list[RunSummary]:
@@ -363,6 +371,7 @@ def summarize_run(rows: Sequence[FrameRow]) -> RunSummary:
     track = [r for r in rows if r.track_error_m is not None]
     nees_values = [r.nees for r in track if r.nees is not None]
     ms = [r.ms for r in rows if r.ms is not None]
+    engine_ms = [r.engine_ms for r in rows if r.engine_ms is not None]
     budgeted = [r for r in rows if r.budget_s is not None and r.spent_s is not None]
     return RunSummary(
         rows[0].method, rows[0].flight, rows[0].mode, n, len(fix_err) / max(n, 1),
@@ -374,6 +383,7 @@ def summarize_run(rows: Sequence[FrameRow]) -> RunSummary:
         (sum(v > CHI2_2DOF_3SIGMA for v in nees_values) / len(nees_values)
          if nees_values else None),
         statistics.median(ms) if ms else None,
+        statistics.median(engine_ms) if engine_ms else None,
         sum((r.spent_s or 0) > (r.budget_s or 0) for r in budgeted) if budgeted else None)
 
 
@@ -471,7 +481,7 @@ def markdown(summary: Sequence[RunSummary]) -> str:
     """The table: one line per (method, flight, run)."""
     lines = ["| method | flight | run | frames | placed / on track | wrong > 20 m | fix error m "
              "(med / p95 / max) | smoothed error m (med / p95 / max) | smoothed in gap max | "
-             "NEES (95 % band) | > 3σ | ms/frame p50 | over budget |",
+             "NEES (95 % band) | > 3σ | ms/frame p50 (engine) | over budget |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         band = "" if s.nees_band is None else f" ({s.nees_band[0]:.2f}–{s.nees_band[1]:.2f})"
@@ -482,7 +492,7 @@ def markdown(summary: Sequence[RunSummary]) -> str:
             f"{'—' if s.gap_track_error_m is None else _num(s.gap_track_error_m.max)} | "
             f"{_num(s.nees_mean, '.2f')}{band} | "
             f"{'—' if s.beyond_3sigma_share is None else f'{100 * s.beyond_3sigma_share:.0f} %'}"
-            f" | {_num(s.ms_p50, '.0f')} | "
+            f" | {_num(s.ms_p50, '.0f')} ({_num(s.engine_ms_p50, '.0f')}) | "
             f"{'n/a' if s.over_budget is None else s.over_budget} |")
     return "\n".join(lines)
 
