@@ -75,7 +75,7 @@ def test_real_dji_telemetry_and_gnss_trajectory() -> None:
     assert len(rows) == 24
     first = rows["DJI_20220602143532_0191_T.JPG"]
     assert first.prior["lat"] == pytest.approx(51.3661299)
-    assert first.prior["altitude_m"] == pytest.approx(94.992)
+    assert first.prior["altitude_m"] == pytest.approx(71.085)  # the laser range, not the AGL
     assert first.timestamp == parse_timestamp("20220602143532")
     obs = [Observation(r.name, float(r.timestamp or 0), "ok", r.prior["lat"], r.prior["lon"],
                        ((4.0, 0.0), (0.0, 4.0))) for r in rows.values()]

@@ -43,7 +43,10 @@ ALIASES: dict[str, tuple[str, ...]] = {
     "lat": ("lat", "latitude", "gpslatitude", "gps_lat"),
     "lon": ("lon", "lng", "long", "longitude", "gpslongitude", "gps_lon"),
     "prior_sigma_m": ("prior_sigma_m", "sigma_m", "sigma", "hacc", "horizontal_accuracy_m"),
-    "altitude_m": ("altitude_m", "alt_agl_m", "relativealtitude", "agl", "altitude"),
+    # the laser range to the surface in view scales a nadir frame (its texture is on that
+    # surface: canopy, roofs) better than the height above take-off
+    "altitude_m": ("altitude_m", "alt_agl_m", "range_m", "lrftargetdistance", "relativealtitude",
+                   "agl", "altitude"),
     "heading_deg": ("heading_deg", "heading", "yaw", "gimbalyawdegree", "camera_yaw"),
     "hfov_deg": ("hfov_deg", "hfov", "fov_deg"),
 }
