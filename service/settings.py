@@ -88,7 +88,8 @@ class Settings(BaseSettings):
         description="localize / flight-upload requests that may wait for a slot beyond "
                     "`concurrency`; more at once are refused with 429 and Retry-After")
     accel_sigma_mps2: float = Field(default=1.5, gt=0,
-                                    description="motion model: white-acceleration 1-σ (m/s²)")
+                                    description="the track's motion model: white-acceleration 1-σ "
+                                                "(m/s²); turns are a manoeuvre component at 3×")
     job_poll_s: float = Field(default=0.5, gt=0, description="job worker idle poll period")
     api_keys: tuple[SecretStr, ...] = Field(
         default=(), description="API keys, a JSON list of 'NAME=KEY' or bare 'KEY' entries; when "
