@@ -339,9 +339,9 @@ def service_track(data: Path, seq: Sequence_) -> Track:
     ms = [float(f["odometry"]["ms"]) for f in fixes if f.get("odometry")]
     track = flight_track(fixes)
     lat0, lon0 = float(seq.telemetry[0]["GpsLatitude"]), float(seq.telemetry[0]["GpsLongitude"])
-    k = math.pi / 180 * EARTH_M
-    en = np.array([[(p.lon - lon0) * k * math.cos(math.radians(lat0)), (p.lat - lat0) * k]
-                   for p in track.points])
+    m_per_deg = math.pi / 180 * EARTH_M
+    en = np.array([[(p.lon - lon0) * m_per_deg * math.cos(math.radians(lat0)),
+                    (p.lat - lat0) * m_per_deg] for p in track.points])
     cov = np.array([p.position_cov_m2 for p in track.points])
     failures = sum(1 for f in fixes[1:] if "d_east_m" not in (f.get("odometry") or {}))
     return Track(SERVICE, en, cov, statistics.median(ms) if ms else math.nan, failures)
