@@ -25,7 +25,7 @@ import csv
 import io
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Literal
 from xml.sax.saxutils import escape
@@ -48,6 +48,7 @@ DEFAULT_PRIOR_SIGMA_M = 60.0
 GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good always enters the track
 DUPLICATE_DT_S = 1.0  # frames sharing a timestamp: the motion between them is that of ≤ 1 s
 MAX_ITERATIONS = 60
+PREDICT_WINDOW = 20  # frames of the recent past that predict the next one
 WEIGHT_TOLERANCE = 0.005  # IRLS stops when no weight moves more than this
 Cov2 = tuple[tuple[float, float], tuple[float, float]]
 Source = Literal["fix", "odometry", "prior", "predicted"]
@@ -159,44 +160,48 @@ def measurement_cov(obs: Observation) -> Mat:
 
 
 @dataclass(frozen=True)
-class Absolute:
-    """A position factor on state ``k``: z (local metres) with covariance r."""
-
-    k: int
-    kind: Literal["fix", "prior"]
-    z: Vec
-    r: Mat
-
-
-@dataclass(frozen=True)
-class Relative:
-    """An odometry factor: p[k] − p[k−1] = d, covariance r."""
-
-    k: int
-    d: Vec
-    r: Mat
-
-
-@dataclass(frozen=True)
 class Problem:
-    """A flight's factors in a local metric frame centred on ``origin``."""
+    """A flight's factors in a local metric frame, as arrays.
+
+    Absolute factors (m): state index ``abs_k``, kind (``abs_fix``: fix, else telemetry
+    position), position ``abs_z`` (m, 2), covariance ``abs_r`` (m, 2, 2). Odometry factors (q):
+    p[rel_k] − p[rel_k − 1] = ``rel_d`` with covariance ``rel_r``. Motion between states k and
+    k+1: ``f[k]``, ``q[k]`` (n−1, 4, 4).
+    """
 
     n: int
-    dts: Vec  # dts[k] = t[k+1] − t[k]
-    absolutes: tuple[Absolute, ...]
-    relatives: tuple[Relative, ...]
-    accel_sigma: float
+    abs_k: NDArray[np.int64]
+    abs_fix: NDArray[np.bool_]
+    abs_z: NDArray[np.float64]
+    abs_r: NDArray[np.float64]
+    rel_k: NDArray[np.int64]
+    rel_d: NDArray[np.float64]
+    rel_r: NDArray[np.float64]
+    f: NDArray[np.float64]
+    q: NDArray[np.float64]
+
+    @classmethod
+    def build(cls, n: int, dts: Vec, absolutes: Sequence[tuple[int, bool, Vec, Mat]],
+              relatives: Sequence[tuple[int, Vec, Mat]], accel_sigma: float) -> Problem:
+        fq = [transition(float(dt), accel_sigma) for dt in dts]
+        return cls(n, np.array([a[0] for a in absolutes], np.int64),
+                   np.array([a[1] for a in absolutes], bool),
+                   np.array([a[2] for a in absolutes], np.float64).reshape(-1, 2),
+                   np.array([a[3] for a in absolutes], np.float64).reshape(-1, 2, 2),
+                   np.array([r[0] for r in relatives], np.int64),
+                   np.array([r[1] for r in relatives], np.float64).reshape(-1, 2),
+                   np.array([r[2] for r in relatives], np.float64).reshape(-1, 2, 2),
+                   np.array([x[0] for x in fq], np.float64).reshape(-1, 4, 4),
+                   np.array([x[1] for x in fq], np.float64).reshape(-1, 4, 4))
 
 
 @dataclass
 class Weights:
-    """IRLS weights (0 = rejected) of each factor, by list position."""
+    """IRLS weights (0 = rejected) of the absolute, odometry and motion factors."""
 
     absolute: Vec
     relative: Vec
     motion: Vec
-    rejected_abs: set[int] = field(default_factory=set)
-    rejected_rel: set[int] = field(default_factory=set)
 
 
 @dataclass(frozen=True)
@@ -209,8 +214,9 @@ class Solution:
     cross: NDArray[np.float64]
 
 
-def _info(r: Mat, w: float) -> Mat:
-    return np.linalg.inv(r) * w
+def _inv(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Batched inverse (an empty batch stays empty)."""
+    return np.asarray(np.linalg.inv(m) if m.size else m.copy(), np.float64)
 
 
 def normal_equations(p: Problem, w: Weights) -> tuple[NDArray[np.float64], NDArray[np.float64],
@@ -220,26 +226,22 @@ def normal_equations(p: Problem, w: Weights) -> tuple[NDArray[np.float64], NDArr
     upper = np.zeros((max(p.n - 1, 0), 4, 4))
     rhs = np.zeros((p.n, 4))
     diag[0, 2, 2] = diag[0, 3, 3] = 1.0 / INITIAL_SPEED_SIGMA_MPS ** 2
-    for i, a in enumerate(p.absolutes):
-        if w.absolute[i] > 0:
-            info = _info(a.r, w.absolute[i])
-            diag[a.k] += H_POS.T @ info @ H_POS
-            rhs[a.k] += H_POS.T @ info @ a.z
-    for i, o in enumerate(p.relatives):
-        if w.relative[i] > 0:
-            info = H_POS.T @ _info(o.r, w.relative[i]) @ H_POS
-            d4 = np.concatenate([o.d, np.zeros(2)])
-            diag[o.k - 1] += info
-            diag[o.k] += info
-            upper[o.k - 1] -= info
-            rhs[o.k - 1] -= info @ d4
-            rhs[o.k] += info @ d4
-    for k in range(p.n - 1):
-        f, q = transition(float(p.dts[k]), p.accel_sigma)
-        info = _info(q, w.motion[k])
-        diag[k] += f.T @ info @ f
-        diag[k + 1] += info
-        upper[k] -= f.T @ info
+    info = _inv(p.abs_r) * w.absolute[:, None, None]
+    pos_diag, pos_rhs, pos_upper = diag[:, :2, :2], rhs[:, :2], upper[:, :2, :2]  # views
+    np.add.at(pos_diag, p.abs_k, info)
+    np.add.at(pos_rhs, p.abs_k, np.einsum("kij,kj->ki", info, p.abs_z))
+    info = _inv(p.rel_r) * w.relative[:, None, None]
+    b = np.einsum("kij,kj->ki", info, p.rel_d)
+    for k, sign in ((p.rel_k - 1, -1.0), (p.rel_k, 1.0)):
+        np.add.at(pos_diag, k, info)
+        np.add.at(pos_rhs, k, sign * b)
+    np.add.at(pos_upper, p.rel_k - 1, -info)
+    if p.n > 1:
+        wq = _inv(p.q) * w.motion[:, None, None]
+        ft_w = np.einsum("kji,kjl->kil", p.f, wq)
+        diag[:-1] += np.einsum("kij,kjl->kil", ft_w, p.f)
+        diag[1:] += wq
+        upper -= ft_w
     return diag, upper, rhs
 
 
@@ -273,101 +275,105 @@ def solve_tridiagonal(diag: NDArray[np.float64], upper: NDArray[np.float64],
     return Solution(x, cov, cross)
 
 
-def _huber(d2: float, k: float) -> float:
-    d = math.sqrt(max(d2, 0.0))
-    return 1.0 if d <= k else k / d
+def huber(d2: NDArray[np.float64], k: float) -> NDArray[np.float64]:
+    """Huber weights of residuals with Mahalanobis² ``d2``."""
+    d = np.sqrt(np.maximum(d2, 0.0))
+    return np.where(d <= k, 1.0, k / np.maximum(d, 1e-12))
 
 
-def manoeuvre_weight(d2: float) -> float:
-    """Information weight of a motion factor whose 4-dof residual is ``d2`` (Mahalanobis²):
+def manoeuvre_weight(d2: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Information weights of motion factors whose 4-dof residuals are ``d2`` (Mahalanobis²):
     the expectation step of a two-component process noise — nominal Q, or a manoeuvre with
     ``MANOEUVRE_SCALE``² × Q with prior probability ``MANOEUVRE_PRIOR``."""
     s2 = MANOEUVRE_SCALE ** 2
-    nominal = (1.0 - MANOEUVRE_PRIOR) * math.exp(-0.5 * d2)
-    manoeuvre = MANOEUVRE_PRIOR / s2 ** 2 * math.exp(-0.5 * d2 / s2)
-    resp = manoeuvre / (nominal + manoeuvre) if nominal + manoeuvre > 0 else 1.0
-    return (1.0 - resp) + resp / s2
+    # log-odds of the manoeuvre component (4 dof: the density scales as s2⁻²)
+    log_odds = (math.log(MANOEUVRE_PRIOR / (1.0 - MANOEUVRE_PRIOR)) - 2.0 * math.log(s2)
+                + 0.5 * d2 * (1.0 - 1.0 / s2))
+    resp = 1.0 / (1.0 + np.exp(-np.clip(log_odds, -50.0, 50.0)))
+    out: NDArray[np.float64] = (1.0 - resp) + resp / s2
+    return out
 
 
-def _chi2(res: Vec, cov: Mat) -> float:
-    try:
-        return float(res @ np.linalg.solve(cov, res))
-    except np.linalg.LinAlgError:
-        return math.inf
+def _chi2(res: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Batched Mahalanobis² of residuals (m, 2) under covariances (m, 2, 2)."""
+    if not len(res):
+        return np.zeros(0)
+    out: NDArray[np.float64] = np.einsum("ki,ki->k", res, np.linalg.solve(cov, res[..., None])[
+        ..., 0])
+    return out
 
 
-def loo_chi2(res: Vec, r: Mat, r_eff: Mat, p_model: Mat, used: bool) -> float:
-    """Leave-one-out test of a 2-dof measurement: the Mahalanobis² of its residual against the
+def loo_chi2(res: NDArray[np.float64], r: NDArray[np.float64], weight: NDArray[np.float64],
+             p_model: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Leave-one-out test of 2-dof measurements: the Mahalanobis² of each residual against the
     solution without it, with its nominal covariance ``r``.
 
-    ``res``: measurement − model; ``r_eff``: the covariance it was solved with (Huber-inflated);
-    ``p_model``: the covariance of the modelled quantity in that solution. A measurement that
-    was not used is already left out. One that alone determines the quantity cannot be checked
-    (0)."""
-    if not used:
-        return _chi2(res, r + p_model)
-    c = r_eff - p_model
-    if float(np.linalg.eigvalsh(0.5 * (c + c.T)).min()) <= 1e-6 * float(np.trace(r_eff)):
-        return 0.0
-    gain = r_eff @ np.linalg.inv(c)
-    res_loo = gain @ res  # residual against the solution without the measurement
-    p_loo = gain @ p_model  # covariance of that solution's prediction
-    return _chi2(res_loo, r + 0.5 * (p_loo + p_loo.T))
+    ``res``: measurement − model (m, 2); ``weight``: the IRLS weight it was solved with (0: not
+    used, so already left out); ``p_model``: the covariance of the modelled quantity in that
+    solution. A measurement that alone determines the quantity cannot be checked (0)."""
+    out = np.zeros(len(res))
+    if not len(res):
+        return out
+    unused = weight <= 0
+    out[unused] = _chi2(res[unused], r[unused] + p_model[unused])
+    used = ~unused
+    if used.any():
+        r_eff = r[used] / weight[used, None, None]
+        c = r_eff - p_model[used]
+        c = 0.5 * (c + np.swapaxes(c, 1, 2))
+        checkable = np.linalg.eigvalsh(c)[:, 0] > 1e-6 * np.trace(r_eff, axis1=1, axis2=2)
+        gain = np.einsum("kij,kjl->kil", r_eff, _inv(np.where(checkable[:, None, None], c,
+                                                              np.eye(2))))
+        res_loo = np.einsum("kij,kj->ki", gain, res[used])  # against the solution without it
+        p_loo = np.einsum("kij,kjl->kil", gain, p_model[used])
+        p_loo = 0.5 * (p_loo + np.swapaxes(p_loo, 1, 2))
+        out[used] = np.where(checkable, _chi2(res_loo, r[used] + p_loo), 0.0)
+    return out
 
 
-def _abs_residual(p: Problem, w: Weights, sol: Solution, i: int) -> tuple[float, float]:
-    """(d² against the nominal covariance, leave-one-out d²) of absolute factor i."""
-    a = p.absolutes[i]
-    res = a.z - sol.x[a.k, :2]
-    used = w.absolute[i] > 0
-    r_eff = a.r / (w.absolute[i] if used else 1.0)
-    return _chi2(res, a.r), loo_chi2(res, a.r, r_eff, sol.cov[a.k, :2, :2], bool(used))
-
-
-def _rel_residual(p: Problem, w: Weights, sol: Solution, i: int) -> tuple[float, float]:
-    o = p.relatives[i]
-    res = o.d - (sol.x[o.k, :2] - sol.x[o.k - 1, :2])
-    c = sol.cross[o.k - 1, :2, :2]
-    p_model = sol.cov[o.k, :2, :2] + sol.cov[o.k - 1, :2, :2] - c - c.T
-    used = w.relative[i] > 0
-    r_eff = o.r / (w.relative[i] if used else 1.0)
-    return _chi2(res, o.r), loo_chi2(res, o.r, r_eff, p_model, bool(used))
-
-
-def _motion_d2(p: Problem, sol: Solution, k: int) -> float:
-    f, q = transition(float(p.dts[k]), p.accel_sigma)
-    return _chi2(sol.x[k + 1] - f @ sol.x[k], q)
+def _residuals(p: Problem, w: Weights, sol: Solution,
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                          NDArray[np.float64]]:
+    """(d², leave-one-out d²) of the absolute factors, then of the odometry factors."""
+    res_a = p.abs_z - sol.x[p.abs_k, :2]
+    loo_a = loo_chi2(res_a, p.abs_r, w.absolute, sol.cov[p.abs_k, :2, :2])
+    k = p.rel_k
+    res_r = p.rel_d - (sol.x[k, :2] - sol.x[k - 1, :2])
+    c = sol.cross[k - 1, :2, :2]
+    p_rel = sol.cov[k, :2, :2] + sol.cov[k - 1, :2, :2] - c - np.swapaxes(c, 1, 2)
+    loo_r = loo_chi2(res_r, p.rel_r, w.relative, p_rel)
+    return _chi2(res_a, p.abs_r), loo_a, _chi2(res_r, p.rel_r), loo_r
 
 
 def _reweight(p: Problem, w: Weights, sol: Solution, hard: bool) -> float:
     """One IRLS update of ``w`` in place: the largest weight change (inf when a measurement was
-    rejected)."""
-    old = (w.absolute.copy(), w.relative.copy(), w.motion.copy())
-    worst: tuple[float, str, int] | None = None
-    for kind, n, residual, rejected in (
-            ("abs", len(p.absolutes), _abs_residual, w.rejected_abs),
-            ("rel", len(p.relatives), _rel_residual, w.rejected_rel)):
-        weights = w.absolute if kind == "abs" else w.relative
-        for i in range(n):
-            d2, loo = residual(p, w, sol, i)
-            if i in rejected:
-                if hard and loo < READMIT_CHI2_2DOF:
-                    rejected.discard(i)
-                    weights[i] = _huber(d2, HUBER_2DOF)
-                continue
-            weights[i] = _huber(d2, HUBER_2DOF)
-            if hard and loo > REJECT_CHI2_2DOF and (worst is None or loo > worst[0]):
-                worst = (loo, kind, i)
-    if worst is not None:
-        (w.rejected_abs if worst[1] == "abs" else w.rejected_rel).add(worst[2])
-        (w.absolute if worst[1] == "abs" else w.relative)[worst[2]] = 0.0
-    for k in range(p.n - 1):
-        w.motion[k] = manoeuvre_weight(_motion_d2(p, sol, k))
-    if worst is not None:
+    rejected or re-admitted)."""
+    old = np.concatenate([w.absolute, w.relative, w.motion])
+    d2_a, loo_a, d2_r, loo_r = _residuals(p, w, sol)
+    decided = False
+    for weights, d2, loo in ((w.absolute, d2_a, loo_a), (w.relative, d2_r, loo_r)):
+        rejected = weights <= 0
+        back = rejected & (loo < READMIT_CHI2_2DOF) if hard else np.zeros_like(rejected)
+        weights[~rejected | back] = huber(d2[~rejected | back], HUBER_2DOF)
+        decided |= bool(back.any())
+    if hard:  # reject the single worst measurement beyond the gate
+        cand = np.concatenate([np.where(w.absolute > 0, loo_a, 0.0),
+                               np.where(w.relative > 0, loo_r, 0.0)])
+        if cand.size and cand.max() > REJECT_CHI2_2DOF:
+            i = int(cand.argmax())
+            if i < len(w.absolute):
+                w.absolute[i] = 0.0
+            else:
+                w.relative[i - len(w.absolute)] = 0.0
+            decided = True
+    if p.n > 1:
+        res_m = sol.x[1:] - np.einsum("kij,kj->ki", p.f, sol.x[:-1])
+        d2_m = np.einsum("ki,ki->k", res_m, np.linalg.solve(p.q, res_m[..., None])[..., 0])
+        w.motion[:] = manoeuvre_weight(d2_m)
+    if decided:
         return math.inf
-    new = (w.absolute, w.relative, w.motion)
-    return max((float(np.abs(a - b).max()) for a, b in zip(old, new, strict=True) if a.size),
-               default=0.0)
+    new = np.concatenate([w.absolute, w.relative, w.motion])
+    return float(np.abs(new - old).max()) if new.size else 0.0
 
 
 def _solve(p: Problem, w: Weights) -> Solution:
@@ -375,9 +381,9 @@ def _solve(p: Problem, w: Weights) -> Solution:
 
 
 def robust_solve(p: Problem) -> tuple[Solution, Weights]:
-    """IRLS: Huber weights to convergence (convex), then hard rejection of the worst
+    """IRLS: Huber and manoeuvre weights to convergence, then hard rejection of the worst
     inconsistent measurement at a time, with re-admission, to a fixed point."""
-    w = Weights(np.ones(len(p.absolutes)), np.ones(len(p.relatives)), np.ones(max(p.n - 1, 0)))
+    w = Weights(np.ones(len(p.abs_k)), np.ones(len(p.rel_k)), np.ones(max(p.n - 1, 0)))
     sol = _solve(p, w)
     hard = False
     for _ in range(MAX_ITERATIONS):
@@ -414,8 +420,8 @@ def build_problem(obs: Sequence[Observation], crs: pyproj.CRS, accel_sigma: floa
     """Factors of time-ordered observations in the local map frame (UTM metres, centred on the
     first position, which is also returned); measurements in true east/north metres (fix and
     odometry covariances, steps) are turned into the map's grid (``ground_to_map``)."""
-    absolutes: list[Absolute] = []
-    relatives: list[Relative] = []
+    absolutes: list[tuple[int, bool, Vec, Mat]] = []
+    relatives: list[tuple[int, Vec, Mat]] = []
     origin: Vec | None = None
     any_fix = any(o.usable for o in obs)
     jac = np.eye(2)
@@ -425,15 +431,15 @@ def build_problem(obs: Sequence[Observation], crs: pyproj.CRS, accel_sigma: floa
             if origin is None:
                 origin = xy
                 jac = ground_to_map(crs, lonlat[0], lonlat[1])
-            absolutes.append(Absolute(k, kind, xy - origin, jac @ r @ jac.T))
+            absolutes.append((k, kind == "fix", xy - origin, jac @ r @ jac.T))
     for k, o in enumerate(obs):
         step = o.odometry
         if step is not None and k > 0 and step.from_frame == obs[k - 1].frame_id:
             cov = np.array(step.cov_m2, np.float64)
             cov = jac @ (0.5 * (cov + cov.T) + np.eye(2) * 1e-4) @ jac.T
-            relatives.append(Relative(k, jac @ np.array([step.d_east_m, step.d_north_m]), cov))
+            relatives.append((k, jac @ np.array([step.d_east_m, step.d_north_m]), cov))
     dts = np.diff(np.array([o.t for o in obs], np.float64))
-    return (Problem(len(obs), dts, tuple(absolutes), tuple(relatives), accel_sigma),
+    return (Problem.build(len(obs), dts, absolutes, relatives, accel_sigma),
             np.zeros(2) if origin is None else origin, jac)
 
 
@@ -458,25 +464,21 @@ def _pair(m: NDArray[np.float64]) -> Cov2:
 
 def _sources(p: Problem, w: Weights) -> list[tuple[Source, bool, bool]]:
     """(source, measured, gated) per state."""
-    fix_used = [False] * p.n
-    fix_gated = [False] * p.n
-    prior_used = [False] * p.n
-    odo_used = [False] * p.n
-    for i, a in enumerate(p.absolutes):
-        used = bool(w.absolute[i] > 0)
-        if a.kind == "fix":
-            fix_used[a.k] |= used
-            fix_gated[a.k] |= not used
-        else:
-            prior_used[a.k] |= used
-    for i, o in enumerate(p.relatives):
-        if w.relative[i] > 0:
-            odo_used[o.k] = odo_used[o.k - 1] = True
+    used_a = w.absolute > 0
+    fix_used = np.zeros(p.n, bool)
+    fix_gated = np.zeros(p.n, bool)
+    prior_used = np.zeros(p.n, bool)
+    odo_used = np.zeros(p.n, bool)
+    fix_used[p.abs_k[p.abs_fix & used_a]] = True
+    fix_gated[p.abs_k[p.abs_fix & ~used_a]] = True
+    prior_used[p.abs_k[~p.abs_fix & used_a]] = True
+    used_r = p.rel_k[w.relative > 0]
+    odo_used[used_r] = odo_used[used_r - 1] = True
     out: list[tuple[Source, bool, bool]] = []
     for k in range(p.n):
         src: Source = ("fix" if fix_used[k] else "odometry" if odo_used[k]
                        else "prior" if prior_used[k] else "predicted")
-        out.append((src, fix_used[k], fix_gated[k] and not fix_used[k]))
+        out.append((src, bool(fix_used[k]), bool(fix_gated[k] and not fix_used[k])))
     return out
 
 
@@ -549,7 +551,7 @@ def predict_prior(observations: Sequence[Observation], t: float, accel_sigma: fl
                   ) -> tuple[float, float, float] | None:
     """(lat, lon, 1-σ m) at time ``t`` from the smoothed past, carried forward by the motion
     model; None when nothing before ``t`` has a position."""
-    past = [o for o in order(observations) if o.t <= t]
+    past = [o for o in order(observations) if o.t <= t][-PREDICT_WINDOW:]
     crs = local_crs(past)
     if crs is None:
         return None
