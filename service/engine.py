@@ -41,6 +41,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -72,6 +73,7 @@ DenseMode = Literal["fallback", "only", "off"]
 DENSE_MODES: tuple[DenseMode, ...] = ("fallback", "only", "off")
 Matrix = NDArray[np.float64]
 CHI2_2DOF_95 = 5.991
+DENSE_MIN_VALID_FRACTION = 0.8  # a dense placement must lie over reference data
 
 
 @dataclass(frozen=True)
@@ -641,6 +643,17 @@ def dense_hypotheses(prior: Prior, reference: Reference, config: EngineConfig) -
     return len(dense_rotations(prior, config))
 
 
+def valid_fraction(valid: NDArray[np.bool_], matrix: Matrix, size: tuple[int, int]) -> float:
+    """Share of the reference pixels under a frame's footprint (``matrix``: frame px → the
+    mask's px) that hold data."""
+    w, h = size
+    corners = _project(matrix, np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64))[0]
+    under = np.zeros(valid.shape, np.uint8)
+    cv2.fillConvexPoly(under, np.round(corners).astype(np.int32), 1)
+    total = int(under.sum())
+    return float((valid & (under > 0)).sum()) / total if total else 0.0
+
+
 def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radius_m: float,
                    config: EngineConfig, progress: Progress | None = None,
                    ) -> DenseEstimate | str:
@@ -679,12 +692,16 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
     if best is None:
         return "dense stage: the frame has no structure to correlate"
     res, prepared = best
+    h, w = prepared.image.shape[:2]
+    covered = valid_fraction(patch.valid, res.matrix, (w, h))
+    if covered < DENSE_MIN_VALID_FRACTION:
+        return (f"dense stage: the best placement lies over reference nodata ({covered:.0%} "
+                "of its footprint has data)")
     f = reference.grid.frame
     ox = round((patch.transform.c - f.west) / f.gsd_m, 6)
     oy = round((f.north - patch.transform.f) / f.gsd_m, 6)
     to_working = np.array([[1.0, 0, ox], [0, 1.0, oy], [0, 0, 1.0]])
     matrix = to_working @ res.matrix
-    h, w = prepared.image.shape[:2]
     reason = plausibility(matrix, (w, h), config, True)
     if reason:
         return f"dense stage: {reason}"

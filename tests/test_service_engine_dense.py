@@ -128,3 +128,19 @@ def test_featureless_frames_are_a_normal_no_match(world: dict[str, Any], kind: s
 def test_frame_gsd_helper_matches_the_prior_used_here() -> None:
     altitude = GSD * 224 / (2 * math.tan(math.radians(HFOV) / 2))
     assert frame_gsd_m(224, altitude, HFOV) == pytest.approx(GSD)
+
+
+def test_a_dense_placement_over_nodata_is_measured_as_such() -> None:
+    """valid_fraction: the share of reference data under a placed footprint (the dense stage
+    refuses placements under DENSE_MIN_VALID_FRACTION)."""
+    from service.engine import DENSE_MIN_VALID_FRACTION, valid_fraction
+
+    valid = np.ones((200, 200), bool)
+    valid[:, 100:] = False  # the right half is a nodata hole
+    shift = np.array([[1.0, 0, 20], [0, 1.0, 50], [0, 0, 1.0]])
+    assert valid_fraction(valid, shift, (60, 40)) == pytest.approx(1.0)
+    half = np.array([[1.0, 0, 70], [0, 1.0, 50], [0, 0, 1.0]])
+    assert valid_fraction(valid, half, (60, 40)) == pytest.approx(0.5, abs=0.05)
+    assert valid_fraction(valid, half, (60, 40)) < DENSE_MIN_VALID_FRACTION
+    inside = np.array([[1.0, 0, 120], [0, 1.0, 50], [0, 0, 1.0]])
+    assert valid_fraction(valid, inside, (60, 40)) == 0.0
