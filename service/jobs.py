@@ -46,7 +46,7 @@ DecodeFn = Callable[[bytes, str], NDArray[Any]]
 """(frame bytes, frame name) → pixels (raises ``InvalidImageError``)."""
 
 PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg")
-MIN_CARRIED_SIGMA_M = 15.0
+MIN_CARRIED_SIGMA_M = 10.0
 MAX_CARRIED_SIGMA_M = 500.0
 DEFAULT_TELEMETRY_SIGMA_M = 60.0
 

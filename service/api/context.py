@@ -27,8 +27,9 @@ from tiles.extract import FeatureExtractor
 log = logging.getLogger(__name__)
 
 SLOT_WAIT_BUDGETS = 2.0
-"""An HTTP request waits at most this many frame budgets for an inference slot: the frame in
-flight ends within its budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
+"""An HTTP request waits at most this many frame budgets for an inference slot per round of
+frames ahead of it (the admission queue bounds how many): each frame in flight ends within its
+budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
 _WAIT_ON: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_wait_on", default=False)
 """Set by ``localize_queued``: this call waits for a slot without a bound."""
 
@@ -46,6 +47,8 @@ class ServiceContext:
     started: float = field(default_factory=time.time)
     _stack: contextlib.ExitStack = field(default_factory=contextlib.ExitStack)
     _slots: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(1))
+    _waiting: int = 0
+    _waiting_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def open(self, extractor: FeatureExtractor | None = None, *, start_jobs: bool = True) -> None:
         """Load the model, open every cache (checked against the model) and the database,
@@ -91,7 +94,8 @@ class ServiceContext:
 
     @property
     def slot_wait_s(self) -> float:
-        """The longest an HTTP request waits for an inference slot."""
+        """The longest an HTTP request waits for an inference slot when no other request is
+        waiting; each round of ``concurrency`` requests waiting ahead adds as much again."""
         return SLOT_WAIT_BUDGETS * self.config.frame_budget_s
 
     def decode(self, data: bytes, name: str) -> NDArray[Any]:
@@ -123,7 +127,18 @@ class ServiceContext:
         t0 = time.perf_counter()
         image, how = decode_image(data, name, max_pixels=self.settings.max_frame_pixels)
         decode_ms = round((time.perf_counter() - t0) * 1000, 2)
-        if not self._slots.acquire(timeout=wait_s):
+        if wait_s is not None:  # one bound per round of frames ahead of this one
+            with self._waiting_lock:
+                ahead = self._waiting
+                self._waiting += 1
+            wait_s *= 1 + ahead // max(self.settings.concurrency, 1)
+        try:
+            got = self._slots.acquire(timeout=wait_s)
+        finally:
+            if wait_s is not None:
+                with self._waiting_lock:
+                    self._waiting -= 1
+        if not got:
             retry = max(math.ceil(self.config.frame_budget_s), 1)
             raise BusyError(f"no inference slot came free within {wait_s:g} s (concurrency "
                             f"{self.settings.concurrency}, a frame's time budget "
