@@ -214,7 +214,8 @@ def test_summary_of_rows() -> None:
     assert s.over_budget == 1 and s.ms_p50 == 100.0
     assert fb.summarize([_row(0)])[0].over_budget is None  # no fix reported a budget
     assert "| sift | f | tracking | 4 | 50 % / 75 % | 1 |" in fb.markdown([s])
-    cold = dataclasses.replace(s, mode="cold", ms_p50=250.0)
+    cold = dataclasses.replace(s, mode="cold", ms_p50=250.0,
+                               ms_mean=2.5 * (s.ms_mean or 0.0))
     goals = fb.goals_markdown([s, cold]).splitlines()
     assert len(goals) == 3  # one line per (method, flight)
     assert goals[2].startswith("| sift | f | 7.0 m (≤ 10 in gap) ✓ | ✗ | 2.50× ✓ | ✗ |")

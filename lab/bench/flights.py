@@ -23,7 +23,7 @@ footprints (the frames themselves come from the original imagery).
 Reported: share of frames placed; fix and smoothed-track error (median, p95, max, m); the
 smoothed error inside the gap; NEES of the smoothed track (mean of eᵀP⁻¹e with P the point's
 ``position_cov_m2``; 2 when honest, with the χ²(2N)/N 95 % band) and the share beyond 3σ
-(eᵀP⁻¹e > 11.83); p50 ms per frame (in brackets: the engine alone); frames over their time
+(eᵀP⁻¹e > 11.83); p50 and mean ms per frame (in brackets: the engine alone); frames over their time
 budget (where fixes report one); then the issue's goals, ✓ or ✗.
 """
 
@@ -161,6 +161,7 @@ class RunSummary:
     nees_band: tuple[float, float] | None
     beyond_3sigma_share: float | None
     ms_p50: float | None
+    ms_mean: float | None  # the flight's time per frame (total / frames)
     engine_ms_p50: float | None
     over_budget: int | None
 
@@ -383,6 +384,7 @@ def summarize_run(rows: Sequence[FrameRow]) -> RunSummary:
         (sum(v > CHI2_2DOF_3SIGMA for v in nees_values) / len(nees_values)
          if nees_values else None),
         statistics.median(ms) if ms else None,
+        statistics.mean(ms) if ms else None,
         statistics.median(engine_ms) if engine_ms else None,
         sum((r.spent_s or 0) > (r.budget_s or 0) for r in budgeted) if budgeted else None)
 
@@ -481,7 +483,7 @@ def markdown(summary: Sequence[RunSummary]) -> str:
     """The table: one line per (method, flight, run)."""
     lines = ["| method | flight | run | frames | placed / on track | wrong > 20 m | fix error m "
              "(med / p95 / max) | smoothed error m (med / p95 / max) | smoothed in gap max | "
-             "NEES (95 % band) | > 3σ | ms/frame p50 (engine) | over budget |",
+             "NEES (95 % band) | > 3σ | ms/frame p50 / mean (engine p50) | over budget |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         band = "" if s.nees_band is None else f" ({s.nees_band[0]:.2f}–{s.nees_band[1]:.2f})"
@@ -492,7 +494,8 @@ def markdown(summary: Sequence[RunSummary]) -> str:
             f"{'—' if s.gap_track_error_m is None else _num(s.gap_track_error_m.max)} | "
             f"{_num(s.nees_mean, '.2f')}{band} | "
             f"{'—' if s.beyond_3sigma_share is None else f'{100 * s.beyond_3sigma_share:.0f} %'}"
-            f" | {_num(s.ms_p50, '.0f')} ({_num(s.engine_ms_p50, '.0f')}) | "
+            f" | {_num(s.ms_p50, '.0f')} / {_num(s.ms_mean, '.0f')} "
+            f"({_num(s.engine_ms_p50, '.0f')}) | "
             f"{'n/a' if s.over_budget is None else s.over_budget} |")
     return "\n".join(lines)
 
@@ -502,8 +505,8 @@ def goals_markdown(summary: Sequence[RunSummary]) -> str:
     smoothed max ≤ 3 m (≤ 10 m inside a gap), NEES in its band, ≥ 2× faster, no frame over
     its budget."""
     runs = {(s.method, s.flight, s.mode): s for s in summary}
-    lines = ["| method | flight | smoothed max (goal) | NEES in band | speed-up cold/tracking "
-             "(goal 2×) | no frame over budget |", "|---|---|---|---|---|---|"]
+    lines = ["| method | flight | smoothed max (goal) | NEES in band | speed-up cold/tracking, "
+             "mean ms per frame (goal 2×) | no frame over budget |", "|---|---|---|---|---|---|"]
     for (method, flight, mode), s in runs.items():
         if mode != "tracking":
             continue
@@ -513,8 +516,8 @@ def goals_markdown(summary: Sequence[RunSummary]) -> str:
         band = s.nees_band
         nees_ok = (s.nees_mean is not None and band is not None
                    and band[0] <= s.nees_mean <= band[1])
-        speedup = (None if cold is None or not cold.ms_p50 or not s.ms_p50
-                   else cold.ms_p50 / s.ms_p50)
+        speedup = (None if cold is None or not cold.ms_mean or not s.ms_mean
+                   else cold.ms_mean / s.ms_mean)  # a flight's time per frame
         budget = "n/a" if s.over_budget is None else _mark(s.over_budget == 0)
         lines.append(
             f"| {method} | {flight} | {_num(None if err is None else err.max)} m "
