@@ -95,16 +95,18 @@ FLIGHTS: dict[str, FlightPlan] = {p.name: p for p in (
     # 15 m/s every 0.5 s: 90 m north-east, a 90° left turn at 9 °/s (10 s, radius 95 m), 90 m
     FlightPlan("turn90-15mps-0.5s", "stgl", 15.0, 0.5, (-300.0, -400.0), 45.0,
                (Leg(6.0), Leg(10.0, -9.0), Leg(6.0)), STGL_CAM, seed=3),
-    # 15 m/s every 1 s, 600 m east; frames 15–24 over a nodata hole in the reference
-    FlightPlan("gap-15mps-1s", "stgl", 15.0, 1.0, (-450.0, -150.0), 90.0, (Leg(40.0),),
-               STGL_CAM, gap=(15, 10), seed=4),
+    # 15 m/s every 1 s: 180 m east, a 90° right turn at 9 °/s (10 s, radius 95 m), 270 m
+    # south; frames 10–19, through the turn, over a nodata hole in the reference
+    FlightPlan("gap-turn-15mps-1s", "stgl", 15.0, 1.0, (-450.0, -150.0), 90.0,
+               (Leg(12.0), Leg(10.0, 9.0), Leg(18.0)), STGL_CAM, gap=(10, 10), seed=4),
     # more (not in the default set): a slow U-turn, a fast straight line on the COG
     FlightPlan("uturn-5mps-1s", "cogeo", 5.0, 1.0, (-110.0, 60.0), 90.0,
                (Leg(24.0), Leg(12.0, 15.0), Leg(24.0)), COGEO_CAM, seed=5),
     FlightPlan("straight-15mps-0.5s", "cogeo", 15.0, 0.5, (-150.0, -130.0), 45.0,
                (Leg(20.0),), COGEO_CAM, seed=6),
 )}
-DEFAULT_FLIGHTS = ("turn90-5mps-2s", "uturn-25mps-1s", "turn90-15mps-0.5s", "gap-15mps-1s")
+DEFAULT_FLIGHTS = ("turn90-5mps-2s", "uturn-25mps-1s", "turn90-15mps-0.5s",
+                   "gap-turn-15mps-1s")
 
 
 @dataclass(frozen=True)
