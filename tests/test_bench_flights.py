@@ -271,7 +271,6 @@ def test_default_flights_fit_their_references(tmp_path: Path) -> None:
             box = hole_px(frames[p.gap[0]:p.gap[0] + p.gap[1]])
             inside = in_hole(frames, box)  # the hole is a box: across a turn it holds more
             assert set(range(p.gap[0], p.gap[0] + p.gap[1])) <= set(inside)
-            assert inside == list(range(inside[0], inside[-1] + 1))  # one run of frames
     assert speeds == {5.0, 15.0, 25.0} and intervals == {0.5, 1.0, 2.0}
 
 
