@@ -187,13 +187,6 @@ def test_nir_flight_against_visible_reference(tmp_path: Path, model: str,
     assert np.median(speed) == pytest.approx(np.hypot(22, 18) / 2.0, rel=0.25)
 
 
-STGL_FIX_XFAIL = ("night thermal, frame by frame: the dense stage (llfe-fast-fr 9b90feda…, CFOG "
-                  "maps) places 4 of 8 frames within 10 m (fix errors 182, 17.6, 4.4, 4.8, 6.8, "
-                  "14.3, 14.9, 2.3 m), all low_confidence — the per-frame goal of the dense "
-                  "stage (most frames within 10 m) is not met; the flight's track is (see "
-                  "test_stgl_thermal_flight_track_against_satellite)")
-
-
 @pytest.fixture(scope="module")
 def stgl_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The STGL night-thermal flight, uploaded once as one batch: 8 frames of the real FLIR
@@ -246,6 +239,11 @@ def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any]
     assert all("d_east_m" in s for s in steps), steps
 
 
-@pytest.mark.xfail(strict=True, reason=STGL_FIX_XFAIL)
 def test_stgl_thermal_fixes_frame_by_frame(stgl_flight: dict[str, Any]) -> None:
-    assert statistics.median(stgl_flight["fix_err"]) < 10.0, stgl_flight["fix_err"]
+    """The dense stage frame by frame, searching where the track predicts: most frames within
+    10 m (measured: 5 of 8; 182, 17.6, 4.4, 4.8, 6.8, 14.1, 9.0, 1.6 m), every one
+    ``low_confidence`` (no single-frame rule is trusted with ``ok`` on thermal)."""
+    errors = stgl_flight["fix_err"]
+    assert set(stgl_flight["statuses"]) == {"low_confidence"}
+    assert statistics.median(errors) < 10.0, errors
+    assert sum(e < 10.0 for e in errors) > len(errors) / 2, errors
