@@ -84,6 +84,11 @@ class Prior:
     ``heading_deg`` is trusted: only that rotation is tried. ``heading_hint_deg`` (e.g. the
     heading of the flight's previous fix) is only a first guess: tried first, then the usual
     hypotheses, nearest to it first.
+
+    ``predicted_px`` (with ``predicted_reference``): where the flight's track puts the frame,
+    a 3×3 homography from the frame's pixels to that reference's working-frame pixels (the
+    previous frame's fix composed with the frame-to-frame motion). The frame is then matched
+    once, warped by it, before any hypothesis search (``track_estimate``).
     """
 
     lat: float
@@ -93,6 +98,8 @@ class Prior:
     heading_deg: float | None = None
     hfov_deg: float | None = None
     heading_hint_deg: float | None = None
+    predicted_px: tuple[tuple[float, ...], ...] | None = None
+    predicted_reference: str | None = None
 
 
 @dataclass(frozen=True)
@@ -839,6 +846,43 @@ def _reference_union(ref: Reference, prior: Prior, radius_m: float, keys: list[T
     return feats
 
 
+def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: FeatureExtractor,
+                   config: EngineConfig, progress: Progress, diag: dict[str, Any],
+                   timings: dict[str, float]) -> Best | None:
+    """The frame matched once, warped onto the reference by the track's prediction
+    (``prior.predicted_px``); the estimate when it verifies, else None (the search runs)."""
+    found = next(((ref, radius, keys) for ref, radius, keys in near
+                  if ref.name == prior.predicted_reference), None)
+    if prior.predicted_px is None or found is None or not progress.allows("hypotheses"):
+        return None
+    ref, radius, keys = found
+    progress.total += 1
+    progress.tried += 1
+    h_px = np.array(prior.predicted_px, np.float64)
+    w, h = image.shape[1], image.shape[0]
+    scale = local_scale(h_px, w / 2, h / 2)
+    centre = h_px @ np.array([w / 2, h / 2, 1.0])
+    up = h_px @ np.array([w / 2, h / 2 - 1.0, 1.0])
+    heading = math.degrees(math.atan2(up[0] / up[2] - centre[0] / centre[2],
+                                      centre[1] / centre[2] - up[1] / up[2])) % 360.0
+    t = time.perf_counter()
+    ref_feats = _reference_union(ref, prior, radius, keys, diag)
+    t = _lap(timings, "load_tiles", t)
+    unscaled = dataclasses.replace(prior, altitude_m=None, hfov_deg=None)
+    prepared = prepare_frame(image, unscaled, ref.gsd_m, heading, config.max_prepared_side_px,
+                             scale)
+    first = Estimate(ref.name, heading, h_px @ np.linalg.inv(prepared.from_original),
+                     np.zeros((0, 2)), np.zeros((0, 2)), 0, 0)
+    est, refined = refine_estimate(extractor, prepared, first, ref_feats, config, True)
+    _lap(timings, "track", t)
+    diag["tracked"] = {"accepted": refined["accepted"], "inliers": est.inliers,
+                       "heading_deg": round(heading, 2), "scale": round(scale, 4),
+                       **({"reason": refined["reason"]} if "reason" in refined else {})}
+    if not refined["accepted"] or est.inliers < config.min_inliers:
+        return None
+    return est, prepared, ref, ref_feats
+
+
 def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: FeatureExtractor,
                     config: EngineConfig, progress: Progress, diag: dict[str, Any],
                     timings: dict[str, float]) -> Search:
@@ -904,7 +948,13 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
                         diagnostics={"references": [r.name for r in references]}))
     diag: dict[str, Any] = {}
     search = Search(None, (), "")
-    if config.dense != "only":
+    tracked = None
+    if config.dense != "only" and config.refine_passes > 0:
+        tracked = track_estimate(image, prior, near, extractor, config, progress, diag,
+                                 timings)
+    if tracked is not None:
+        search = Search(tracked, (), "")
+    elif config.dense != "only":
         search = keypoint_search(image, prior, near, extractor, config, progress, diag,
                                  timings)
     diag["hypotheses"] = list(search.tried)
@@ -913,7 +963,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         return done(_without_keypoints(image, prior, near, config, progress, search, diag,
                                        timings))
     est, prepared, ref, ref_feats = search.best
-    if config.refine_passes > 0 and progress.allows("refinement"):
+    if tracked is None and config.refine_passes > 0 and progress.allows("refinement"):
         t = time.perf_counter()
         expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
         est, diag["refinement"] = refine_estimate(extractor, prepared, est, ref_feats, config,

@@ -14,6 +14,7 @@ error while stopping does not fail the job.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import queue
@@ -29,10 +30,9 @@ from service.errors import InvalidImageError, StoreError
 from service.odometry import (
     DEFAULT_ODOMETRY,
     SequenceFrame,
-    frame_geometry,
-    grey,
     odometry_step,
     predicted_heading,
+    predicted_homography,
 )
 from service.store import PendingFrame, Store
 from service.trajectory import Observation, Step, observations, predict_prior
@@ -194,19 +194,19 @@ class JobRunner:
                 return
             history = observations(self.store.recent_fixes(flight, frame.t))
             image, record = self._step(frame, previous)
-            hint = None
+            hint, predicted = None, None
             if previous is not None and record is not None and "d_east_m" in record:
                 history.append(Observation(frame.frame_id, frame.t, "pending", odometry=Step(
                     previous.frame_id, record["d_east_m"], record["d_north_m"],
                     _cov2(record["cov_m2"]))))
                 hint = predicted_heading(previous, record)
-            fix = self._one(frame, defaults, history, hint)
+                predicted = predicted_homography(previous, record)
+            fix = self._one(frame, defaults, history, hint, predicted)
             if record is not None:
                 fix["odometry"] = record
             if image is not None:
                 telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
-                previous = SequenceFrame(frame.frame_id, grey(image),
-                                         frame_geometry(fix, telemetry, int(image.shape[1])))
+                previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry)
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
@@ -228,9 +228,14 @@ class JobRunner:
         return image, odometry_step(previous, image, self.odometry)
 
     def _one(self, frame: PendingFrame, defaults: dict[str, Any], history: list[Observation],
-             hint: float | None = None) -> dict[str, Any]:
+             hint: float | None = None,
+             predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
+             ) -> dict[str, Any]:
         prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
                                       heading_hint_deg=hint)
+        if prior is not None and predicted is not None:
+            prior = dataclasses.replace(prior, predicted_reference=predicted[0],
+                                        predicted_px=predicted[1])
         extra: dict[str, Any] = {"frame_id": frame.frame_id, "t": frame.t,
                                  "prior_source": source}
         own = frame.prior or {}

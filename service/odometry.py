@@ -42,11 +42,22 @@ class Geometry:
 
 @dataclass(frozen=True)
 class SequenceFrame:
-    """What the odometry keeps of a flight's latest frame: its pixels (grey) and geometry."""
+    """What the odometry keeps of a flight's latest frame: its pixels (grey), geometry, and
+    its verified fix's homography (frame px → ``reference`` working px), when it has one."""
 
     frame_id: str
     image: NDArray[Any]
     geometry: Geometry | None
+    homography_px: NDArray[np.float64] | None = None
+    reference: str | None = None
+
+    @classmethod
+    def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
+           telemetry: dict[str, Any]) -> SequenceFrame:
+        """The frame with what its fix and telemetry say about it."""
+        h_px = fix.get("homography_px") if fix.get("status") == "ok" else None
+        return cls(frame_id, grey(image), frame_geometry(fix, telemetry, int(image.shape[1])),
+                   None if h_px is None else np.array(h_px, np.float64), fix.get("reference"))
 
 
 def grey(image: NDArray[Any]) -> NDArray[Any]:
@@ -94,7 +105,8 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
     record["ms"] = round((time.perf_counter() - t0) * 1000, 1)
     if isinstance(motion, str):
         return {**record, "reason": motion}
-    record.update(shift_px=[round(float(v), 3) for v in motion.shift_px],
+    record.update(matrix=[[float(v) for v in row] for row in motion.matrix],
+                  shift_px=[round(float(v), 3) for v in motion.shift_px],
                   rotation_deg=round(motion.rotation_deg, 3), scale=round(motion.scale, 5),
                   inliers=motion.inliers, rmse_px=round(motion.rmse_px, 3))
     geo = previous.geometry
@@ -108,6 +120,17 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
     return {**record, "d_east_m": round(step.d_east_m, 4), "d_north_m": round(step.d_north_m, 4),
             "cov_m2": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
             "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}
+
+
+def predicted_homography(previous: SequenceFrame, record: dict[str, Any],
+                         ) -> tuple[str, tuple[tuple[float, ...], ...]] | None:
+    """(reference, frame px → its working px) of the new frame: the previous frame's verified
+    homography composed with the measured frame-to-frame motion; None without either."""
+    if previous.homography_px is None or previous.reference is None or "matrix" not in record:
+        return None
+    h = previous.homography_px @ np.array(record["matrix"], np.float64)
+    h = h / h[2, 2]
+    return previous.reference, tuple(tuple(float(v) for v in row) for row in h)
 
 
 def predicted_heading(previous: SequenceFrame, record: dict[str, Any]) -> float | None:

@@ -379,3 +379,41 @@ def test_settings_set_the_homography_refit(monkeypatch: pytest.MonkeyPatch) -> N
 def test_reference_gsd(world: dict[str, Any]) -> None:
     assert world["ref"].gsd_m == pytest.approx(GSD)
     assert isinstance(Path(world["store"].cache_dir), Path)
+
+
+def test_a_predicted_homography_is_matched_once_and_a_wrong_one_falls_back(
+        world: dict[str, Any]) -> None:
+    """The track's prediction (frame px → working px): one warp-and-match replaces the
+    hypothesis search; a prediction that does not verify costs that one try, not the fix."""
+    store = world["store"]
+    col, row = 600, 400
+    frame = np.ascontiguousarray(np.rot90(world["pixels"][row - 150:row + 150,
+                                                          col - 150:col + 150], k=1))
+    lat, lon = truth(store, col, row)
+    # the frame's top edge faces east: frame (x, y) → working (col − 150 + y·…): exact, then
+    # off by 6 px and 3°, as a prediction from the previous fix and the odometry would be
+    exact = np.array([[0.0, -1.0, col + 150], [1.0, 0.0, row - 150], [0, 0, 1]])
+    turn = np.radians(3.0)
+    off = np.array([[np.cos(turn), -np.sin(turn), 6.0], [np.sin(turn), np.cos(turn), -4.0],
+                    [0, 0, 1]]) @ exact
+    for predicted in (exact, off):
+        prior = Prior(lat, lon, 10.0, predicted_px=tuple(map(tuple, predicted)),
+                      predicted_reference="synthetic")
+        fix = localize(frame, prior, [world["ref"]], world["extractor"])
+        assert fix.status == "ok", fix.reason
+        assert fix.diagnostics["tracked"]["accepted"] is True
+        assert fix.diagnostics["hypotheses"] == []  # no search
+        assert fix.heading_deg == pytest.approx(90.0, abs=1.0)
+        assert haversine_m(lat, lon, fix.lat or 0.0, fix.lon or 0.0) < 0.5
+        assert "extract" not in fix.timings_ms and "track" in fix.timings_ms
+    far = np.array([[1.0, 0, 300.0], [0, 1.0, 0.0], [0, 0, 1]]) @ exact  # 150 m east, wrong
+    prior = Prior(lat, lon, 40.0, predicted_px=tuple(map(tuple, far)),
+                  predicted_reference="synthetic")
+    fix = localize(frame, prior, [world["ref"]], world["extractor"])
+    assert fix.status == "ok" and fix.diagnostics["tracked"]["accepted"] is False
+    assert len(fix.diagnostics["hypotheses"]) >= 1
+    assert haversine_m(lat, lon, fix.lat or 0.0, fix.lon or 0.0) < 0.5
+    other = Prior(lat, lon, 40.0, predicted_px=tuple(map(tuple, exact)),
+                  predicted_reference="not-loaded")
+    assert "tracked" not in localize(frame, other, [world["ref"]],
+                                     world["extractor"]).diagnostics
