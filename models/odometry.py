@@ -115,6 +115,41 @@ def gsd_from_range(width_px: int, range_m: float, hfov_deg: float) -> float:
     return 2.0 * range_m * math.tan(math.radians(hfov_deg) / 2.0) / width_px
 
 
+@dataclass(frozen=True)
+class Stretch:
+    """A linear radiometric stretch: ``low`` → 0, ``high`` → 1 (clipped)."""
+
+    low: float
+    high: float
+
+    def apply(self, x: NDArray[np.generic]) -> NDArray[np.float32]:
+        """(H, W) any dtype → float32 in [0, 1]; non-finite pixels become 0."""
+        f = np.asarray(x, np.float32)
+        span = self.high - self.low if self.high > self.low else 1.0
+        f = np.nan_to_num(f, nan=self.low, posinf=self.low, neginf=self.low)
+        return np.clip((f - self.low) / span, 0, 1).astype(np.float32)
+
+    def covers(self, other: Stretch, tolerance: float = 0.25) -> bool:
+        """``other``'s range lies within this one widened by ``tolerance`` of its span: frames
+        stretched either way see (nearly) the same greys."""
+        margin = tolerance * max(self.high - self.low, 1e-6)
+        return self.low - margin <= other.low and other.high <= self.high + margin
+
+
+def stretch_of(*frames: NDArray[np.generic], percentiles: tuple[float, float] = (1.0, 99.0),
+               ) -> Stretch:
+    """The stretch between the ``percentiles`` of the finite pixels of all ``frames``
+    together, so that one temperature maps to one grey in each of them."""
+    parts = [np.asarray(f, np.float32).ravel() for f in frames]
+    values = np.concatenate([v[np.isfinite(v)] for v in parts])
+    if values.size > _SAMPLE:
+        values = values[:: values.size // _SAMPLE]
+    if values.size == 0:
+        return Stretch(0.0, 1.0)
+    low, high = np.percentile(values, percentiles)
+    return Stretch(float(low), float(high))
+
+
 def joint_stretch(a: NDArray[np.generic], b: NDArray[np.generic],
                   percentiles: tuple[float, float] = (1.0, 99.0),
                   ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
@@ -126,19 +161,46 @@ def joint_stretch(a: NDArray[np.generic], b: NDArray[np.generic],
     Non-finite pixels become 0; a constant pair maps to zeros.
     """
     fa, fb = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    values = np.concatenate([fa[np.isfinite(fa)], fb[np.isfinite(fb)]])
-    if values.size > _SAMPLE:
-        values = values[:: values.size // _SAMPLE]
-    if values.size == 0:
+    if not (np.isfinite(fa).any() or np.isfinite(fb).any()):
         return np.zeros_like(fa), np.zeros_like(fb)
-    low, high = np.percentile(values, percentiles)
-    span = float(high - low) if high > low else 1.0
+    stretch = stretch_of(fa, fb, percentiles=percentiles)
+    return stretch.apply(fa), stretch.apply(fb)
 
-    def stretch(x: NDArray[np.float32]) -> NDArray[np.float32]:
-        out = np.clip((np.nan_to_num(x, nan=low, posinf=low, neginf=low) - low) / span, 0, 1)
-        return out.astype(np.float32)
 
-    return stretch(fa), stretch(fb)
+@dataclass(frozen=True)
+class FrameFeatures:
+    """A frame's odometry features under ``stretch`` (kept for the next pair of a sequence)."""
+
+    features: Features
+    stretch: Stretch
+    shape: tuple[int, int]
+
+
+def frame_features(frame: NDArray[np.generic], stretch: Stretch,
+                   config: OdometryConfig = OdometryConfig(), *,
+                   model: DenseModel | None = None) -> FrameFeatures:
+    """Features of one (H, W) frame under ``stretch`` (``ImageInputError`` when unusable)."""
+    arr = np.asarray(frame)
+    _check_frame(arr, "frame")
+    return FrameFeatures(_features(stretch.apply(arr), config, model), stretch,
+                         (int(arr.shape[0]), int(arr.shape[1])))
+
+
+def motion_between(fa: FrameFeatures, fb: FrameFeatures,
+                   config: OdometryConfig = OdometryConfig()) -> FrameMotion | str:
+    """Motion of frame b relative to frame a from their features (taken under one stretch),
+    or the reason the pair does not verify."""
+    a, b = fa.features, fb.features
+    if min(len(a), len(b)) < config.homography.min_inliers:
+        return f"featureless: {len(a)} and {len(b)} keypoints"
+    matches = match_features(b, a, MatchConfig(ratio=config.ratio))
+    pb = b.xy[matches.index0].astype(np.float64)
+    pa = a.xy[matches.index1].astype(np.float64)
+    found = estimate_homography(pb, pa, config.homography)
+    if found.matrix is None:
+        return found.reason
+    return _motion(found.matrix, pb[found.inliers], pa[found.inliers], fb.shape, fa.shape,
+                   config)
 
 
 def _resized(image01: NDArray[np.float32], scale: float) -> NDArray[np.float32]:
@@ -263,18 +325,10 @@ def frame_motion(a: NDArray[np.generic], b: NDArray[np.generic],
     arr_a, arr_b = np.asarray(a), np.asarray(b)
     _check_frame(arr_a, "a")
     _check_frame(arr_b, "b")
-    a01, b01 = joint_stretch(arr_a, arr_b, config.percentiles)
-    fa, fb = _features(a01, config, model), _features(b01, config, model)
-    if min(len(fa), len(fb)) < config.homography.min_inliers:
-        return f"featureless: {len(fa)} and {len(fb)} keypoints"
-    matches = match_features(fb, fa, MatchConfig(ratio=config.ratio))
-    pb = fb.xy[matches.index0].astype(np.float64)
-    pa = fa.xy[matches.index1].astype(np.float64)
-    found = estimate_homography(pb, pa, config.homography)
-    if found.matrix is None:
-        return found.reason
-    return _motion(found.matrix, pb[found.inliers], pa[found.inliers], arr_b.shape, arr_a.shape,
-                   config)
+    stretch = stretch_of(arr_a, arr_b, percentiles=config.percentiles)
+    fa = frame_features(arr_a, stretch, config, model=model)
+    fb = frame_features(arr_b, stretch, config, model=model)
+    return motion_between(fa, fb, config)
 
 
 def _motion(matrix: NDArray[np.float64], pb: NDArray[np.float64], pa: NDArray[np.float64],

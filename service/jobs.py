@@ -24,7 +24,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
-from models.odometry import OdometryConfig
+from models.odometry import FrameFeatures, OdometryConfig
 from service.engine import Prior
 from service.errors import InvalidImageError, StoreError
 from service.odometry import (
@@ -193,7 +193,7 @@ class JobRunner:
                 log.info("job %s paused at frame %s (shutdown)", job_id, frame.frame_id)
                 return
             history = observations(self.store.recent_fixes(flight, frame.t))
-            image, record = self._step(frame, previous)
+            image, record, features = self._step(frame, previous)
             hint, predicted = None, None
             if previous is not None and record is not None and "d_east_m" in record:
                 history.append(Observation(frame.frame_id, frame.t, "pending", odometry=Step(
@@ -206,7 +206,7 @@ class JobRunner:
                 fix["odometry"] = record
             if image is not None:
                 telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
-                previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry)
+                previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features)
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
@@ -214,18 +214,19 @@ class JobRunner:
         log.info("job %s done (%d frames)", job_id, job["total"])
 
     def _step(self, frame: PendingFrame, previous: SequenceFrame | None,
-              ) -> tuple[NDArray[Any] | None, dict[str, Any] | None]:
-        """(the frame's pixels, the odometry record from ``previous``); Nones when odometry is
-        off or the frame does not decode."""
+              ) -> tuple[NDArray[Any] | None, dict[str, Any] | None, FrameFeatures | None]:
+        """(the frame's pixels, the odometry record from ``previous``, the frame's odometry
+        features); Nones when odometry is off or the frame does not decode."""
         if self.decode is None or self.odometry is None:
-            return None, None
+            return None, None, None
         try:
             image = self.decode(frame.data, frame.frame_id)
         except InvalidImageError:
-            return None, None
+            return None, None, None
         if previous is None:
-            return image, None
-        return image, odometry_step(previous, image, self.odometry)
+            return image, None, None
+        record, features = odometry_step(previous, image, self.odometry)
+        return image, record, features
 
     def _one(self, frame: PendingFrame, defaults: dict[str, Any], history: list[Observation],
              hint: float | None = None,

@@ -19,7 +19,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ImageInputError
-from models.odometry import OdometryConfig, frame_motion, ground_displacement, gsd_from_range
+from models.odometry import (
+    FrameFeatures,
+    FrameMotion,
+    OdometryConfig,
+    frame_features,
+    ground_displacement,
+    gsd_from_range,
+    motion_between,
+    stretch_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -50,14 +59,16 @@ class SequenceFrame:
     geometry: Geometry | None
     homography_px: NDArray[np.float64] | None = None
     reference: str | None = None
+    features: FrameFeatures | None = None  # from the last pair, reused while its stretch fits
 
     @classmethod
     def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
-           telemetry: dict[str, Any]) -> SequenceFrame:
+           telemetry: dict[str, Any], features: FrameFeatures | None = None) -> SequenceFrame:
         """The frame with what its fix and telemetry say about it."""
         h_px = fix.get("homography_px") if fix.get("status") == "ok" else None
         return cls(frame_id, grey(image), frame_geometry(fix, telemetry, int(image.shape[1])),
-                   None if h_px is None else np.array(h_px, np.float64), fix.get("reference"))
+                   None if h_px is None else np.array(h_px, np.float64), fix.get("reference"),
+                   features)
 
 
 def grey(image: NDArray[Any]) -> NDArray[Any]:
@@ -93,18 +104,32 @@ def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None,
 
 
 def odometry_step(previous: SequenceFrame, image: NDArray[Any],
-                  config: OdometryConfig = DEFAULT_ODOMETRY) -> dict[str, Any]:
-    """The odometry record of ``image`` relative to ``previous``: the step in metres with its
-    covariance, or a ``reason`` when the pair does not verify or has no metric geometry."""
+                  config: OdometryConfig = DEFAULT_ODOMETRY,
+                  ) -> tuple[dict[str, Any], FrameFeatures | None]:
+    """The odometry record of ``image`` relative to ``previous`` (the step in metres with its
+    covariance, or a ``reason`` when the pair does not verify or has no metric geometry), and
+    the new frame's features for the next pair.
+
+    Both frames are stretched alike (one temperature, one grey). The previous frame's features
+    are reused while its stretch covers the new frame's range; otherwise the pair gets a joint
+    stretch and both are extracted again."""
     t0 = time.perf_counter()
     record: dict[str, Any] = {"from_frame": previous.frame_id}
+    new: FrameFeatures | None = None
     try:
-        motion = frame_motion(previous.image, grey(image), config)
+        b = grey(image)
+        own = stretch_of(b, percentiles=config.percentiles)
+        fa = previous.features
+        if fa is None or not fa.stretch.covers(own):
+            joint = stretch_of(previous.image, b, percentiles=config.percentiles)
+            fa = frame_features(previous.image, joint, config)
+        new = frame_features(b, fa.stretch, config)
+        motion: FrameMotion | str = motion_between(fa, new, config)
     except ImageInputError as exc:
         motion = str(exc)
     record["ms"] = round((time.perf_counter() - t0) * 1000, 1)
     if isinstance(motion, str):
-        return {**record, "reason": motion}
+        return {**record, "reason": motion}, new
     record.update(matrix=[[float(v) for v in row] for row in motion.matrix],
                   shift_px=[round(float(v), 3) for v in motion.shift_px],
                   rotation_deg=round(motion.rotation_deg, 3), scale=round(motion.scale, 5),
@@ -112,14 +137,14 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
     geo = previous.geometry
     if geo is None:
         return {**record, "reason": "no heading and scale for the previous frame (no fix, "
-                                    "no heading_deg/altitude_m/hfov_deg telemetry)"}
+                                    "no heading_deg/altitude_m/hfov_deg telemetry)"}, new
     step = ground_displacement(motion, geo.heading_deg, geo.gsd_m,
                                heading_sigma_deg=geo.heading_sigma_deg,
                                gsd_rel_sigma=geo.gsd_rel_sigma)
     cov = np.asarray(step.cov_m2, np.float64)
     return {**record, "d_east_m": round(step.d_east_m, 4), "d_north_m": round(step.d_north_m, 4),
             "cov_m2": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
-            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}
+            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}, new
 
 
 def predicted_homography(previous: SequenceFrame, record: dict[str, Any],

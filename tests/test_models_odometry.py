@@ -16,10 +16,14 @@ from models.homography import corner_to_index
 from models.odometry import (
     FrameMotion,
     OdometryConfig,
+    Stretch,
+    frame_features,
     frame_motion,
     ground_displacement,
     gsd_from_range,
     joint_stretch,
+    motion_between,
+    stretch_of,
 )
 
 SIZE = (640, 512)  # frame width, height
@@ -199,3 +203,19 @@ def test_h20t_consecutive_frames(shared_data: Path) -> None:
             math.cos(lat0)
         north = (float(rows[i + 1]["GpsLatitude"]) - float(rows[i]["GpsLatitude"])) * k
         assert math.hypot(g.d_east_m - east, g.d_north_m - north) < 1.0
+
+
+def test_a_sequence_reuses_features_under_one_stretch(texture: NDArray[np.float32]) -> None:
+    """Three raw 16-bit frames: the first pair's joint stretch covers the third frame, so the
+    middle frame's features serve both pairs and the steps are those of frame_motion."""
+    raw = [(1000 + 3000 * render(texture, (700 + 10 * k, 700 - 30 * k))).astype(np.uint16)
+           for k in range(3)]
+    s01 = stretch_of(raw[0], raw[1])
+    assert s01.covers(stretch_of(raw[2]))
+    assert not Stretch(0.0, 100.0).covers(Stretch(-40.0, 100.0))
+    f0, f1 = frame_features(raw[0], s01), frame_features(raw[1], s01)
+    f2 = frame_features(raw[2], f1.stretch)
+    for fa, fb, (a, b) in ((f0, f1, raw[:2]), (f1, f2, raw[1:])):
+        step = ok(motion_between(fa, fb))
+        np.testing.assert_allclose(step.shift_px, [10.0, -30.0], atol=0.3)
+        np.testing.assert_allclose(step.shift_px, ok(frame_motion(a, b)).shift_px, atol=0.3)

@@ -33,9 +33,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.realdata]
 SEQUENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "uav_thermal" / \
     "h20t_leipzig"
 HFOV_DEG = math.degrees(2 * math.atan(640 * 12e-3 / 2 / 13.5))  # 13.5 mm lens, 12 µm pitch
-DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 13.8 % at most "
-               "(frame 8, after the laser range hit a gap in the canopy twice), 6.1 % at the "
-               "end (8.3 m after 135.6 m); the image's top edge faces ~9.4° while "
+DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 13.6 % at most "
+               "(frame 8, after the laser range hit a gap in the canopy twice), 5.6 % at the "
+               "end (7.6 m after 135.6 m); the image's top edge faces ~9.4° while "
                "GimbalYawDegree says 6.0° (see docs/BENCHMARKS.md, frame-to-frame odometry)")
 
 
