@@ -551,6 +551,17 @@ def _tuple2(m: NDArray[np.float64]) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in row) for row in m)
 
 
+def top_edge_heading(h_px: Matrix, size: tuple[int, int]) -> float:
+    """The heading (deg clockwise from the working frame's up) that the top edge of a frame of
+    ``size`` faces under ``h_px`` (frame px → working px), at the frame's centre."""
+    w, h = size
+    centre = h_px @ np.array([w / 2, h / 2, 1.0])
+    up = h_px @ np.array([w / 2, h / 2 - 1.0, 1.0])
+    du = up[0] / up[2] - centre[0] / centre[2]
+    dv = up[1] / up[2] - centre[1] / centre[2]
+    return float(math.degrees(math.atan2(du, -dv)) % 360.0)
+
+
 def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: Prior,
              config: EngineConfig, diagnostics: dict[str, Any]) -> Fix:
     """Everything the user gets from an accepted homography."""
@@ -570,9 +581,7 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
                        np.float64) @ h_map.T
     cx, cy = corners[:, 0] / corners[:, 2], corners[:, 1] / corners[:, 2]
     flon, flat = map_to_lonlat(crs, cx, cy)
-    up = h_px @ np.array([w / 2, h / 2 - 1.0, 1.0])
-    du, dv = up[0] / up[2] - cu, up[1] / up[2] - cv
-    heading = math.degrees(math.atan2(du, -dv)) % 360.0
+    heading = top_edge_heading(h_px, (w, h))
     scale_px = local_scale(h_px, w / 2, h / 2)  # working px per original frame px
     pc = frame.from_original @ np.array([w / 2, h / 2, 1.0])
     cov_px, rmse_px = homography_covariance(
@@ -861,10 +870,7 @@ def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: Fea
     h_px = np.array(prior.predicted_px, np.float64)
     w, h = image.shape[1], image.shape[0]
     scale = local_scale(h_px, w / 2, h / 2)
-    centre = h_px @ np.array([w / 2, h / 2, 1.0])
-    up = h_px @ np.array([w / 2, h / 2 - 1.0, 1.0])
-    heading = math.degrees(math.atan2(up[0] / up[2] - centre[0] / centre[2],
-                                      centre[1] / centre[2] - up[1] / up[2])) % 360.0
+    heading = top_edge_heading(h_px, (w, h))
     t = time.perf_counter()
     ref_feats = _reference_union(ref, prior, radius, keys, diag)
     t = _lap(timings, "load_tiles", t)

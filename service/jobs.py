@@ -35,7 +35,7 @@ from service.odometry import (
     predicted_homography,
 )
 from service.store import PendingFrame, Store
-from service.trajectory import Observation, Step, observations, predict_prior
+from service.trajectory import Observation, observations, predict_prior, step_of
 from tiles.geodesy import haversine_m
 
 log = logging.getLogger(__name__)
@@ -196,9 +196,8 @@ class JobRunner:
             image, record, features = self._step(frame, previous)
             hint, predicted = None, None
             if previous is not None and record is not None and "d_east_m" in record:
-                history.append(Observation(frame.frame_id, frame.t, "pending", odometry=Step(
-                    previous.frame_id, record["d_east_m"], record["d_north_m"],
-                    _cov2(record["cov_m2"]))))
+                history.append(Observation(frame.frame_id, frame.t, "pending",
+                                           odometry=step_of(record)))
                 hint = predicted_heading(previous, record)
                 predicted = predicted_homography(previous, record)
             fix = self._one(frame, defaults, history, hint, predicted)
@@ -251,7 +250,3 @@ class JobRunner:
             return self.localize(frame.data, frame.frame_id, prior, extra)
         except InvalidImageError as exc:  # validated at upload; a decoder change could still
             return {**extra, "status": "no_match", "reason": str(exc)}
-
-
-def _cov2(v: Any) -> tuple[tuple[float, float], tuple[float, float]]:
-    return ((float(v[0][0]), float(v[0][1])), (float(v[1][0]), float(v[1][1])))

@@ -507,7 +507,8 @@ def _cov(v: Any) -> Cov2 | None:
                                    (float(v[1][0]), float(v[1][1])))
 
 
-def _step(v: Any) -> Step | None:
+def step_of(v: Any) -> Step | None:
+    """An odometry record (a fix's ``odometry`` field) as a ``Step``; None without a step."""
     if not isinstance(v, dict) or v.get("d_east_m") is None or v.get("from_frame") is None:
         return None
     cov = _cov(v.get("cov_m2"))
@@ -538,7 +539,7 @@ def observations(fixes: Sequence[dict[str, Any]]) -> list[Observation]:
         out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
                                f.get("lon"), _cov(f.get("covariance_m")),
                                None if heading is None else float(heading),
-                               _step(f.get("odometry")), _prior(f)))
+                               step_of(f.get("odometry")), _prior(f)))
     return out
 
 

@@ -390,16 +390,3 @@ def run_command(args: argparse.Namespace) -> int:
         encoding="utf-8")
     sys.stdout.write(text + "\n")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="irfix-lab bench odometry",
-                                     description=__doc__.split("\n")[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    return run_command(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
