@@ -259,6 +259,19 @@ paths:
             default: "json"
             title: "Format"
           description: "json, geojson, gpx or csv"
+        - name: "layer"
+          in: "query"
+          required: false
+          schema:
+            type: "string"
+            description: "geojson only: track (the smoothed LineString), points (a Point per track point) or fixes (a Point per raw fix)"
+            enum:
+              - "track"
+              - "points"
+              - "fixes"
+            default: "track"
+            title: "Layer"
+          description: "geojson only: track (the smoothed LineString), points (a Point per track point) or fixes (a Point per raw fix)"
       responses:
         "200":
           description: "Successful Response"

@@ -584,30 +584,54 @@ def point_dict(p: TrackPoint) -> dict[str, Any]:
             "gated": p.gated, "source": p.source}
 
 
-def to_geojson(track: Track, fixes: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """FeatureCollection: the smoothed track as a LineString plus one Point per raw fix."""
+Layer = Literal["track", "points", "fixes"]
+LAYERS: tuple[Layer, ...] = ("track", "points", "fixes")
+
+
+def to_geojson(track: Track, fixes: Sequence[dict[str, Any]],
+               layer: Layer = "track") -> dict[str, Any]:
+    """A FeatureCollection of one geometry type, so GIS tools convert it as one layer:
+    ``track`` the smoothed track as a LineString; ``points`` one Point per smoothed track point
+    (σ, velocity, what placed it); ``fixes`` one Point per raw fix."""
     features: list[dict[str, Any]] = []
-    if track.points:
+    if layer == "track" and track.points:
         features.append({
             "type": "Feature", "id": "smoothed",
             "geometry": {"type": "LineString",
                          "coordinates": [[p.lon, p.lat] for p in track.points]},
-            "properties": {"kind": "smoothed", "times": [iso(p.t) for p in track.points]}})
-    for fx in fixes:
-        if fx.get("lat") is None:
-            continue
-        props = {k: fx[k] for k in ("frame_id", "time", "status", "sigma_m", "inliers")
-                 if k in fx}
-        features.append({"type": "Feature", "id": fx.get("frame_id"),
-                         "geometry": {"type": "Point", "coordinates": [fx["lon"], fx["lat"]]},
-                         "properties": {"kind": "fix", **props}})
+            "properties": {"kind": "smoothed", "start": iso(track.points[0].t),
+                           "end": iso(track.points[-1].t), "points": len(track.points)}})
+    elif layer == "points":
+        for p in track.points:
+            props = {k: v for k, v in point_dict(p).items()
+                     if k in ("frame_id", "time", "t", "sigma_m", "speed_mps", "course_deg",
+                              "measured", "gated", "source")}
+            features.append({"type": "Feature", "id": p.frame_id,
+                             "geometry": {"type": "Point", "coordinates": [p.lon, p.lat]},
+                             "properties": {"kind": "smoothed", **props}})
+    elif layer == "fixes":
+        for fx in fixes:
+            if fx.get("lat") is None:
+                continue
+            props = {k: fx[k] for k in ("frame_id", "time", "status", "sigma_m", "inliers")
+                     if k in fx}
+            features.append({"type": "Feature", "id": fx.get("frame_id"),
+                             "geometry": {"type": "Point",
+                                          "coordinates": [fx["lon"], fx["lat"]]},
+                             "properties": {"kind": "fix", **props}})
     return {"type": "FeatureCollection", "features": features}
 
 
+GPX_NS = "urn:irfix:gpx:1"
+
+
 def to_gpx(track: Track, name: str) -> str:
-    """GPX 1.1 with the smoothed track (trk) and the raw fixes (wpt)."""
+    """GPX 1.1 with the smoothed track (trk) and the raw fixes (wpt). GPX has no field for an
+    accuracy in metres (``hdop`` is a dilution of precision, which a fix does not have): each
+    track point's 1-σ goes in ``<extensions><irfix:sigma_m>``."""
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             '<gpx version="1.1" creator="irfix" xmlns="http://www.topografix.com/GPX/1/1">']
+             '<gpx version="1.1" creator="irfix" xmlns="http://www.topografix.com/GPX/1/1" '
+             f'xmlns:irfix="{GPX_NS}">']
     for o in track.observations:
         if o.usable:
             lines.append(f'  <wpt lat="{o.lat:.8f}" lon="{o.lon:.8f}"><time>{iso(o.t)}</time>'
@@ -615,7 +639,8 @@ def to_gpx(track: Track, name: str) -> str:
     lines.append(f"  <trk><name>{escape(name)}</name><trkseg>")
     for p in track.points:
         lines.append(f'    <trkpt lat="{p.lat:.8f}" lon="{p.lon:.8f}"><time>{iso(p.t)}</time>'
-                     f"<hdop>{p.sigma_m:.2f}</hdop></trkpt>")
+                     f"<extensions><irfix:sigma_m>{p.sigma_m:.2f}</irfix:sigma_m>"
+                     f"<irfix:source>{p.source}</irfix:source></extensions></trkpt>")
     lines += ["  </trkseg></trk>", "</gpx>", ""]
     return "\n".join(lines)
 

@@ -199,7 +199,11 @@ def test_batch_upload_zip_and_telemetry(client: TestClient, world: dict[str, Any
     assert len(traj["track"]) == len(frames) and "velocity_mps" in traj["track"][0]
     gj = client.get("/trajectory/f1?format=geojson")
     assert gj.headers["content-type"].startswith("application/geo+json")
-    assert gj.json()["features"][0]["geometry"]["type"] == "LineString"
+    assert [f["geometry"]["type"] for f in gj.json()["features"]] == ["LineString"]
+    fixes_layer = client.get("/trajectory/f1?format=geojson&layer=fixes").json()["features"]
+    assert len(fixes_layer) == len(frames)
+    assert {f["geometry"]["type"] for f in fixes_layer} == {"Point"}
+    is_problem(client.get("/trajectory/f1?format=geojson&layer=all"), 422, "layer")
     assert "<trkpt" in client.get("/trajectory/f1?format=gpx").text
     rows = list(csv.DictReader(io.StringIO(client.get("/trajectory/f1?format=csv").text)))
     assert len(rows) == len(frames)

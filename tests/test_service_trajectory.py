@@ -301,12 +301,22 @@ def test_renderers() -> None:
               "lon": o.lon, "sigma_m": 3.0} for o in obs]
     gj = to_geojson(track, fixes)
     assert gj["type"] == "FeatureCollection"
-    assert gj["features"][0]["geometry"]["type"] == "LineString"
-    assert len(gj["features"]) == 1 + len(obs)
+    assert [f["geometry"]["type"] for f in gj["features"]] == ["LineString"]
+    assert len(gj["features"][0]["geometry"]["coordinates"]) == len(obs)
+    for layer, n in (("points", len(track.points)), ("fixes", len(obs))):
+        features = to_geojson(track, fixes, layer)["features"]
+        assert len(features) == n
+        assert {f["geometry"]["type"] for f in features} == {"Point"}  # one layer, one type
+    points = to_geojson(track, fixes, "points")["features"]
+    assert points[0]["properties"]["source"] == "fix" and "sigma_m" in points[0]["properties"]
     root = ET.fromstring(to_gpx(track, "f&1"))
-    ns = {"g": "http://www.topografix.com/GPX/1/1"}
+    ns = {"g": "http://www.topografix.com/GPX/1/1", "irfix": "urn:irfix:gpx:1"}
     assert len(root.findall(".//g:trkpt", ns)) == len(obs)
     assert root.find(".//g:trk/g:name", ns).text == "f&1"  # type: ignore[union-attr]
+    assert root.find(".//g:trkpt/g:hdop", ns) is None  # a σ in metres is not a DOP
+    sigma = root.find(".//g:trkpt/g:extensions/irfix:sigma_m", ns)
+    assert sigma is not None and float(sigma.text or "nan") == pytest.approx(
+        track.points[0].sigma_m, abs=0.01)
     rows = list(csv.DictReader(io.StringIO(to_csv(track, fixes))))
     assert len(rows) == len(obs) and float(rows[0]["lat"]) == pytest.approx(track.points[0].lat)
     assert assemble([]).points == ()

@@ -12,7 +12,7 @@ import time
 import uuid
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from fastapi import Depends, FastAPI, File, Form, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
@@ -67,7 +67,16 @@ from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
 from service.store import NewFrame, Store
-from service.trajectory import FORMATS, flight_track, point_dict, to_csv, to_geojson, to_gpx
+from service.trajectory import (
+    FORMATS,
+    LAYERS,
+    Layer,
+    flight_track,
+    point_dict,
+    to_csv,
+    to_geojson,
+    to_gpx,
+)
 from tiles.errors import TilesError
 
 log = logging.getLogger(__name__)
@@ -295,7 +304,12 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                                                json_schema_extra=FLIGHT_ID_SCHEMA)],
                    format: Annotated[str, Query(description="json, geojson, gpx or csv",
                                                 json_schema_extra=FORMAT_SCHEMA)]
-                   = "json") -> Response:
+                   = "json",
+                   layer: Annotated[str, Query(
+                       description="geojson only: track (the smoothed LineString), points "
+                                   "(a Point per track point) or fixes (a Point per raw fix)",
+                       json_schema_extra={"enum": list(LAYERS)})] = "track",
+                   ) -> Response:
         """A flight's fixes in timestamp order and the smoothed track (position, velocity,
         covariance)."""
         check_flight_id(flight)
@@ -305,10 +319,14 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         if format not in FORMATS:
             raise InvalidParameterError(f"format {format[:20]!r} is not one of "
                                         f"{', '.join(FORMATS)}")
+        if layer not in LAYERS:
+            raise InvalidParameterError(f"layer {layer[:20]!r} is not one of "
+                                        f"{', '.join(LAYERS)}")
         fixes = store.fixes(flight)
         track = flight_track(fixes, settings.accel_sigma_mps2)
         if format == "geojson":
-            return JSONResponse(to_geojson(track, fixes), media_type="application/geo+json")
+            return JSONResponse(to_geojson(track, fixes, cast(Layer, layer)),
+                                media_type="application/geo+json")
         if format == "gpx":
             return Response(to_gpx(track, flight), media_type="application/gpx+xml")
         if format == "csv":
