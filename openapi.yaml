@@ -481,6 +481,89 @@ paths:
             "application/problem+json":
               schema:
                 "$ref": "#/components/schemas/Problem"
+  /tiles/{z}/{x}/{y}.png:
+    get:
+      tags:
+        - "viewer"
+      summary: "Tile"
+      description: "A Web Mercator (XYZ, EPSG:3857) map tile of the loaded references' imagery."
+      operationId: "tile_tiles__z___x___y__png_get"
+      parameters:
+        - name: "z"
+          in: "path"
+          required: true
+          schema:
+            type: "integer"
+            description: "zoom, 0..24"
+            title: "Z"
+          description: "zoom, 0..24"
+        - name: "x"
+          in: "path"
+          required: true
+          schema:
+            type: "integer"
+            description: "column, 0..2^z − 1 (west to east)"
+            title: "X"
+          description: "column, 0..2^z − 1 (west to east)"
+        - name: "y"
+          in: "path"
+          required: true
+          schema:
+            type: "integer"
+            description: "row, 0..2^z − 1 (north to south)"
+            title: "Y"
+          description: "row, 0..2^z − 1 (north to south)"
+        - name: "if-none-match"
+          in: "header"
+          required: false
+          schema:
+            anyOf:
+              - type: "string"
+              - type: "null"
+            title: "If-None-Match"
+      responses:
+        "200":
+          description: "256×256 RGBA PNG, transparent where no reference has data"
+          content:
+            image/png:
+              schema:
+                type: "string"
+                format: "binary"
+        "500":
+          description: "server error"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "304":
+          description: "not modified (If-None-Match matched the ETag)"
+        "404":
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+          description: "the tile is outside every loaded reference"
+        "422":
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+          description: "z not in 0..24, or x/y not in 0..2^z − 1"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
 components:
   schemas:
     Body_localize_frame_localize_post:

@@ -48,12 +48,20 @@ class UnknownJobError(ServiceError):
     """No job of that id exists."""
 
 
+class NoMapTileError(ServiceError):
+    """A map tile outside every loaded reference (or none of their GeoTIFFs is readable)."""
+
+
 class FlightUnavailableError(ServiceError):
     """The flight id is taken by another API key (409; the flight itself stays invisible)."""
 
 
 class FrameExistsError(ServiceError):
     """A frame id is already in the flight (409 unless the request says ``replace=true``)."""
+
+
+class CrossSiteRequestError(ServiceError):
+    """A browser form post sent from another site's page (the sign-in form)."""
 
 
 class UnauthorizedError(ServiceError):
@@ -96,9 +104,11 @@ HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     OutOfCoverageError: (422, "Prior outside every reference"),
     UnknownFlightError: (404, "Unknown flight"),
     UnknownJobError: (404, "Unknown job"),
+    NoMapTileError: (404, "No map tile"),
     FlightUnavailableError: (409, "Flight id not available"),
     FrameExistsError: (409, "Frame already in the flight"),
     UnauthorizedError: (401, "Unauthorized"),
+    CrossSiteRequestError: (403, "Cross-site request refused"),
     NotReadyError: (503, "Service not ready"),
     OverloadedError: (429, "Too many requests"),
     BusyError: (503, "Service busy"),

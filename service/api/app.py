@@ -49,6 +49,7 @@ from service.api.uploads import (
     require_form,
     split_telemetry,
 )
+from service.api.viewer import install_viewer
 from service.engine import Prior
 from service.errors import (
     FrameExistsError,
@@ -164,6 +165,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         version="0.1.0",
         summary="Where is this UAV infrared frame? LLFE features against a satellite reference.",
         lifespan=lifespan,
+        docs_url=None, redoc_url=None,  # served offline by install_viewer
         responses={500: {"model": Problem, "description": "server error", "content": {
             PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}}},
     )
@@ -420,6 +422,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise UnknownJobError(f"no job {job_id[:80]!r}")
         return found
 
+    install_viewer(app, ctx)  # /, /viewer, /tiles, /login, offline /docs and /redoc
     return app
 
 

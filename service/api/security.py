@@ -4,7 +4,9 @@ Keys come from ``IRFIX_API_KEYS`` (a JSON list of ``NAME=KEY`` or bare ``KEY`` e
 ``IRFIX_API_KEYS_FILE`` (one entry a line, ``#`` comments). With no key configured the API is
 open (single tenant). With keys, every request but ``GET /health`` (and ``/metrics`` when
 ``metrics_public``) must send one as ``X-API-Key: KEY`` or ``Authorization: Bearer KEY``;
-otherwise 401 problem+json with ``WWW-Authenticate``.
+otherwise 401 problem+json with ``WWW-Authenticate``. A browser, which cannot add a header
+to a page, an ``<img>`` tile or an ``EventSource``, signs in once at ``/login`` instead: the
+``irfix_session`` cookie it gets is accepted on GET and HEAD requests only (docs/VIEWER.md).
 
 * A key is compared as its SHA-256 digest with ``hmac.compare_digest`` against *every*
   configured key (no early exit, equal-length inputs), and only digests are kept in memory.
@@ -16,11 +18,13 @@ otherwise 401 problem+json with ``WWW-Authenticate``.
 
 from __future__ import annotations
 
+import base64
 import contextvars
 import hashlib
 import hmac
 import logging
 import re
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +44,10 @@ log = logging.getLogger(__name__)
 KEY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 MIN_KEY_CHARS = 16
 MAX_KEY_CHARS = 1024
-PUBLIC_PATHS = frozenset({"/health"})
+PUBLIC_PATHS = frozenset({"/health", "/login", "/logout"})
+SESSION_COOKIE = "irfix_session"
+SESSION_TTL_S = 12 * 3600
+SAFE_METHODS = frozenset({"GET", "HEAD"})
 CHALLENGE = 'Bearer realm="irfix"'
 SCHEMES: dict[str, dict[str, Any]] = {
     "ApiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
@@ -127,6 +134,35 @@ class KeyRing:
             found = key if same else found
         return found
 
+    def session_token(self, key: ApiKey, now: float | None = None) -> str:
+        """A session cookie value for ``key``: its name, an expiry and an HMAC of both keyed by
+        the key's digest (the key itself is not in it; removing the key revokes it)."""
+        expires = int(now if now is not None else time.time()) + SESSION_TTL_S
+        name = base64.urlsafe_b64encode(key.name.encode()).decode().rstrip("=")
+        return f"{expires}.{name}.{_session_mac(key, expires)}"
+
+    def session(self, token: str, now: float | None = None) -> ApiKey | None:
+        """The key a session token was issued for, None when it is malformed, expired, forged
+        or its key is no longer configured."""
+        expires, _, rest = token.partition(".")
+        name_b64, _, mac = rest.partition(".")
+        try:
+            name = base64.urlsafe_b64decode(name_b64 + "=" * (-len(name_b64) % 4)).decode()
+            until = int(expires)
+        except ValueError:
+            return None
+        if until < (now if now is not None else time.time()):
+            return None
+        key = next((k for k in self.keys if k.name == name), None)
+        if key is None or not hmac.compare_digest(_session_mac(key, until), mac):
+            return None
+        return key
+
+
+def _session_mac(key: ApiKey, expires: int) -> str:
+    msg = f"irfix-session|{key.name}|{expires}".encode()
+    return hmac.new(key.digest, msg, hashlib.sha256).hexdigest()
+
 
 def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> str | None:
     """``X-API-Key``, else the token of ``Authorization: Bearer``."""
@@ -141,6 +177,18 @@ def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> str | None:
                 bearer = token.strip()
     key = api_key or bearer
     return key[:MAX_KEY_CHARS + 1] if key else None
+
+
+def session_cookie(headers: Iterable[tuple[bytes, bytes]]) -> str | None:
+    """The ``irfix_session`` cookie of a request, if any."""
+    for name, value in headers:
+        if name.lower() != b"cookie":
+            continue
+        for part in value.decode("latin-1").split(";"):
+            k, _, v = part.strip().partition("=")
+            if k == SESSION_COOKIE and v:
+                return v[:512]
+    return None
 
 
 def unauthorized(path: str, detail: str, invalid: bool) -> JSONResponse:
@@ -166,13 +214,20 @@ class ApiKeyAuth:
             OWNER.set(None)
             await self.app(scope, receive, send)
             return
-        presented = presented_key(scope.get("headers") or [])
+        headers = scope.get("headers") or []
+        presented = presented_key(headers)
         key = self.ring.authenticate(presented) if presented else None
+        cookie = None
+        if presented is None and scope["method"] in SAFE_METHODS:
+            cookie = session_cookie(headers)  # a browser's /login session (reads only)
+            key = self.ring.session(cookie) if cookie else None
         if key is None:
-            why = "unknown API key" if presented else "no API key"
+            why = ("unknown API key" if presented else "session expired or invalid" if cookie
+                   else "no API key")
             log.warning("refused %s %s: %s", scope["method"], scope["path"][:200], why)
             resp = unauthorized(scope["path"], f"{why}: send X-API-Key: KEY or "
-                                "Authorization: Bearer KEY", invalid=bool(presented))
+                                "Authorization: Bearer KEY (a browser: sign in at /login)",
+                                invalid=bool(presented or cookie))
             await resp(scope, receive, send)
             return
         OWNER.set(key.name)
@@ -210,6 +265,7 @@ def install_security(app: FastAPI, settings: Settings) -> KeyRing:
     """API-key middleware (when keys are configured), CORS (when origins are), OpenAPI
     security. Call it after the app's own middleware and before ``install_observability``."""
     ring = KeyRing.from_settings(settings)
+    app.state.key_ring = ring  # /login checks keys against it
     public = PUBLIC_PATHS | ({"/metrics"} if settings.metrics_public else set())
     if ring:
         app.add_middleware(ApiKeyAuth, ring=ring, public=frozenset(public))
