@@ -54,7 +54,9 @@ def localize(c: TestClient, world: dict[str, Any], headers: dict[str, str],
 
 ROUTES = [("GET", "/ready"), ("GET", "/references"), ("GET", "/trajectory/x"),
           ("GET", "/jobs/x"), ("GET", "/metrics"), ("GET", "/openapi.json"), ("GET", "/docs"),
-          ("POST", "/localize"), ("POST", "/flights/x/frames"), ("GET", "/nowhere")]
+          ("POST", "/localize"), ("POST", "/flights/x/frames"), ("GET", "/nowhere"),
+          ("GET", "/"), ("GET", "/viewer"), ("GET", "/redoc"), ("GET", "/tiles/0/0/0.png"),
+          ("GET", "/static/viewer.js")]
 
 
 def test_every_endpoint_but_health_needs_a_key(keyed: TestClient) -> None:
