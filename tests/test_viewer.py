@@ -281,6 +281,8 @@ def test_vendored_files_match_the_manifest_and_the_lock() -> None:
             listed.add(rel)
     on_disk = {p.relative_to(VENDOR).as_posix() for p in VENDOR.rglob("*") if p.is_file()}
     assert on_disk - {"MANIFEST.json"} == listed
+    redoc = (VENDOR / "redoc" / "bundles" / "redoc.standalone.js").read_text(encoding="utf-8")
+    assert "cdn.redoc.ly" not in redoc and manifest["packages"]["redoc"]["patched"]
 
 
 def test_static_files_ship_with_the_package() -> None:

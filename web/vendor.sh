@@ -31,6 +31,16 @@ for entry in "${FILES[@]}"; do
     done
 done
 
+# Patches (recorded in MANIFEST.json): ReDoc's side menu draws its logo from
+# https://cdn.redoc.ly/redoc/logo-mini.svg; a data: URL makes the <img> fail locally and hide.
+REDOC_LOGO=https://cdn.redoc.ly/redoc/logo-mini.svg
+REDOC_JS="$OUT/redoc/bundles/redoc.standalone.js"
+grep -q "$REDOC_LOGO" "$REDOC_JS" || { echo "vendor.sh: ReDoc logo URL not found: update the patch" >&2; exit 1; }
+sed -i "s#$REDOC_LOGO#data:,#g" "$REDOC_JS"
+declare -A PATCHED=(
+    [redoc]="bundles/redoc.standalone.js: the logo URL $REDOC_LOGO replaced by data:, (no request to a CDN)"
+)
+
 # MANIFEST.json: each package's version and lock integrity, each file's sha256
 {
     echo '{'
@@ -45,8 +55,8 @@ done
         integrity=$(jq -r --arg p "node_modules/$pkg" '.packages[$p].integrity' package-lock.json)
         [ $first = 1 ] || echo '    },'
         first=0
-        printf '    "%s": {\n      "version": "%s",\n      "license": "%s",\n      "integrity": "%s",\n      "files": {\n' \
-            "$pkg" "$version" "$license" "$integrity"
+        printf '    "%s": {\n      "version": "%s",\n      "license": "%s",\n      "integrity": "%s",\n      "patched": %s,\n      "files": {\n' \
+            "$pkg" "$version" "$license" "$integrity" "$(jq -n --arg p "${PATCHED[$pkg]:-}" 'if $p == "" then null else $p end')"
         (cd "$OUT" && find "$pkg" -type f | LC_ALL=C sort | while read -r f; do
             printf '        "%s": "%s",\n' "$f" "$(sha256sum "$f" | cut -d' ' -f1)"
         done) | sed '$ s/,$//'

@@ -39,6 +39,9 @@ ZOOM_OUT_LEVELS = 2
 (there it is ~64 px wide); further out it is left out: GDAL's warp of a raster into a tile
 far larger than itself takes time that doubles with each level (seconds by 4 levels)."""
 WEB_MERCATOR = morecantile.tms.get("WebMercatorQuad")
+# rio-tiler warns on every open of a GeoTIFF without overviews; the tiles come all the same
+# (`gdaladdo` speeds up low zooms). Filtered once here: catch_warnings is not thread-safe.
+warnings.filterwarnings("ignore", category=NoOverviewWarning)
 
 
 @dataclass(frozen=True)
@@ -87,8 +90,7 @@ def tile_source(ref: Reference) -> TileSource | None:
     """A reference's ``TileSource``; None (logged) when its GeoTIFF cannot be read."""
     ident = ref.store.manifest.reference
     try:
-        with warnings.catch_warnings(), Reader(ident.path) as src:
-            warnings.simplefilter("ignore", NoOverviewWarning)
+        with Reader(ident.path) as src:
             bands, _ = select_bands(tuple(c.name for c in src.dataset.colorinterp))
             preview = src.preview(indexes=bands, max_size=PREVIEW_PX)
             dtype = str(src.dataset.dtypes[bands[0] - 1])
@@ -159,8 +161,7 @@ def read_tile(source: TileSource, z: int, x: int, y: int
     """(H × W × 3 display pixels, H × W validity) of one source, None when it has no pixel
     there or cannot be read (logged)."""
     try:
-        with warnings.catch_warnings(), Reader(source.path) as src:
-            warnings.simplefilter("ignore", NoOverviewWarning)
+        with Reader(source.path) as src:
             img = src.tile(x, y, z, tilesize=TILE_PX, indexes=source.bands)
     except TileOutsideBounds:
         return None

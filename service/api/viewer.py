@@ -54,7 +54,7 @@ def _root(request: Request) -> str:
 
 def _page(title: str, body: str) -> str:
     return (f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
-            f'<link rel="icon" href="{FAVICON}"><meta name="viewport" '
+            '<link rel="icon" href="data:,"><meta name="viewport" '
             'content="width=device-width,initial-scale=1"><style>body{font:15px/1.5 system-ui,'
             "sans-serif;max-width:40em;margin:3em auto;padding:0 1em}input{font:inherit}"
             ".err{color:#b00020}</style></head><body>" + body + "</body></html>")
