@@ -315,6 +315,86 @@ paths:
             "application/problem+json":
               schema:
                 "$ref": "#/components/schemas/Problem"
+  /flights/{flight}/events:
+    get:
+      tags:
+        - "flights"
+      summary: "Flight Events"
+      description: "The flight's events from the start (or after the given id), then live ones as\nthey are stored."
+      operationId: "flight_events_flights__flight__events_get"
+      parameters:
+        - name: "flight"
+          in: "path"
+          required: true
+          schema:
+            type: "string"
+            description: "flight id"
+            pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+            title: "Flight"
+          description: "flight id"
+        - name: "after"
+          in: "query"
+          required: false
+          schema:
+            anyOf:
+              - type: "integer"
+                minimum: 0
+              - type: "null"
+            description: "resume after this event id (when no Last-Event-ID)"
+            title: "After"
+          description: "resume after this event id (when no Last-Event-ID)"
+        - name: "last-event-id"
+          in: "header"
+          required: false
+          schema:
+            anyOf:
+              - type: "string"
+              - type: "null"
+            description: "resume after this event id (EventSource sends it on reconnect)"
+            title: "Last-Event-Id"
+          description: "resume after this event id (EventSource sends it on reconnect)"
+      responses:
+        "200":
+          description: "Server-Sent Events: `fix` (a stored fix, as in GET /trajectory) and `progress` (a job step); `id` is the event's sequence number"
+          content:
+            application/json:
+              schema: {}
+            text/event-stream:
+              schema:
+                type: "string"
+        "500":
+          description: "server error"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "404":
+          description: "unknown flight or job"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "422":
+          description: "invalid field, or a prior outside every reference"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
+            application/json:
+              schema:
+                "$ref": "#/components/schemas/Problem"
+        "401":
+          description: "missing or unknown API key (when keys are configured)"
+          content:
+            "application/problem+json":
+              schema:
+                "$ref": "#/components/schemas/Problem"
   /flights/{flight}/frames:
     post:
       tags:

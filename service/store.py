@@ -16,6 +16,7 @@ import logging
 import re
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -30,6 +31,9 @@ log = logging.getLogger(__name__)
 
 FLIGHT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 JobState = Literal["queued", "running", "done", "failed"]
+EventKind = Literal["fix", "progress"]
+EVENT_POLL_S = 0.5
+"""``wait_for_events`` looks at the database at least this often (another process's writes)."""
 TRACK_FIELDS = ("covariance_m", "heading_deg", "odometry", "telemetry", "prior", "prior_source")
 """The fields of a stored fix that the trajectory reads (``service.trajectory.observations``)."""
 
@@ -55,6 +59,11 @@ CREATE TABLE IF NOT EXISTS job_frames (
     PRIMARY KEY (job_id, idx)
 ) WITHOUT ROWID;
 CREATE UNIQUE INDEX IF NOT EXISTS job_frames_by_name ON job_frames (job_id, frame_id);
+CREATE TABLE IF NOT EXISTS events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT, flight_id TEXT NOT NULL, kind TEXT NOT NULL,
+    data TEXT NOT NULL, time_utc TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_by_flight ON events (flight_id, seq);
 """
 
 
@@ -107,6 +116,20 @@ class NewFrame:
     data: bytes
 
 
+@dataclass(frozen=True)
+class Event:
+    """One entry of the event log: a frame's fix was stored (``fix``: the fix as
+    ``Store.fixes`` gives it) or a job moved (``progress``: job_id, state, done, total,
+    progress). ``seq`` increases strictly over the whole database, so a reader resumes after
+    the last one it saw."""
+
+    seq: int
+    flight_id: str
+    kind: EventKind
+    data: dict[str, Any]
+    time_utc: str
+
+
 class Store:
     """Thread-safe access to the service database (one connection behind a lock)."""
 
@@ -124,6 +147,7 @@ class Store:
         except (sqlite3.Error, OSError) as exc:
             raise StoreError(f"{self.path}: cannot open the service database: {exc}") from exc
         self._lock = threading.RLock()
+        self._changed = threading.Condition()
 
     def __enter__(self) -> Store:
         return self
@@ -154,6 +178,8 @@ class Store:
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: database write failed: {exc}") from exc
+        with self._changed:
+            self._changed.notify_all()
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         with self._lock:
@@ -200,12 +226,32 @@ class Store:
             self._ensure_flight(db, flight_id, owner)
             self._insert_fix(db, flight_id, frame_id, t, fix, job_id)
 
-    @staticmethod
-    def _insert_fix(db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,
+    @classmethod
+    def _insert_fix(cls, db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,
                     fix: dict[str, Any], job_id: str | None) -> None:
+        now = utc_now()
+        result = json.dumps(fix, allow_nan=False)
         db.execute("INSERT OR REPLACE INTO fixes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                   (flight_id, frame_id, t, utc_now(), job_id, fix["status"], fix.get("lat"),
-                    fix.get("lon"), json.dumps(fix, allow_nan=False)))
+                   (flight_id, frame_id, t, now, job_id, fix["status"], fix.get("lat"),
+                    fix.get("lon"), result))
+        cls._event(db, flight_id, "fix", {**fix, "frame_id": frame_id, "t": t,
+                                          "received_utc": now, "job_id": job_id})
+
+    @staticmethod
+    def _event(db: sqlite3.Connection, flight_id: str, kind: EventKind,
+               data: dict[str, Any]) -> None:
+        db.execute("INSERT INTO events (flight_id, kind, data, time_utc) VALUES (?, ?, ?, ?)",
+                   (flight_id, kind, json.dumps(data, allow_nan=False), utc_now()))
+
+    @classmethod
+    def _progress(cls, db: sqlite3.Connection, job_id: str) -> None:
+        row = db.execute("SELECT flight_id, state, total, done FROM jobs WHERE id=?",
+                         (job_id,)).fetchone()
+        if row is not None:
+            flight, state, total, done = row
+            cls._event(db, flight, "progress", {
+                "job_id": job_id, "state": state, "done": done, "total": total,
+                "progress": round(done / total, 4) if total else 1.0})
 
     def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
         """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
@@ -256,6 +302,7 @@ class Store:
                 "INSERT INTO job_frames VALUES (?, ?, ?, ?, ?, ?, 0)",
                 [(job_id, i, f.frame_id, f.t, None if f.prior is None else json.dumps(f.prior),
                   f.data) for i, f in enumerate(frames)])
+            self._progress(db, job_id)
 
     def job(self, job_id: str, owner: str | None = None) -> dict[str, Any] | None:
         """The job (None when unknown, or when ``owner`` is given and does not own it)."""
@@ -297,12 +344,14 @@ class Store:
             self._insert_fix(db, flight_id, frame.frame_id, frame.t, fix, job_id)
             db.execute("UPDATE jobs SET done=done+1, updated_utc=? WHERE id=?",
                        (utc_now(), job_id))
+            self._progress(db, job_id)
         return True
 
     def set_job_state(self, job_id: str, state: JobState, error: str | None = None) -> None:
         with self._tx() as db:
             db.execute("UPDATE jobs SET state=?, error=?, updated_utc=? WHERE id=?",
                        (state, error, utc_now(), job_id))
+            self._progress(db, job_id)
 
     def unfinished_jobs(self) -> list[str]:
         """Jobs queued or interrupted while running, oldest first."""
@@ -316,3 +365,40 @@ class Store:
         pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
                               "WHERE state IN ('queued', 'running')")
         return states, int(pending[0][0])
+
+    # the event log -------------------------------------------------------------------------
+
+    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
+               ) -> list[Event]:
+        """Events after ``after_seq`` in order, of one flight (or of all, for ``None``)."""
+        sql = "SELECT seq, flight_id, kind, data, time_utc FROM events WHERE seq>?"
+        args: list[Any] = [after_seq]
+        if flight_id is not None:
+            sql += " AND flight_id=?"
+            args.append(flight_id)
+        rows = self._query(sql + " ORDER BY seq LIMIT ?", [*args, max(int(limit), 1)])
+        return [Event(int(seq), flight, kind, json.loads(data), when)
+                for seq, flight, kind, data, when in rows]
+
+    def last_seq(self) -> int:
+        """The newest event's ``seq`` (0 when there is none)."""
+        return int(self._query("SELECT COALESCE(MAX(seq), 0) FROM events")[0][0])
+
+    def latest_flight(self) -> str | None:
+        """The flight of the newest fix event (None before any fix)."""
+        rows = self._query("SELECT flight_id FROM events WHERE kind='fix' "
+                           "ORDER BY seq DESC LIMIT 1")
+        return str(rows[0][0]) if rows else None
+
+    def wait_for_events(self, after_seq: int, timeout_s: float) -> bool:
+        """Block until an event after ``after_seq`` exists (True) or ``timeout_s`` passes
+        (False). Writes of this process wake it at once, another process's within
+        ``EVENT_POLL_S``."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        with self._changed:  # checked under the condition: no wake-up is lost
+            while self.last_seq() <= after_seq:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(min(left, EVENT_POLL_S))
+        return True

@@ -14,13 +14,14 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, cast
 
-from fastapi import Depends, FastAPI, File, Form, Path, Query, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Header, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.errors import ModelError
+from service.api import events as sse
 from service.api.context import ServiceContext
 from service.api.limits import RESPONSE_429, Admission, AdmissionLimit
 from service.api.observability import REQUEST_ID_HEADER, current_request_id, install_observability
@@ -333,6 +334,40 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             return PlainTextResponse(to_csv(track, fixes), media_type="text/csv")
         return JSONResponse({"flight_id": flight, "crs": track.crs, "fixes": fixes,
                              "track": [point_dict(p) for p in track.points]})
+
+    @app.get("/flights/{flight}/events", tags=["flights"],
+             responses={404: ERRORS[404], 422: ERRORS[422], 200: {
+                 "description": "Server-Sent Events: `fix` (a stored fix, as in "
+                                "GET /trajectory) and `progress` (a job step); `id` is the "
+                                "event's sequence number",
+                 "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
+    async def flight_events(
+        request: Request,
+        flight: Annotated[str, Path(description="flight id",
+                                    json_schema_extra=FLIGHT_ID_SCHEMA)],
+        last_event_id: Annotated[str | None, Header(
+            description="resume after this event id (EventSource sends it on reconnect)")]
+        = None,
+        after: Annotated[int | None, Query(ge=0, description="resume after this event id "
+                                                             "(when no Last-Event-ID)")]
+        = None,
+    ) -> StreamingResponse:
+        """The flight's events from the start (or after the given id), then live ones as
+        they are stored."""
+        check_flight_id(flight)
+        start = sse.parse_last_event_id(last_event_id, after)
+        store = ctx.store
+        if store is None or not store.flight_exists(flight, current_owner()):
+            raise UnknownFlightError(f"no flight {flight[:80]!r}")
+        server = request.app.state
+
+        def stopped() -> bool:
+            return bool(getattr(getattr(server, "server", None), "should_exit", False))
+
+        return StreamingResponse(
+            sse.stream(store, flight, start, stopped, request.is_disconnected),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     @app.post("/flights/{flight}/frames", status_code=202, response_model=JobAccepted,
               tags=["flights"], dependencies=[Depends(require_form)],

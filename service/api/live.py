@@ -12,6 +12,12 @@ import time
 from typing import Any
 
 
+def attach(app: Any, server: Any) -> None:
+    """Let the app see its uvicorn server: long-lived responses (the event stream) end once
+    ``server.should_exit`` is set, so a graceful shutdown does not wait on them."""
+    app.state.server = server
+
+
 class LiveServer:
     """uvicorn serving ``app`` in a thread on an ephemeral loopback port."""
 
@@ -21,7 +27,9 @@ class LiveServer:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.bind(("127.0.0.1", 0))
         self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
+                                                    timeout_graceful_shutdown=10))
+        attach(app, self.server)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
         self.start_timeout_s = start_timeout_s

@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
         from service.api import create_app
         from service.api.context import ServiceContext
+        from service.api.live import attach
 
         probe = ServiceContext(settings)  # fail fast (exit 2) on a bad model or cache
         probe.open(start_jobs=False)
@@ -90,8 +91,11 @@ def run(args: argparse.Namespace) -> int:
             return 2
         raise
     with _graceful_sigterm():
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False,
-                    timeout_graceful_shutdown=SHUTDOWN_TIMEOUT_S)
+        server = uvicorn.Server(uvicorn.Config(
+            app, host=args.host, port=args.port, log_level="info", access_log=False,
+            timeout_graceful_shutdown=SHUTDOWN_TIMEOUT_S))
+        attach(app, server)
+        server.run()
     return 0
 
 
