@@ -166,7 +166,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "409":
-          description: "flight id held by another API key, or a frame id already in the flight (send replace=true)"
+          description: "a frame id already in the flight (send replace=true)"
           content:
             "application/problem+json":
               schema:
@@ -443,7 +443,7 @@ paths:
               schema:
                 "$ref": "#/components/schemas/Problem"
         "409":
-          description: "flight id held by another API key, or a frame id already in the flight (send replace=true)"
+          description: "a frame id already in the flight (send replace=true)"
           content:
             "application/problem+json":
               schema:
@@ -999,9 +999,6 @@ components:
         name:
           type: "string"
           title: "Name"
-        cache_dir:
-          type: "string"
-          title: "Cache Dir"
         crs:
           type: "string"
           title: "Crs"
@@ -1031,7 +1028,6 @@ components:
       type: "object"
       required:
         - "name"
-        - "cache_dir"
         - "crs"
         - "gsd_m"
         - "lonlat_bounds"
@@ -1040,6 +1036,7 @@ components:
         - "model"
         - "model_sha256"
       title: "ReferenceOut"
+      description: "A loaded reference (no server paths: its name is the cache directory's name)."
     TrackPointOut:
       properties:
         frame_id:
@@ -1161,3 +1158,4 @@ components:
 security:
   - ApiKeyHeader: []
   - BearerKey: []
+  - {}

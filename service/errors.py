@@ -48,16 +48,21 @@ class UnknownJobError(ServiceError):
     """No job of that id exists."""
 
 
-class FlightUnavailableError(ServiceError):
-    """The flight id is taken by another API key (409; the flight itself stays invisible)."""
-
-
 class FrameExistsError(ServiceError):
     """A frame id is already in the flight (409 unless the request says ``replace=true``)."""
 
 
 class UnauthorizedError(ServiceError):
     """No API key, or an unknown one, on a server that requires keys."""
+
+
+class AuthRateLimitedError(ServiceError):
+    """Too many failed key checks from one client address (429; retry after
+    ``retry_after_s``)."""
+
+    def __init__(self, message: str = "", retry_after_s: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class NotReadyError(ServiceError):
@@ -96,9 +101,9 @@ HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     OutOfCoverageError: (422, "Prior outside every reference"),
     UnknownFlightError: (404, "Unknown flight"),
     UnknownJobError: (404, "Unknown job"),
-    FlightUnavailableError: (409, "Flight id not available"),
     FrameExistsError: (409, "Frame already in the flight"),
     UnauthorizedError: (401, "Unauthorized"),
+    AuthRateLimitedError: (429, "Too many failed API key checks"),
     NotReadyError: (503, "Service not ready"),
     OverloadedError: (429, "Too many requests"),
     BusyError: (503, "Service busy"),

@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
-from service.errors import FlightUnavailableError, InvalidParameterError, StoreError
+from service.errors import InvalidParameterError, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +73,32 @@ _COLUMNS = (("flights", "owner", "TEXT"), ("jobs", "owner", "TEXT"))
 
 
 def _migrate(db: sqlite3.Connection) -> None:
+    _add_columns(db)
+    _scope_owned_flights(db)
+
+
+def _scope_owned_flights(db: sqlite3.Connection) -> None:
+    """Give the owned flights of an older database their key-scoped ids (``scoped``)."""
+    old = db.execute("SELECT id, owner FROM flights WHERE owner IS NOT NULL AND "
+                     "instr(id, ?) = 0", (OWNER_SEP,)).fetchall()
+    if not old:
+        return
+    db.execute("BEGIN IMMEDIATE")
+    try:
+        db.execute("PRAGMA defer_foreign_keys=ON")
+        for flight, owner in old:
+            new = scoped(flight, owner)
+            for table in ("fixes", "jobs", "events"):
+                db.execute(f"UPDATE {table} SET flight_id=? WHERE flight_id=?", (new, flight))
+            db.execute("UPDATE flights SET id=? WHERE id=?", (new, flight))
+        db.execute("COMMIT")
+    except BaseException:
+        db.execute("ROLLBACK")
+        raise
+    log.info("%d owned flight(s) moved to key-scoped ids", len(old))
+
+
+def _add_columns(db: sqlite3.Connection) -> None:
     for table, column, kind in _COLUMNS:
         have = {r[1] for r in db.execute(f"PRAGMA table_info({table})")}
         if column not in have:
@@ -81,6 +107,21 @@ def _migrate(db: sqlite3.Connection) -> None:
             except sqlite3.OperationalError:  # another process added it in the meantime
                 if column not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
                     raise
+
+
+OWNER_SEP = "/"
+"""Between a key's name and its flight id in a stored flight id: each API key has its own
+flight ids (``/`` is in neither a flight id nor a key name)."""
+
+
+def scoped(flight_id: str, owner: str | None) -> str:
+    """The stored id of an API key's flight (the flight id itself on a server without keys)."""
+    return flight_id if owner is None else f"{owner}{OWNER_SEP}{flight_id}"
+
+
+def unscoped(stored_id: str) -> str:
+    """The flight id its key knows from a stored id."""
+    return stored_id.rpartition(OWNER_SEP)[2]
 
 
 def utc_now() -> str:
@@ -191,19 +232,11 @@ class Store:
     # flights and fixes ---------------------------------------------------------------------
 
     def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
-        """Whether the flight exists (and, given an owner, belongs to it)."""
+        """Whether the stored flight id exists (and, given an owner, belongs to it)."""
         if owner is None:
             return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
         return bool(self._query("SELECT 1 FROM flights WHERE id=? AND owner=?",
                                 (flight_id, owner)))
-
-    def check_flight_owner(self, flight_id: str, owner: str | None) -> None:
-        """Raise ``FlightUnavailableError`` if another owner holds this flight id."""
-        if owner is not None:
-            rows = self._query("SELECT owner FROM flights WHERE id=?", (flight_id,))
-            if rows and rows[0][0] != owner:
-                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
-                                             "choose another")
 
     def flights(self) -> list[str]:
         return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
@@ -211,13 +244,11 @@ class Store:
     @staticmethod
     def _ensure_flight(db: sqlite3.Connection, flight_id: str, owner: str | None = None,
                        ) -> None:
+        if owner is not None and flight_id != scoped(unscoped(flight_id), owner):
+            raise InvalidParameterError(f"flight {flight_id!r} is not a flight id of key "
+                                        f"{owner!r} (see store.scoped)")
         db.execute("INSERT OR IGNORE INTO flights (id, created_utc, owner) VALUES (?, ?, ?)",
                    (flight_id, utc_now(), owner))
-        if owner is not None:
-            row = db.execute("SELECT owner FROM flights WHERE id=?", (flight_id,)).fetchone()
-            if row[0] != owner:
-                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
-                                             "choose another")
 
     def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
                 job_id: str | None = None, owner: str | None = None) -> None:

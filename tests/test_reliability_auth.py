@@ -25,7 +25,7 @@ from service.api.observability import JsonFormatter
 from service.api.security import KeyRing, parse_key, presented_key
 from service.errors import ConfigurationError
 from service.settings import Settings
-from service.store import NewFrame, Store
+from service.store import NewFrame, Store, scoped
 from tests.test_service_api import frame_png, is_problem, latlon, path_frames, wait_job
 from tests.test_service_api import world as world  # the module-scoped fixture
 
@@ -37,7 +37,9 @@ B = {"Authorization": f"Bearer {KEY_B}"}
 
 
 @pytest.fixture
-def keyed(world: dict[str, Any], tmp_path: Path) -> Iterator[TestClient]:
+def keyed(world: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+          ) -> Iterator[TestClient]:
+    monkeypatch.setattr(security, "AUTH_FAILURE_LIMIT", 1000)  # these tests fail on purpose
     settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
                         api_keys=(f"alice={KEY_A}", f"bob={KEY_B}"))  # type: ignore[arg-type]
     with TestClient(create_app(settings)) as c:
@@ -77,6 +79,7 @@ def test_a_key_sees_only_its_own_flights_and_jobs(keyed: TestClient,
                                                   world: dict[str, Any]) -> None:
     r = localize(keyed, world, A, flight_id="alice-f")
     assert r.status_code == 200 and r.json()["status"] == "ok", r.text
+    fid = r.json()["frame_id"]
     frames = path_frames(world, 2)
     up = keyed.post("/flights/alice-batch/frames", headers=A,
                     files=[("files", (n, d, "image/png")) for n, _, _, d in frames],
@@ -94,18 +97,71 @@ def test_a_key_sees_only_its_own_flights_and_jobs(keyed: TestClient,
         assert theirs.json()["title"] == unknown.json()["title"]
     assert keyed.get(f"/jobs/{job_id}", headers=A).json()["id"] == job_id
     is_problem(keyed.get(f"/jobs/{job_id}", headers=B), 404)
-    # bob cannot write into alice's flight id (409, nothing of hers is shown or changed)
-    is_problem(localize(keyed, world, B, flight_id="alice-f"), 409, "not available")
-    is_problem(keyed.post("/flights/alice-f/frames", headers=B,
-                          files=[("files", (n, d, "image/png")) for n, _, _, d in frames],
-                          data={"lat": str(frames[0][1]), "lon": str(frames[0][2])}),
-               409, "not available")
-    assert len(keyed.get("/trajectory/alice-f", headers=A).json()["fixes"]) == 1
-    assert localize(keyed, world, B, flight_id="bob-f").status_code == 200
+    # flight ids are per key: bob's "alice-f" is his own flight, nothing of alice's is shown,
+    # changed or refused (a 409 would tell him that the id exists)
+    mine = localize(keyed, world, B, flight_id="alice-f", frame_id=fid)
+    assert mine.status_code == 200, mine.text
+    up = keyed.post("/flights/alice-f/frames", headers=B,
+                    files=[("files", (n, d, "image/png")) for n, _, _, d in frames],
+                    data={"lat": str(frames[0][1]), "lon": str(frames[0][2])})
+    assert up.status_code == 202 and up.json()["flight_id"] == "alice-f", up.text
+    keyed.headers.update(B)
+    assert wait_job(keyed, up.json()["job_id"])["flight_id"] == "alice-f"
+    keyed.headers.pop("X-API-Key", None)
+    keyed.headers.pop("Authorization")
+    assert [f["frame_id"] for f in keyed.get("/trajectory/alice-f", headers=A).json()[
+        "fixes"]] == [fid]
+    assert len(keyed.get("/trajectory/alice-f", headers=B).json()["fixes"]) == 1 + len(frames)
+    is_problem(localize(keyed, world, A, flight_id="alice-f", frame_id=fid), 409, "already")
     store = keyed.app.state.ctx.store  # type: ignore[attr-defined]
     owners = dict(store._query("SELECT id, owner FROM flights"))
-    assert owners == {"alice-f": "alice", "alice-batch": "alice", "bob-f": "bob"}
+    assert owners == {"alice/alice-f": "alice", "alice/alice-batch": "alice",
+                      "bob/alice-f": "bob"}
     assert KEY_A not in json.dumps(store._query("SELECT * FROM jobs"))
+
+
+def test_failed_key_checks_are_counted_and_rate_limited_per_address(
+        world: dict[str, Any], tmp_path: Path) -> None:
+    settings = Settings(caches=(world["cache"],), db=tmp_path / "db.sqlite", model="sift",
+                        api_keys=(f"alice={KEY_A}", f"bob={KEY_B}"))  # type: ignore[arg-type]
+    app = create_app(settings)
+    with TestClient(app) as guesser, TestClient(app, client=("10.0.0.9", 5000)) as other:
+        assert guesser.get("/ready", headers=A).status_code == 200  # alice flies from here
+        limit = security.AUTH_FAILURE_LIMIT
+        for i in range(limit):
+            is_problem(guesser.get("/ready", headers={"X-API-Key": WRONG + str(i)}), 401)
+        for headers in ({"X-API-Key": WRONG}, {}, B):  # bob's key was not seen from here
+            r = guesser.get("/ready", headers=headers)
+            is_problem(r, 429, "failed API key checks", "retry in")
+            assert 1 <= int(r.headers["retry-after"]) <= security.AUTH_WINDOW_S
+            assert r.json()["type"] == "urn:irfix:problem:auth-rate-limited"
+        assert guesser.get("/ready", headers=A).status_code == 200  # a known key still flies
+        assert guesser.get("/health").status_code == 200  # public paths are not limited
+        assert other.get("/ready", headers=B).status_code == 200  # another address is not
+        is_problem(other.get("/ready"), 401)
+        metrics = guesser.get("/metrics", headers=A).text
+    assert f'irfix_auth_failures_total{{reason="unknown"}} {float(limit)}' in metrics
+    assert 'irfix_auth_failures_total{reason="rate_limited"} 3.0' in metrics
+    assert 'irfix_auth_failures_total{reason="missing"} 1.0' in metrics
+
+
+def test_the_limiter_window_slides_and_memory_is_bounded() -> None:
+    now = [0.0]
+    lim = security.FailureLimiter(limit=3, window_s=10.0, clock=lambda: now[0], max_clients=2)
+    for t in (0.0, 1.0, 2.0):
+        now[0] = t
+        assert lim.blocked_for_s("a") == 0.0
+        lim.failed("a")
+    assert lim.blocked_for_s("a") == pytest.approx(8.0)  # the first failure leaves at 10 s
+    now[0] = 10.0
+    assert lim.blocked_for_s("a") == 0.0
+    lim.failed("a")
+    assert lim.blocked_for_s("a") == pytest.approx(1.0)
+    lim.failed("b")
+    lim.failed("c")  # a third address: the least recently seen ("a") is forgotten
+    assert lim.blocked_for_s("a") == 0.0
+    lim.succeeded("c", "alice")
+    assert lim.known("c", "alice") and not lim.known("c", "bob") and not lim.known("b", "alice")
 
 
 def test_keys_compared_in_constant_time_against_all_keys(
@@ -274,16 +330,38 @@ def test_owner_columns_migrate_an_existing_database(tmp_path: Path) -> None:
             assert store.flight_exists("old") and not store.flight_exists("old", "alice")
             assert store.job("old-job") is not None and store.job("old-job", "alice") is None
     with Store(db) as store:
-        store.create_job("new-job", "new", [NewFrame("a.png", 1.0, None, b"x")], {},
-                         owner="alice")
+        store.create_job("new-job", scoped("new", "alice"),
+                         [NewFrame("a.png", 1.0, None, b"x")], {}, owner="alice")
         assert store.job("new-job", "alice") is not None and store.job("new-job", "bob") is None
-        assert store.flight_exists("new", "alice") and not store.flight_exists("new", "bob")
-        store.put_fix("new", "b.png", 2.0, {"status": "no_match"}, owner="alice")
-        with pytest.raises(Exception, match="not available"):
-            store.put_fix("new", "c.png", 3.0, {"status": "no_match"}, owner="bob")
-        with pytest.raises(Exception, match="not available"):
-            store.put_fix("old", "c.png", 3.0, {"status": "no_match"}, owner="bob")
-        assert [f["frame_id"] for f in store.fixes("new")] == ["b.png"]
+        assert store.flight_exists("alice/new", "alice")
+        assert not store.flight_exists("alice/new", "bob") and not store.flight_exists("new")
+        store.put_fix(scoped("new", "bob"), "b.png", 2.0, {"status": "no_match"}, owner="bob")
+        with pytest.raises(Exception, match="not a flight id of key"):
+            store.put_fix(scoped("new", "alice"), "c.png", 3.0, {"status": "no_match"},
+                          owner="bob")
+        assert store.fixes("alice/new") == [] and len(store.fixes("bob/new")) == 1
+
+
+def test_owned_flights_of_an_older_database_get_key_scoped_ids(tmp_path: Path) -> None:
+    """A database from before per-key flight ids (owner column, bare ids) is moved over: every
+    table follows, and the key still finds its flight, fixes, job and events."""
+    db = tmp_path / "owned.sqlite"
+    with Store(db) as store:
+        store.create_job("j", "f", [NewFrame("a.png", 1.0, None, b"x")], {})
+        store.put_fix("f", "a.png", 1.0, {"status": "no_match"}, job_id="j")
+        store.put_fix("open", "b.png", 2.0, {"status": "no_match"})
+    with sqlite3.connect(db) as con:  # what an older server wrote: bare ids, with an owner
+        con.execute("UPDATE flights SET owner='alice' WHERE id='f'")
+        con.execute("UPDATE jobs SET owner='alice'")
+    for _ in range(2):  # idempotent
+        with Store(db) as store:
+            assert store.flights() == ["alice/f", "open"]
+            assert store.flight_exists("alice/f", "alice")
+            assert [f["frame_id"] for f in store.fixes("alice/f")] == ["a.png"]
+            assert store.job("j", "alice")["flight_id"] == "alice/f"  # type: ignore[index]
+            assert {e.flight_id for e in store.events(None)} == {"alice/f", "open"}
+            fk = store._query("PRAGMA foreign_key_check")
+            assert fk == []
 
 
 def test_openapi_documents_the_security_scheme() -> None:
@@ -292,7 +370,10 @@ def test_openapi_documents_the_security_scheme() -> None:
     assert schemes["ApiKeyHeader"] == {**schemes["ApiKeyHeader"], "type": "apiKey",
                                        "in": "header", "name": "X-API-Key"}
     assert schemes["BearerKey"]["scheme"] == "bearer"
-    assert spec["security"] == [{"ApiKeyHeader": []}, {"BearerKey": []}]
+    # no key needed until keys are configured: the empty requirement is listed beside them
+    assert spec["security"] == [{"ApiKeyHeader": []}, {"BearerKey": []}, {}]
+    keyed = create_app(Settings(api_keys=(f"alice={KEY_A}",))).openapi()  # type: ignore[arg-type]
+    assert keyed["security"] == [{"ApiKeyHeader": []}, {"BearerKey": []}]
     assert spec["paths"]["/health"]["get"]["security"] == []
     for path, ops in spec["paths"].items():
         if path != "/health":

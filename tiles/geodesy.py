@@ -153,6 +153,21 @@ def haversine_m(lat1: Any, lon1: Any, lat2: Any, lon2: Any) -> Any:
     return float(dist) if np.ndim(dist) == 0 else dist
 
 
+def distance_to_lonlat_bounds_m(lat: float, lon: float, west: float, south: float,
+                                east: float, north: float) -> float:
+    """Ground distance (m) from (lat, lon) to the nearest point of a lon/lat box (0 inside);
+    a box with ``west > east`` crosses the antimeridian."""
+    lat_c = min(max(lat, south), north)
+    spans = [(west, east)] if west <= east else [(west, 180.0), (-180.0, east)]
+    best = math.inf
+    for w, e in spans:
+        if w <= lon <= e:
+            return float(haversine_m(lat, lon, lat_c, lon))
+        for edge in (w, e):
+            best = min(best, float(haversine_m(lat, lon, lat_c, edge)))
+    return best
+
+
 def metres_to_map_units(crs: pyproj.CRS, lon: float, lat: float, distance_m: float) -> float:
     """A ground distance around (lon, lat) expressed in map units of ``crs`` (scale-corrected)."""
     if crs.is_geographic:  # degrees of longitude are the longer ones

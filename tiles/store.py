@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from models.types import Features
 from tiles.errors import CacheError, IncompleteCacheError, StaleCacheError
+from tiles.geodesy import distance_to_lonlat_bounds_m
 from tiles.grid import Bounds, TileGrid, TileKey, pixel_to_map
 from tiles.lookup import SpatialIndex
 from tiles.manifest import (
@@ -50,6 +51,10 @@ from tiles.manifest import (
 from tiles.raster import reference_identity
 
 log = logging.getLogger(__name__)
+
+FOOTPRINT_SLACK_M = 1000.0
+"""``tiles_in_circle`` asks the R-tree only within this much (plus 1 %) of the footprint: the
+box test is approximate near the poles; the tiles' own bounds decide."""
 
 DEFAULT_CACHE_BYTES = 128 << 20
 
@@ -340,7 +345,13 @@ class TileStore:
         return [(TileKey(c, r), Bounds(w, s, e, n)) for c, r, w, s, e, n in rows]
 
     def tiles_in_circle(self, lat: float, lon: float, radius_m: float) -> list[TileKey]:
-        """Tiles with features intersecting a circle, nearest first."""
+        """Tiles with features intersecting a circle, nearest first; none when the circle is
+        off the reference's lon/lat footprint (a projection's scale factor far outside its
+        zone would otherwise blow the radius up to the whole reference)."""
+        b = self.manifest.lonlat_bounds
+        off_m = distance_to_lonlat_bounds_m(lat, lon, b.west, b.south, b.east, b.north)
+        if off_m > radius_m * 1.01 + FOOTPRINT_SLACK_M:
+            return []
         return self.spatial_index().in_circle(lat, lon, radius_m)
 
     def tiles_in_polygon(self, vertices_lonlat: Sequence[tuple[float, float]]) -> list[TileKey]:

@@ -67,7 +67,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
-from service.store import NewFrame, Store
+from service.store import NewFrame, Store, scoped, unscoped
 from service.trajectory import (
     FORMATS,
     LAYERS,
@@ -95,8 +95,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
                              "free within two frame budgets (Retry-After)"))
 }
 ERRORS[429] = RESPONSE_429
-ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key, or a frame "
-                                             "id already in the flight (send replace=true)"}
+ERRORS[409] = {**ERRORS[404], "description": "a frame id already in the flight (send "
+                                             "replace=true)"}
 
 
 def problem(status: int, title: str, detail: str, type_: str, instance: str,
@@ -208,7 +208,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
     @app.exception_handler(StarletteHTTPException)
     async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return problem(exc.status_code, str(exc.detail), f"{request.method} "
-                       f"{request.url.path}: {exc.detail}", "about:blank", request.url.path)
+                       f"{request.url.path}: {exc.detail}", "about:blank", request.url.path,
+                       dict(exc.headers or {}))  # 405: Allow
 
     # --- health --------------------------------------------------------------------------
 
@@ -235,7 +236,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         for ref in ctx.references:
             m = ref.store.manifest
             f = m.grid.frame
-            out.append({"name": ref.name, "cache_dir": str(ref.store.cache_dir), "crs": f.crs,
+            out.append({"name": ref.name, "crs": f.crs,
                         "gsd_m": f.gsd_m, "lonlat_bounds": list(m.lonlat_bounds),
                         "tiles": len(m.grid),
                         "keypoints": None if m.stats is None else m.stats.keypoints,
@@ -277,11 +278,10 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         owner = current_owner()
         if flight_id is not None:
             check_flight_id(flight_id)
-            store.check_flight_owner(flight_id, owner)
         if frame_id is not None:
             check_name(frame_id, "frame_id")
             if flight_id is not None and not replace:
-                _check_new_frames(store, flight_id, [frame_id])
+                _check_new_frames(store, flight_id, scoped(flight_id, owner), [frame_id])
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
         name = check_name(frame.filename or "frame", "frame file name")
@@ -293,7 +293,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         out = ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
                                                      "flight_id": flight_id})
         if flight_id is not None:
-            store.put_fix(flight_id, fid, t, out, owner=owner)
+            store.put_fix(scoped(flight_id, owner), fid, t, out, owner=owner)
         return out
 
     # --- flights -------------------------------------------------------------------------
@@ -315,7 +315,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         covariance)."""
         check_flight_id(flight)
         store = ctx.store
-        if store is None or not store.flight_exists(flight, current_owner()):
+        owner = current_owner()
+        if store is None or not store.flight_exists(scoped(flight, owner), owner):
             raise UnknownFlightError(f"no flight {flight[:80]!r}")
         if format not in FORMATS:
             raise InvalidParameterError(f"format {format[:20]!r} is not one of "
@@ -323,7 +324,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         if layer not in LAYERS:
             raise InvalidParameterError(f"layer {layer[:20]!r} is not one of "
                                         f"{', '.join(LAYERS)}")
-        fixes = store.fixes(flight)
+        fixes = store.fixes(scoped(flight, owner))
         track = flight_track(fixes, settings.accel_sigma_mps2)
         if format == "geojson":
             return JSONResponse(to_geojson(track, fixes, cast(Layer, layer)),
@@ -356,8 +357,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         they are stored."""
         check_flight_id(flight)
         start = sse.parse_last_event_id(last_event_id, after)
-        store = ctx.store
-        if store is None or not store.flight_exists(flight, current_owner()):
+        store, owner = ctx.store, current_owner()
+        if store is None or not store.flight_exists(scoped(flight, owner), owner):
             raise UnknownFlightError(f"no flight {flight[:80]!r}")
         server = request.app.state
 
@@ -365,7 +366,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             return bool(getattr(getattr(server, "server", None), "should_exit", False))
 
         return StreamingResponse(
-            sse.stream(store, flight, start, stopped, request.is_disconnected),
+            sse.stream(store, scoped(flight, owner), start, stopped, request.is_disconnected),
             media_type="text/event-stream",
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
@@ -394,7 +395,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         _, store = ctx.require_ready()
         check_flight_id(flight)
         owner = current_owner()
-        store.check_flight_owner(flight, owner)
+        stored = scoped(flight, owner)
         defaults = {k: _finite(k, v) for k, v in (
             ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
             ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg))
@@ -423,9 +424,9 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             rows.update(parse_telemetry(tf.name, tf.data))
         batch = _batch(frames, rows, defaults, settings.max_frame_pixels)
         if not replace:
-            _check_new_frames(store, flight, [f.frame_id for f in batch])
+            _check_new_frames(store, flight, stored, [f.frame_id for f in batch])
         first = batch[0]
-        history = observations(store.recent_fixes(flight, first.t))
+        history = observations(store.recent_fixes(stored, first.t))
         prior, why = resolve_prior(first.prior, defaults, history, first.t,
                                    settings.accel_sigma_mps2)
         if prior is None:
@@ -439,7 +440,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise OutOfCoverageError(f"flight {flight!r}: the priors are outside every loaded "
                                      "reference (see GET /references)")
         job_id = uuid.uuid4().hex
-        store.create_job(job_id, flight, batch, defaults, owner=owner)
+        store.create_job(job_id, stored, batch, defaults, owner=owner)
         assert ctx.runner is not None
         ctx.runner.submit(job_id)
         return {"job_id": job_id, "flight_id": flight, "frames": len(batch),
@@ -453,7 +454,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         found = None if ctx.store is None else ctx.store.job(job_id, current_owner())
         if found is None:
             raise UnknownJobError(f"no job {job_id[:80]!r}")
-        return found
+        return {**found, "flight_id": unscoped(found["flight_id"])}
 
     return app
 
@@ -466,9 +467,10 @@ def _own_job(ctx: ServiceContext, job_id: str | None) -> str | None:
     return job_id if ctx.store.job(job_id, owner) is not None else None
 
 
-def _check_new_frames(store: Store, flight: str, frame_ids: list[str]) -> None:
-    """409 when the flight already has any of these frame ids (nothing is stored)."""
-    taken = store.existing_frames(flight, frame_ids)
+def _check_new_frames(store: Store, flight: str, stored: str, frame_ids: list[str]) -> None:
+    """409 when the flight (stored as ``stored``) already has any of these frame ids (nothing
+    is stored)."""
+    taken = store.existing_frames(stored, frame_ids)
     if taken:
         more = f" and {len(taken) - 3} more" if len(taken) > 3 else ""
         raise FrameExistsError(f"flight {flight!r} already has frame(s) "

@@ -172,8 +172,9 @@ class Metrics:
                                "frames being localized now (HTTP requests and job frames)",
                                registry=r)
         self.auth_failures = Counter("irfix_auth_failures",
-                                     "requests refused for a missing or unknown API key",
-                                     registry=r)
+                                     "requests refused for a missing or unknown API key, or "
+                                     "rate-limited after too many (reason)",
+                                     ["reason"], registry=r)
         r.register(StoreCollector(ctx))
 
     def exposition(self) -> bytes:

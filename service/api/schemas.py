@@ -114,8 +114,9 @@ class JobAccepted(BaseModel):
 
 
 class ReferenceOut(BaseModel):
+    """A loaded reference (no server paths: its name is the cache directory's name)."""
+
     name: str
-    cache_dir: str
     crs: str
     gsd_m: float
     lonlat_bounds: list[float] = Field(description="[west, south, east, north]")

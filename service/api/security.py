@@ -11,6 +11,11 @@ otherwise 401 problem+json with ``WWW-Authenticate``.
 * Neither the key nor its digest is ever logged: a key is known by its *name* — the ``NAME``
   of ``NAME=KEY``, else ``key-`` + 12 hex of its SHA-256. The name is the owner stored on the
   flights and jobs the key creates; another key gets 404 for them (ids do not leak).
+* Failed key checks are counted (``irfix_auth_failures_total{reason}``) and limited per
+  client address: after ``AUTH_FAILURE_LIMIT`` in ``AUTH_WINDOW_S`` the address gets 429 with
+  ``Retry-After`` (the key is not even checked) until the window has room again — except for a
+  key that already authenticated from that address, so a guessing neighbour behind the same
+  NAT does not lock out a drone that is flying.
 * CORS is off (no ``Access-Control-Allow-Origin`` at all) unless ``cors_origins`` lists origins.
 """
 
@@ -20,8 +25,12 @@ import contextvars
 import hashlib
 import hmac
 import logging
+import math
 import re
-from collections.abc import Iterable
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +41,13 @@ from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.api.observability import KEY_NAME_SCOPE, current_request_id
-from service.errors import HTTP_STATUS, ConfigurationError, UnauthorizedError, problem_type
+from service.errors import (
+    HTTP_STATUS,
+    AuthRateLimitedError,
+    ConfigurationError,
+    UnauthorizedError,
+    problem_type,
+)
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -42,6 +57,10 @@ MIN_KEY_CHARS = 16
 MAX_KEY_CHARS = 1024
 PUBLIC_PATHS = frozenset({"/health"})
 CHALLENGE = 'Bearer realm="irfix"'
+AUTH_FAILURE_LIMIT = 10
+AUTH_WINDOW_S = 60.0
+MAX_TRACKED_CLIENTS = 10_000
+"""Client addresses remembered by the limiter (least recently seen forgotten first)."""
 SCHEMES: dict[str, dict[str, Any]] = {
     "ApiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
                      "description": "An API key of the server (IRFIX_API_KEYS or "
@@ -143,6 +162,69 @@ def presented_key(headers: Iterable[tuple[bytes, bytes]]) -> str | None:
     return key[:MAX_KEY_CHARS + 1] if key else None
 
 
+class FailureLimiter:
+    """Failed key checks per client address in a sliding window, and the key names that
+    authenticated from each address (thread-safe, bounded memory)."""
+
+    def __init__(self, limit: int | None = None, window_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic,
+                 max_clients: int = MAX_TRACKED_CLIENTS) -> None:
+        self.limit = AUTH_FAILURE_LIMIT if limit is None else limit
+        self.window_s = AUTH_WINDOW_S if window_s is None else window_s
+        self.clock, self.max_clients = clock, max_clients
+        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
+        self._known: OrderedDict[str, set[str]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def blocked_for_s(self, client: str) -> float:
+        """Seconds until ``client`` may try an unknown key again (0: now)."""
+        with self._lock:
+            times = self._failures.get(client)
+            if times is None:
+                return 0.0
+            now = self.clock()
+            while times and times[0] <= now - self.window_s:
+                times.popleft()
+            if len(times) < self.limit:
+                return 0.0
+            return times[-self.limit] + self.window_s - now
+
+    def failed(self, client: str) -> None:
+        with self._lock:
+            self._remember(self._failures, client, deque()).append(self.clock())
+
+    def succeeded(self, client: str, name: str) -> None:
+        with self._lock:
+            self._remember(self._known, client, set()).add(name)
+
+    def known(self, client: str, name: str) -> bool:
+        with self._lock:
+            return name in self._known.get(client, ())
+
+    def _remember(self, table: OrderedDict[str, Any], client: str, empty: Any) -> Any:
+        table.setdefault(client, empty)
+        table.move_to_end(client)
+        while len(table) > self.max_clients:
+            table.popitem(last=False)
+        return table[client]
+
+
+def client_address(scope: Scope) -> str:
+    client = scope.get("client")
+    return str(client[0]) if client else "unknown"
+
+
+def rate_limited(path: str, retry_s: int, limit: int, window_s: float) -> JSONResponse:
+    exc = AuthRateLimitedError(f"more than {limit} failed API key checks from this address "
+                               f"in {window_s:g} s; retry in {retry_s} s", retry_s)
+    status, title = HTTP_STATUS[AuthRateLimitedError]
+    return JSONResponse({"type": problem_type(exc), "title": title, "status": status,
+                         "detail": str(exc), "instance": path,
+                         "request_id": current_request_id()}, status_code=status,
+                        media_type="application/problem+json",
+                        headers={"Retry-After": str(retry_s)})
+
+
 def unauthorized(path: str, detail: str, invalid: bool) -> JSONResponse:
     challenge = CHALLENGE + (', error="invalid_token"' if invalid else "")
     status, title = HTTP_STATUS[UnauthorizedError]
@@ -154,34 +236,54 @@ def unauthorized(path: str, detail: str, invalid: bool) -> JSONResponse:
 
 
 class ApiKeyAuth:
-    """Refuse requests without a configured key (401); record the key's name as the owner."""
+    """Refuse requests without a configured key (401), or from an address with too many
+    failed checks (429); record the key's name as the owner."""
 
-    def __init__(self, app: ASGIApp, ring: KeyRing, public: frozenset[str]) -> None:
+    def __init__(self, app: ASGIApp, ring: KeyRing, public: frozenset[str],
+                 limiter: FailureLimiter | None = None,
+                 refused: Callable[[str], None] = lambda reason: None) -> None:
         self.app = app
         self.ring = ring
         self.public = public
+        self.limiter = limiter or FailureLimiter()
+        self.refused = refused
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in self.public:
             OWNER.set(None)
             await self.app(scope, receive, send)
             return
+        client = client_address(scope)
         presented = presented_key(scope.get("headers") or [])
         key = self.ring.authenticate(presented) if presented else None
+        wait_s = self.limiter.blocked_for_s(client)
+        if wait_s > 0 and not (key is not None and self.limiter.known(client, key.name)):
+            self.refused("rate_limited")
+            lim = self.limiter
+            resp = rate_limited(scope["path"], max(math.ceil(wait_s), 1), lim.limit,
+                                lim.window_s)
+            await resp(scope, receive, send)
+            return
         if key is None:
             why = "unknown API key" if presented else "no API key"
-            log.warning("refused %s %s: %s", scope["method"], scope["path"][:200], why)
+            self.limiter.failed(client)
+            self.refused("unknown" if presented else "missing")
+            log.warning("refused %s %s from %s: %s", scope["method"], scope["path"][:200],
+                        client, why)
             resp = unauthorized(scope["path"], f"{why}: send X-API-Key: KEY or "
                                 "Authorization: Bearer KEY", invalid=bool(presented))
             await resp(scope, receive, send)
             return
+        self.limiter.succeeded(client, key.name)
         OWNER.set(key.name)
         scope[KEY_NAME_SCOPE] = key.name
         await self.app(scope, receive, send)
 
 
-def document(app: FastAPI, public: Iterable[str]) -> None:
-    """Add the security schemes, the requirement and a 401 response to the OpenAPI."""
+def document(app: FastAPI, public: Iterable[str], required: bool) -> None:
+    """Add the security schemes, the requirement and a 401 response to the OpenAPI. A server
+    without keys (``required`` False, as ``openapi.yaml`` is written) lists the empty
+    requirement ``{}`` beside the keys: no key is needed until keys are configured."""
     build = app.openapi
     public = frozenset(public)
 
@@ -191,7 +293,7 @@ def document(app: FastAPI, public: Iterable[str]) -> None:
         if "securitySchemes" in components:
             return spec
         components["securitySchemes"] = SCHEMES
-        spec["security"] = [{name: []} for name in SCHEMES]
+        spec["security"] = [{name: []} for name in SCHEMES] + ([] if required else [{}])
         for path, ops in spec.get("paths", {}).items():
             for op in ops.values():
                 if path in public:
@@ -212,7 +314,12 @@ def install_security(app: FastAPI, settings: Settings) -> KeyRing:
     ring = KeyRing.from_settings(settings)
     public = PUBLIC_PATHS | ({"/metrics"} if settings.metrics_public else set())
     if ring:
-        app.add_middleware(ApiKeyAuth, ring=ring, public=frozenset(public))
+        def refused(reason: str) -> None:  # the metrics are installed after this middleware
+            metrics = getattr(app.state, "metrics", None)
+            if metrics is not None:
+                metrics.auth_failures.labels(reason).inc()
+
+        app.add_middleware(ApiKeyAuth, ring=ring, public=frozenset(public), refused=refused)
         log.info("API keys required (%d configured: %s)", len(ring.keys),
                  ", ".join(k.name for k in ring.keys))
     if settings.cors_origins:
@@ -221,5 +328,5 @@ def install_security(app: FastAPI, settings: Settings) -> KeyRing:
                            allow_headers=["Authorization", "X-API-Key", "Content-Type",
                                           "X-Request-ID"],
                            expose_headers=["X-Request-ID"], max_age=600)
-    document(app, PUBLIC_PATHS)
+    document(app, PUBLIC_PATHS, required=bool(ring))
     return ring
