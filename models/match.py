@@ -32,7 +32,7 @@ class MatchConfig:
     mutual: bool = True
     ratio: float = 0.95
     min_similarity: float = 0.0
-    chunk: int = 4096
+    chunk: int = 256  # similarity rows at a time (10 MB against 10⁴ reference keypoints)
 
 
 @dataclass(frozen=True)
@@ -54,34 +54,42 @@ class Matches:
 
 
 def _scan(a: NDArray[np.float32], b: NDArray[np.float32], chunk: int,
-          ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32], NDArray[np.intp]]:
+          ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32],
+                     NDArray[np.float32]]:
     """One chunked pass over the similarity matrix a @ b.T.
 
     Returns, per row of ``a``, the best column, its similarity and the second-best similarity
-    (−inf when b has no other candidate), and per column of ``b`` its best row (for the
-    mutual check).
+    (−inf when b has no other candidate), and per column of ``b`` its best similarity (for
+    the mutual check). Only contiguous row reductions and an axis-0 maximum touch the matrix:
+    an ``argmax`` down its columns is several times slower on a C-ordered array.
     """
     n, m = len(a), len(b)
     best = np.zeros(n, np.intp)
     s1 = np.empty(n, np.float32)
     s2 = np.full(n, -np.inf, np.float32)
     col_best = np.full(m, -np.inf, np.float32)
-    col_arg = np.zeros(m, np.intp)
     for start in range(0, n, chunk):
         sims = np.asarray(a[start:start + chunk] @ b.T, np.float32)
         rows = np.arange(sims.shape[0])
         j = np.argmax(sims, axis=1)
         top = sims[rows, j]
         best[start:start + len(rows)], s1[start:start + len(rows)] = j, top
+        np.maximum(col_best, sims.max(axis=0), out=col_best)
         if m > 1:
             sims[rows, j] = -np.inf
             s2[start:start + len(rows)] = sims.max(axis=1)
-            sims[rows, j] = top
-        i = np.argmax(sims, axis=0)
-        v = sims[i, np.arange(m)]
-        better = v > col_best
-        col_best[better], col_arg[better] = v[better], i[better] + start
-    return best, s1, s2, col_arg
+    return best, s1, s2, col_best
+
+
+def _mutual(nn01: NDArray[np.intp], s1: NDArray[np.float32],
+            col_best: NDArray[np.float32]) -> NDArray[np.bool_]:
+    """Rows whose best column has them as its best row: the column's maximum is the row's
+    similarity, and among rows tied at that maximum the first one (``argmax``'s choice)."""
+    cand = np.nonzero(s1 >= col_best[nn01])[0]
+    _, first = np.unique(nn01[cand], return_index=True)
+    keep = np.zeros(len(nn01), bool)
+    keep[cand[first]] = True
+    return keep
 
 
 def match_features(query: Features, reference: Features,
@@ -91,7 +99,7 @@ def match_features(query: Features, reference: Features,
     if len(query) == 0 or len(reference) == 0:
         empty = np.zeros(0, np.intp)
         return Matches(empty, empty, np.zeros(0, np.float32))
-    nn01, s1, s2, nn10 = _scan(query.descriptors.astype(np.float32, copy=False),
+    nn01, s1, s2, col_best = _scan(query.descriptors.astype(np.float32, copy=False),
                                reference.descriptors.astype(np.float32, copy=False),
                                config.chunk)
     keep = s1 >= config.min_similarity
@@ -103,6 +111,6 @@ def match_features(query: Features, reference: Features,
         d2 = np.sqrt(np.maximum(2 - 2 * s2, 0))
         keep &= (d1 < config.ratio * d2) | ~np.isfinite(s2)
     if config.mutual:
-        keep &= nn10[nn01] == np.arange(len(query))
+        keep &= _mutual(nn01, s1, col_best)
     idx0 = np.nonzero(keep)[0]
     return Matches(idx0, nn01[idx0], s1[idx0].astype(np.float32))

@@ -66,6 +66,10 @@ class RefineConfig:
     max_canvas_px: int = 4096
     min_gain: float = 0.5
     passes: int = 2
+    min_distortion: float = 0.05
+    """A first homography closer than this to a translation (``distortion``) is kept as it
+    is: both sides already share one geometry, which is all a pass would give them, and the
+    pass would cost one more extraction and match. 0: always refine."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +102,24 @@ class Refinement:
     accepted: bool
     reason: str = ""
     passes: int = 0
+
+
+def distortion(matrix: Matrix, size: tuple[int, int]) -> float:
+    """How far ``matrix`` (image px → reference px) is from a translation over an image of
+    ``size`` (w, h): the largest |σ − 1| of its local Jacobian's singular values and the
+    largest local rotation (radians), at the four corners and the centre. ∞ when the outline
+    crosses the horizon."""
+    w, h = size
+    worst = 0.0
+    for x, y in ((0, 0), (w, 0), (w, h), (0, h), (w / 2, h / 2)):
+        p = matrix @ np.array([x, y, 1.0])
+        if p[2] <= 1e-9:
+            return math.inf
+        u, sv, vt = np.linalg.svd(jacobian(matrix, x, y))
+        rot = u @ vt
+        angle = abs(math.atan2(rot[1, 0], rot[0, 0]))
+        worst = max(worst, float(np.abs(sv - 1.0).max()), angle)
+    return worst
 
 
 def footprint_box(matrix: Matrix, size: tuple[int, int],
@@ -155,6 +177,13 @@ def refine_homography(extract: MaskedExtract, image: NDArray[np.generic], refere
     px), starting from ``first``; see the module docstring. The result is the last accepted
     pass (``passes`` says how many were), or the first pass' refusal."""
     config = config or RefineConfig()
+    if first.matrix is not None and config.min_distortion > 0:
+        d = distortion(np.asarray(first.matrix, np.float64), (image.shape[1], image.shape[0]))
+        if d < config.min_distortion:
+            empty = np.zeros((0, 2))
+            return Refinement(first, empty, empty, False,
+                              f"not needed: within {d:.3f} of a translation (< "
+                              f"{config.min_distortion:g})")
     out = _refine_once(extract, image, reference, first, match_config, homography_config,
                        config, valid)
     done = 1 if out.accepted else 0

@@ -459,9 +459,11 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
 
 def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Estimate,
                     ref: ReferenceFeatures, config: EngineConfig, expect_unit_scale: bool,
-                    ) -> tuple[Estimate, dict[str, Any]]:
+                    always: bool = False) -> tuple[Estimate, dict[str, Any]]:
     """``first`` after the warp-and-rematch passes (``models.refine.RefineConfig``) when they
-    verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry."""
+    verify and pass the same plausibility checks; else ``first``. Also a diagnostics entry.
+    A ``first`` within ``RefineConfig.min_distortion`` of a translation is kept without a
+    pass unless ``always`` (the track's prediction, which has no matches of its own)."""
     assert first.matrix is not None  # only accepted estimates are refined
 
     def extract(image: NDArray[Any], valid: NDArray[np.bool_] | None) -> Features:
@@ -472,6 +474,9 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     seed = HomographyResult(first.matrix, np.ones(first.inliers, bool))
     rconfig = RegisterConfig(match=config.match, homography=homography_config(config),
                              refine=RefineConfig(passes=config.refine_passes))
+    if always:
+        rconfig = dataclasses.replace(rconfig, refine=dataclasses.replace(
+            rconfig.refine or RefineConfig(), min_distortion=0.0))
     out = refine(extract, frame.image, ref.features, seed, rconfig, valid=frame.valid,
                  check=lambda m: plausibility(m, (w, h), config, expect_unit_scale))
     diag: dict[str, Any] = {"inliers_before": first.inliers,
@@ -879,7 +884,8 @@ def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: Fea
                              scale)
     first = Estimate(ref.name, heading, h_px @ np.linalg.inv(prepared.from_original),
                      np.zeros((0, 2)), np.zeros((0, 2)), 0, 0)
-    est, refined = refine_estimate(extractor, prepared, first, ref_feats, config, True)
+    est, refined = refine_estimate(extractor, prepared, first, ref_feats, config, True,
+                                   always=True)
     _lap(timings, "track", t)
     diag["tracked"] = {"accepted": refined["accepted"], "inliers": est.inliers,
                        "heading_deg": round(heading, 2), "scale": round(scale, 4),

@@ -142,3 +142,36 @@ def test_refinement_of_a_wrong_first_homography_is_refused(scene: dict[str, obje
     assert not none.accepted and "no first homography" in none.reason
     small = refine(scene, first, RefineConfig(max_canvas_px=64))
     assert not small.accepted and "larger than 64" in small.reason
+
+
+def test_distortion_measures_stretch_and_rotation_from_a_translation() -> None:
+    from models.refine import distortion
+
+    assert distortion(np.array([[1, 0, 40.0], [0, 1, -7.0], [0, 0, 1]]), (640, 512)) == 0.0
+    assert distortion(np.diag([1.03, 0.98, 1.0]), (640, 512)) == pytest.approx(0.03)
+    a = np.radians(4.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    assert distortion(rot, (640, 512)) == pytest.approx(a)
+    assert distortion(np.linalg.inv(MILD), (SIZE, SIZE)) > 0.2  # the tilt of the scene
+    horizon = np.array([[1, 0, 0], [0, 1, 0], [-0.01, 0, 1.0]])
+    assert distortion(horizon, (640, 512)) == np.inf
+
+
+def test_a_first_pass_near_a_translation_is_kept_without_a_pass() -> None:
+    """Both sides already share one geometry: no extraction is spent, the estimate stays."""
+    calls: list[int] = []
+
+    def extract(image: np.ndarray, valid: np.ndarray | None) -> Features:
+        calls.append(1)
+        raise AssertionError("no pass expected")
+
+    near = np.array([[1.01, 0.0, 12.0], [0.0, 0.995, -3.0], [0, 0, 1.0]])
+    first = HomographyResult(near, np.ones(40, bool))
+    out = refine_homography(extract, np.zeros((64, 64), np.float32),
+                            Features.empty(8, (64, 64)), first)
+    assert not out.accepted and out.passes == 0 and out.homography is first and not calls
+    assert "not needed" in out.reason
+    forced = refine_homography(lambda i, v: Features.empty(8, (64, 64)),
+                               np.zeros((64, 64), np.float32), Features.empty(8, (64, 64)),
+                               first, config=RefineConfig(min_distortion=0.0))
+    assert "no keypoints" in forced.reason  # the pass ran
