@@ -102,6 +102,17 @@ class Settings(BaseSettings):
         default=(), description="origins allowed by CORS (JSON list); empty: CORS off")
     log_format: Literal["text", "json"] = Field(
         default="text", description="log lines: text, or JSON lines (one object a line)")
+    nmea_listen: str | None = Field(
+        default=None,
+        description="HOST:PORT of a TCP server sending NMEA 0183 (GGA, RMC, VTG, GST) of each "
+                    "new position of the streamed flight (docs/AUTOPILOT.md); unset: off")
+    mavlink_out: str | None = Field(
+        default=None,
+        description="pymavlink connection string (e.g. udpout:127.0.0.1:14550) to send MAVLink "
+                    "GPS_INPUT of each new position and a 1 Hz HEARTBEAT to; unset: off")
+    stream_flight: str | None = Field(
+        default=None, description="the flight whose positions NMEA and MAVLink carry; unset: "
+                                  "the flight of the newest fix")
 
     @field_validator("frame_budget_s")
     @classmethod
@@ -110,6 +121,25 @@ class Settings(BaseSettings):
             raise ValueError(f"frame_budget_s must be a finite number of seconds > 0 (the time "
                              f"one frame may take), got {v}")
         return v
+
+    @field_validator("nmea_listen")
+    @classmethod
+    def _host_port(cls, v: str | None) -> str | None:
+        if v:
+            from service.stream.nmea_server import parse_listen
+
+            parse_listen(v)  # raises ValueError naming the value
+        return v or None
+
+    @field_validator("stream_flight")
+    @classmethod
+    def _flight_id(cls, v: str | None) -> str | None:
+        from service.store import FLIGHT_ID
+
+        if v and not FLIGHT_ID.fullmatch(v):
+            raise ValueError(f"stream_flight {v[:80]!r} must be 1–64 letters, digits, '.', '_' "
+                             "or '-'")
+        return v or None
 
     @field_validator("rotation_step_deg")
     @classmethod

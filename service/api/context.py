@@ -21,6 +21,7 @@ from service.imageio import decode_image
 from service.jobs import JobRunner
 from service.settings import Settings
 from service.store import Store
+from service.stream.publisher import Stream
 from service.trajectory import iso
 from tiles.extract import FeatureExtractor
 
@@ -43,6 +44,7 @@ class ServiceContext:
     references: list[Reference] = field(default_factory=list)
     store: Store | None = None
     runner: JobRunner | None = None
+    stream: Stream | None = None  # NMEA / MAVLink out (docs/AUTOPILOT.md), when configured
     config: EngineConfig = field(default_factory=EngineConfig)
     started: float = field(default_factory=time.time)
     _stack: contextlib.ExitStack = field(default_factory=contextlib.ExitStack)
@@ -63,10 +65,15 @@ class ServiceContext:
         self.store = self._stack.enter_context(Store(s.db))
         if not start_jobs:
             return
+        stream = Stream(s, self.store) if Stream.wanted(s) else None  # its port, before jobs
         self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2,
                                 decode=self.decode)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)
+        if stream is not None:
+            self.stream = stream
+            stream.start()
+            self._stack.callback(stream.stop)
         log.info("ready: model %s, %d reference(s), %d job(s) resumed",
                  self.extractor.name, len(self.references), len(resumed))
 
