@@ -22,6 +22,9 @@ MAX_CLIENTS = 16
 CLIENT_QUEUE_EPOCHS = 64
 """Epochs (one position's sentences) a client may fall behind before it is dropped."""
 SEND_TIMEOUT_S = 5.0
+SEND_BUFFER_BYTES = 32 << 10
+"""The kernel's send buffer per client (fixed, not auto-tuned to megabytes): with the queue,
+what a client may fall behind before it is dropped."""
 ACCEPT_POLL_S = 0.2
 
 
@@ -131,6 +134,7 @@ class NmeaServer:
                 full = len(self._clients) >= self.max_clients
                 if not full:
                     sock.settimeout(self.send_timeout_s)
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
                     client = _Client(sock, peer, self)
                     self._clients.append(client)
             if full:
