@@ -110,6 +110,9 @@ class Settings(BaseSettings):
         default=None,
         description="pymavlink connection string (e.g. udpout:127.0.0.1:14550) to send MAVLink "
                     "GPS_INPUT of each new position and a 1 Hz HEARTBEAT to; unset: off")
+    mavlink_gps_id: int = Field(
+        default=0, ge=0, le=255,
+        description="GPS_INPUT's gps_id: the autopilot's GPS instance fed (0 = GPS1, 1 = GPS2)")
     stream_flight: str | None = Field(
         default=None, description="the flight whose positions NMEA and MAVLink carry; unset: "
                                   "the flight of the newest fix")

@@ -93,6 +93,7 @@ def test_gps_input_of_a_fix() -> None:
                               | ml.IGNORE_VEL_VERT | ml.IGNORE_VERTICAL_ACCURACY)
     assert m.time_usec == int(T0 * 1_000_000) and (m.time_week, m.time_week_ms) == gps_week(T0)
     assert (m.satellites_visible, m.yaw, m.gps_id) == (0, 0, 0)
+    assert gps_input(FIX, gps_id=1).gps_id == 1
 
 
 def test_gps_input_with_an_altitude() -> None:
@@ -116,7 +117,7 @@ def test_gps_input_without_a_fix() -> None:
 
 def test_a_receiver_decodes_gps_input_and_a_1_hz_heartbeat(receiver: tuple[Any, int]) -> None:
     rx, port = receiver
-    sender = MavlinkSender(f"udpout:127.0.0.1:{port}")
+    sender = MavlinkSender(f"udpout:127.0.0.1:{port}", gps_id=1)
     sender.start()
     try:
         first = receive(rx, "HEARTBEAT")
@@ -140,7 +141,7 @@ def test_a_receiver_decodes_gps_input_and_a_1_hz_heartbeat(receiver: tuple[Any, 
     assert (msg.time_week, msg.time_week_ms) == gps_week(T0)
     assert msg.time_usec == int(T0 * 1_000_000)
     assert msg.ignore_flags == gps_input(FIX).ignore_flags
-    assert msg.satellites_visible == 0 and msg.yaw == 0
+    assert msg.satellites_visible == 0 and msg.yaw == 0 and msg.gps_id == 1
 
 
 def test_a_flight_in_the_store_reaches_the_receiver(receiver: tuple[Any, int],

@@ -145,6 +145,8 @@ def test_stream_settings() -> None:
     s = Settings(nmea_listen="127.0.0.1:0", stream_flight="demo-1")
     assert Stream.wanted(s) and s.stream_flight == "demo-1"
     assert Stream.wanted(Settings(mavlink_out="udpout:127.0.0.1:14550"))
+    with pytest.raises(ValidationError, match="mavlink_gps_id"):
+        Settings(mavlink_gps_id=-1)
     with pytest.raises(ValidationError, match="HOST:PORT"):
         Settings(nmea_listen="10110")
     with pytest.raises(ValidationError, match="stream_flight"):

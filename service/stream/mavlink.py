@@ -105,10 +105,10 @@ def _deg_e7(v: float) -> int:
     return round(v * 1e7)
 
 
-def gps_input(p: Position) -> GpsInput:
-    """``GPS_INPUT`` of a position. No DOP (irfix has no satellite geometry), no vertical
-    velocity, no yaw, no satellites; the altitude only when the position has one. Accuracies
-    are 1-σ along the least certain direction."""
+def gps_input(p: Position, gps_id: int = 0) -> GpsInput:
+    """``GPS_INPUT`` of a position, for the autopilot's GPS instance ``gps_id``. No DOP (irfix
+    has no satellite geometry), no vertical velocity, no yaw, no satellites; the altitude only
+    when the position has one. Accuracies are 1-σ along the least certain direction."""
     week, week_ms = gps_week(p.t)
     flags = IGNORE_HDOP | IGNORE_VDOP | IGNORE_VEL_VERT
     lat = lon = 0
@@ -140,8 +140,8 @@ def gps_input(p: Position) -> GpsInput:
             else:
                 speed_sigma = sigma
     fix_type = FIX_TYPE_3D if p.quality == "fix" else FIX_TYPE_NO_FIX
-    return GpsInput(round(p.t * 1e6), 0, flags, week_ms, week, fix_type, lat, lon, alt, 0.0, 0.0,
-                    vn, ve, 0.0, speed_sigma, horiz, vert, 0, 0)
+    return GpsInput(round(p.t * 1e6), gps_id, flags, week_ms, week, fix_type, lat, lon, alt,
+                    0.0, 0.0, vn, ve, 0.0, speed_sigma, horiz, vert, 0, 0)
 
 
 def connect(device: str) -> Any:
@@ -161,8 +161,10 @@ class MavlinkSender:
     arrives is replaced (the autopilot wants the newest). A connection that cannot be opened
     or written is retried every ``RECONNECT_S``."""
 
-    def __init__(self, device: str, heartbeat_period_s: float = HEARTBEAT_PERIOD_S) -> None:
+    def __init__(self, device: str, gps_id: int = 0,
+                 heartbeat_period_s: float = HEARTBEAT_PERIOD_S) -> None:
         self.device = device
+        self.gps_id = gps_id
         self.heartbeat_period_s = heartbeat_period_s
         self._pending: Position | None = None
         self._cond = threading.Condition()
@@ -210,7 +212,7 @@ class MavlinkSender:
                                                   MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
                     next_beat = time.monotonic() + self.heartbeat_period_s
                 if position is not None:
-                    self._conn.mav.gps_input_send(**asdict(gps_input(position)))
+                    self._conn.mav.gps_input_send(**asdict(gps_input(position, self.gps_id)))
                     self.sent += 1
             except OSError as exc:
                 log.warning("MAVLink %s: write failed (%s); reconnecting in %g s", self.device,

@@ -113,7 +113,8 @@ class Publisher:
 
 class Stream:
     """The NMEA server, the MAVLink sender and the publisher feeding them, as the settings
-    ask (``IRFIX_NMEA_LISTEN``, ``IRFIX_MAVLINK_OUT``, ``IRFIX_STREAM_FLIGHT``)."""
+    ask (``IRFIX_NMEA_LISTEN``, ``IRFIX_MAVLINK_OUT``, ``IRFIX_MAVLINK_GPS_ID``,
+    ``IRFIX_STREAM_FLIGHT``)."""
 
     def __init__(self, settings: Settings, store: Store) -> None:
         self.nmea: NmeaServer | None = None
@@ -125,7 +126,7 @@ class Stream:
                 raise ConfigurationError(f"IRFIX_NMEA_LISTEN={settings.nmea_listen}: cannot "
                                          f"listen there: {exc}") from exc
         if settings.mavlink_out:
-            self.mavlink = MavlinkSender(settings.mavlink_out)
+            self.mavlink = MavlinkSender(settings.mavlink_out, settings.mavlink_gps_id)
         sinks: list[Sink] = [s for s in (self.nmea, self.mavlink) if s is not None]
         self.publisher = Publisher(store, sinks, settings.stream_flight,
                                    settings.accel_sigma_mps2)
