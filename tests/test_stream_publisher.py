@@ -131,6 +131,20 @@ def test_frames_without_a_fix(store: Store) -> None:
     assert predicted.sigma_m is not None and predicted.sigma_m > 1.0
 
 
+def test_a_failing_output_does_not_starve_the_others(store: Store,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    class Broken:
+        def publish(self, position: Position) -> None:
+            raise RuntimeError("link down")
+
+    sink = Collect()
+    pub = Publisher(store, [Broken(), sink])
+    put(store, "a", 0)
+    pub.step(0)
+    assert [p.frame_id for p in sink.got] == ["f000"]
+    assert "Broken could not send" in caplog.text
+
+
 def test_progress_events_alone_send_nothing(store: Store) -> None:
     sink = Collect()
     pub = Publisher(store, [sink])

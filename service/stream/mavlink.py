@@ -171,7 +171,6 @@ class MavlinkSender:
         self._stop = False
         self._conn: Any = None
         self._thread = threading.Thread(target=self._run, name="irfix-mavlink", daemon=True)
-        self.sent = 0
 
     def start(self) -> None:
         self._thread.start()
@@ -213,13 +212,14 @@ class MavlinkSender:
                     next_beat = time.monotonic() + self.heartbeat_period_s
                 if position is not None:
                     self._conn.mav.gps_input_send(**asdict(gps_input(position, self.gps_id)))
-                    self.sent += 1
             except OSError as exc:
                 log.warning("MAVLink %s: write failed (%s); reconnecting in %g s", self.device,
                             exc, RECONNECT_S)
                 self._conn.close()
                 self._conn = None
                 retry_at = time.monotonic() + RECONNECT_S
+            except Exception:  # one bad message must not end the heartbeat
+                log.exception("MAVLink %s: GPS_INPUT of %s not sent", self.device, position)
 
     def _open(self) -> Any:
         try:

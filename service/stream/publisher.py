@@ -106,7 +106,10 @@ class Publisher:
         position = position_at(self.store, flight, frame_id, t, self.accel_sigma_mps2)
         self._last = (flight, t, frame_id)
         for sink in self.sinks:
-            sink.publish(position)
+            try:
+                sink.publish(position)
+            except Exception:  # one output's failure must not starve the others
+                log.exception("publisher: %s could not send %s", type(sink).__name__, position)
         self.published += 1
         return position
 
