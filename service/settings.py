@@ -114,8 +114,8 @@ class Settings(BaseSettings):
         default=0, ge=0, le=255,
         description="GPS_INPUT's gps_id: the autopilot's GPS instance fed (0 = GPS1, 1 = GPS2)")
     stream_flight: str | None = Field(
-        default=None, description="the flight whose positions NMEA and MAVLink carry; unset: "
-                                  "the flight of the newest fix")
+        default=None, description="the flight whose positions NMEA and MAVLink carry (KEYNAME/ID "
+                                  "when API keys are set); unset: the flight of the newest fix")
 
     @field_validator("frame_budget_s")
     @classmethod
@@ -137,11 +137,12 @@ class Settings(BaseSettings):
     @field_validator("stream_flight")
     @classmethod
     def _flight_id(cls, v: str | None) -> str | None:
-        from service.store import FLIGHT_ID
+        from service.store import FLIGHT_ID, OWNER_SEP
 
-        if v and not FLIGHT_ID.fullmatch(v):
-            raise ValueError(f"stream_flight {v[:80]!r} must be 1–64 letters, digits, '.', '_' "
-                             "or '-'")
+        owner, sep, flight = (v or "").rpartition(OWNER_SEP)
+        if v and not (FLIGHT_ID.fullmatch(flight) and (not sep or FLIGHT_ID.fullmatch(owner))):
+            raise ValueError(f"stream_flight {v[:80]!r} must be a flight id (1–64 letters, "
+                             "digits, '.', '_' or '-'), as KEYNAME/ID when API keys are set")
         return v or None
 
     @field_validator("rotation_step_deg")

@@ -165,6 +165,10 @@ def test_stream_settings() -> None:
         Settings(nmea_listen="10110")
     with pytest.raises(ValidationError, match="stream_flight"):
         Settings(stream_flight="no spaces")
+    assert Settings(stream_flight="pilot-1/demo").stream_flight == "pilot-1/demo"  # with keys
+    for bad in ("a/b/c", "/demo", "pilot/"):
+        with pytest.raises(ValidationError, match="stream_flight"):
+            Settings(stream_flight=bad)
     assert Settings(nmea_listen="").nmea_listen is None
 
 
