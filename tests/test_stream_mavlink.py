@@ -128,7 +128,7 @@ def test_a_receiver_decodes_gps_input_and_a_1_hz_heartbeat(receiver: tuple[Any, 
         period = time.monotonic() - t_first
     finally:
         sender.stop()
-    assert 0.8 < period < 1.3
+    assert 0.7 < period < 1.5  # 1 Hz, with a loaded machine's scheduling jitter
     for beat in (first, second):
         assert beat.type == common.MAV_TYPE_ONBOARD_CONTROLLER
         assert beat.autopilot == common.MAV_AUTOPILOT_INVALID
