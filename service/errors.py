@@ -52,10 +52,6 @@ class NoMapTileError(ServiceError):
     """A map tile outside every loaded reference (or none of their GeoTIFFs is readable)."""
 
 
-class FlightUnavailableError(ServiceError):
-    """The flight id is taken by another API key (409; the flight itself stays invisible)."""
-
-
 class FrameExistsError(ServiceError):
     """A frame id is already in the flight (409 unless the request says ``replace=true``)."""
 
@@ -66,6 +62,15 @@ class CrossSiteRequestError(ServiceError):
 
 class UnauthorizedError(ServiceError):
     """No API key, or an unknown one, on a server that requires keys."""
+
+
+class AuthRateLimitedError(ServiceError):
+    """Too many failed key checks from one client address (429; retry after
+    ``retry_after_s``)."""
+
+    def __init__(self, message: str = "", retry_after_s: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class NotReadyError(ServiceError):
@@ -105,10 +110,10 @@ HTTP_STATUS: dict[type[Exception], tuple[int, str]] = {
     UnknownFlightError: (404, "Unknown flight"),
     UnknownJobError: (404, "Unknown job"),
     NoMapTileError: (404, "No map tile"),
-    FlightUnavailableError: (409, "Flight id not available"),
     FrameExistsError: (409, "Frame already in the flight"),
     UnauthorizedError: (401, "Unauthorized"),
     CrossSiteRequestError: (403, "Cross-site request refused"),
+    AuthRateLimitedError: (429, "Too many failed API key checks"),
     NotReadyError: (503, "Service not ready"),
     OverloadedError: (429, "Too many requests"),
     BusyError: (503, "Service busy"),

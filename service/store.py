@@ -16,6 +16,7 @@ import logging
 import re
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -24,12 +25,15 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
-from service.errors import FlightUnavailableError, InvalidParameterError, StoreError
+from service.errors import InvalidParameterError, StoreError
 
 log = logging.getLogger(__name__)
 
 FLIGHT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 JobState = Literal["queued", "running", "done", "failed"]
+EventKind = Literal["fix", "progress"]
+EVENT_POLL_S = 0.5
+"""``wait_for_events`` looks at the database at least this often (another process's writes)."""
 TRACK_FIELDS = ("covariance_m", "heading_deg", "odometry", "telemetry", "prior", "prior_source")
 """The fields of a stored fix that the trajectory reads (``service.trajectory.observations``)."""
 
@@ -55,6 +59,11 @@ CREATE TABLE IF NOT EXISTS job_frames (
     PRIMARY KEY (job_id, idx)
 ) WITHOUT ROWID;
 CREATE UNIQUE INDEX IF NOT EXISTS job_frames_by_name ON job_frames (job_id, frame_id);
+CREATE TABLE IF NOT EXISTS events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT, flight_id TEXT NOT NULL, kind TEXT NOT NULL,
+    data TEXT NOT NULL, time_utc TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_by_flight ON events (flight_id, seq);
 """
 
 
@@ -64,6 +73,32 @@ _COLUMNS = (("flights", "owner", "TEXT"), ("jobs", "owner", "TEXT"))
 
 
 def _migrate(db: sqlite3.Connection) -> None:
+    _add_columns(db)
+    _scope_owned_flights(db)
+
+
+def _scope_owned_flights(db: sqlite3.Connection) -> None:
+    """Give the owned flights of an older database their key-scoped ids (``scoped``)."""
+    old = db.execute("SELECT id, owner FROM flights WHERE owner IS NOT NULL AND "
+                     "instr(id, ?) = 0", (OWNER_SEP,)).fetchall()
+    if not old:
+        return
+    db.execute("BEGIN IMMEDIATE")
+    try:
+        db.execute("PRAGMA defer_foreign_keys=ON")
+        for flight, owner in old:
+            new = scoped(flight, owner)
+            for table in ("fixes", "jobs", "events"):
+                db.execute(f"UPDATE {table} SET flight_id=? WHERE flight_id=?", (new, flight))
+            db.execute("UPDATE flights SET id=? WHERE id=?", (new, flight))
+        db.execute("COMMIT")
+    except BaseException:
+        db.execute("ROLLBACK")
+        raise
+    log.info("%d owned flight(s) moved to key-scoped ids", len(old))
+
+
+def _add_columns(db: sqlite3.Connection) -> None:
     for table, column, kind in _COLUMNS:
         have = {r[1] for r in db.execute(f"PRAGMA table_info({table})")}
         if column not in have:
@@ -72,6 +107,21 @@ def _migrate(db: sqlite3.Connection) -> None:
             except sqlite3.OperationalError:  # another process added it in the meantime
                 if column not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
                     raise
+
+
+OWNER_SEP = "/"
+"""Between a key's name and its flight id in a stored flight id: each API key has its own
+flight ids (``/`` is in neither a flight id nor a key name)."""
+
+
+def scoped(flight_id: str, owner: str | None) -> str:
+    """The stored id of an API key's flight (the flight id itself on a server without keys)."""
+    return flight_id if owner is None else f"{owner}{OWNER_SEP}{flight_id}"
+
+
+def unscoped(stored_id: str) -> str:
+    """The flight id its key knows from a stored id."""
+    return stored_id.rpartition(OWNER_SEP)[2]
 
 
 def utc_now() -> str:
@@ -107,6 +157,20 @@ class NewFrame:
     data: bytes
 
 
+@dataclass(frozen=True)
+class Event:
+    """One entry of the event log: a frame's fix was stored (``fix``: the fix as
+    ``Store.fixes`` gives it) or a job moved (``progress``: job_id, state, done, total,
+    progress). ``seq`` increases strictly over the whole database, so a reader resumes after
+    the last one it saw."""
+
+    seq: int
+    flight_id: str
+    kind: EventKind
+    data: dict[str, Any]
+    time_utc: str
+
+
 class Store:
     """Thread-safe access to the service database (one connection behind a lock)."""
 
@@ -124,6 +188,7 @@ class Store:
         except (sqlite3.Error, OSError) as exc:
             raise StoreError(f"{self.path}: cannot open the service database: {exc}") from exc
         self._lock = threading.RLock()
+        self._changed = threading.Condition()
 
     def __enter__(self) -> Store:
         return self
@@ -154,6 +219,8 @@ class Store:
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: database write failed: {exc}") from exc
+        with self._changed:
+            self._changed.notify_all()
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         with self._lock:
@@ -165,19 +232,11 @@ class Store:
     # flights and fixes ---------------------------------------------------------------------
 
     def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
-        """Whether the flight exists (and, given an owner, belongs to it)."""
+        """Whether the stored flight id exists (and, given an owner, belongs to it)."""
         if owner is None:
             return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
         return bool(self._query("SELECT 1 FROM flights WHERE id=? AND owner=?",
                                 (flight_id, owner)))
-
-    def check_flight_owner(self, flight_id: str, owner: str | None) -> None:
-        """Raise ``FlightUnavailableError`` if another owner holds this flight id."""
-        if owner is not None:
-            rows = self._query("SELECT owner FROM flights WHERE id=?", (flight_id,))
-            if rows and rows[0][0] != owner:
-                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
-                                             "choose another")
 
     def flights(self) -> list[str]:
         return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
@@ -185,13 +244,11 @@ class Store:
     @staticmethod
     def _ensure_flight(db: sqlite3.Connection, flight_id: str, owner: str | None = None,
                        ) -> None:
+        if owner is not None and flight_id != scoped(unscoped(flight_id), owner):
+            raise InvalidParameterError(f"flight {flight_id!r} is not a flight id of key "
+                                        f"{owner!r} (see store.scoped)")
         db.execute("INSERT OR IGNORE INTO flights (id, created_utc, owner) VALUES (?, ?, ?)",
                    (flight_id, utc_now(), owner))
-        if owner is not None:
-            row = db.execute("SELECT owner FROM flights WHERE id=?", (flight_id,)).fetchone()
-            if row[0] != owner:
-                raise FlightUnavailableError(f"flight id {flight_id!r} is not available; "
-                                             "choose another")
 
     def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
                 job_id: str | None = None, owner: str | None = None) -> None:
@@ -200,12 +257,32 @@ class Store:
             self._ensure_flight(db, flight_id, owner)
             self._insert_fix(db, flight_id, frame_id, t, fix, job_id)
 
-    @staticmethod
-    def _insert_fix(db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,
+    @classmethod
+    def _insert_fix(cls, db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,
                     fix: dict[str, Any], job_id: str | None) -> None:
+        now = utc_now()
+        result = json.dumps(fix, allow_nan=False)
         db.execute("INSERT OR REPLACE INTO fixes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                   (flight_id, frame_id, t, utc_now(), job_id, fix["status"], fix.get("lat"),
-                    fix.get("lon"), json.dumps(fix, allow_nan=False)))
+                   (flight_id, frame_id, t, now, job_id, fix["status"], fix.get("lat"),
+                    fix.get("lon"), result))
+        cls._event(db, flight_id, "fix", {**fix, "frame_id": frame_id, "t": t,
+                                          "received_utc": now, "job_id": job_id})
+
+    @staticmethod
+    def _event(db: sqlite3.Connection, flight_id: str, kind: EventKind,
+               data: dict[str, Any]) -> None:
+        db.execute("INSERT INTO events (flight_id, kind, data, time_utc) VALUES (?, ?, ?, ?)",
+                   (flight_id, kind, json.dumps(data, allow_nan=False), utc_now()))
+
+    @classmethod
+    def _progress(cls, db: sqlite3.Connection, job_id: str) -> None:
+        row = db.execute("SELECT flight_id, state, total, done FROM jobs WHERE id=?",
+                         (job_id,)).fetchone()
+        if row is not None:
+            flight, state, total, done = row
+            cls._event(db, flight, "progress", {
+                "job_id": job_id, "state": state, "done": done, "total": total,
+                "progress": round(done / total, 4) if total else 1.0})
 
     def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
         """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
@@ -256,6 +333,7 @@ class Store:
                 "INSERT INTO job_frames VALUES (?, ?, ?, ?, ?, ?, 0)",
                 [(job_id, i, f.frame_id, f.t, None if f.prior is None else json.dumps(f.prior),
                   f.data) for i, f in enumerate(frames)])
+            self._progress(db, job_id)
 
     def job(self, job_id: str, owner: str | None = None) -> dict[str, Any] | None:
         """The job (None when unknown, or when ``owner`` is given and does not own it)."""
@@ -297,12 +375,14 @@ class Store:
             self._insert_fix(db, flight_id, frame.frame_id, frame.t, fix, job_id)
             db.execute("UPDATE jobs SET done=done+1, updated_utc=? WHERE id=?",
                        (utc_now(), job_id))
+            self._progress(db, job_id)
         return True
 
     def set_job_state(self, job_id: str, state: JobState, error: str | None = None) -> None:
         with self._tx() as db:
             db.execute("UPDATE jobs SET state=?, error=?, updated_utc=? WHERE id=?",
                        (state, error, utc_now(), job_id))
+            self._progress(db, job_id)
 
     def unfinished_jobs(self) -> list[str]:
         """Jobs queued or interrupted while running, oldest first."""
@@ -316,3 +396,40 @@ class Store:
         pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
                               "WHERE state IN ('queued', 'running')")
         return states, int(pending[0][0])
+
+    # the event log -------------------------------------------------------------------------
+
+    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
+               ) -> list[Event]:
+        """Events after ``after_seq`` in order, of one flight (or of all, for ``None``)."""
+        sql = "SELECT seq, flight_id, kind, data, time_utc FROM events WHERE seq>?"
+        args: list[Any] = [after_seq]
+        if flight_id is not None:
+            sql += " AND flight_id=?"
+            args.append(flight_id)
+        rows = self._query(sql + " ORDER BY seq LIMIT ?", [*args, max(int(limit), 1)])
+        return [Event(int(seq), flight, kind, json.loads(data), when)
+                for seq, flight, kind, data, when in rows]
+
+    def last_seq(self) -> int:
+        """The newest event's ``seq`` (0 when there is none)."""
+        return int(self._query("SELECT COALESCE(MAX(seq), 0) FROM events")[0][0])
+
+    def latest_flight(self) -> str | None:
+        """The flight of the newest fix event (None before any fix)."""
+        rows = self._query("SELECT flight_id FROM events WHERE kind='fix' "
+                           "ORDER BY seq DESC LIMIT 1")
+        return str(rows[0][0]) if rows else None
+
+    def wait_for_events(self, after_seq: int, timeout_s: float) -> bool:
+        """Block until an event after ``after_seq`` exists (True) or ``timeout_s`` passes
+        (False). Writes of this process wake it at once, another process's within
+        ``EVENT_POLL_S``."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        with self._changed:  # checked under the condition: no wake-up is lost
+            while self.last_seq() <= after_seq:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(min(left, EVENT_POLL_S))
+        return True

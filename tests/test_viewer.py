@@ -292,3 +292,16 @@ def test_static_files_ship_with_the_package() -> None:
     shipped = {p for pattern in patterns for p in root.glob(pattern) if p.is_file()}
     files = {p for p in STATIC.rglob("*") if p.is_file()}
     assert files and files <= shipped, sorted(str(p) for p in files - shipped)
+
+
+def test_sign_in_counts_failures_with_the_api_limiter(refs: dict[str, Any],
+                                                      tmp_path: Path) -> None:
+    settings = Settings(caches=refs["caches"], db=tmp_path / "db.sqlite", model="sift",
+                        api_keys=(f"viewer={KEY}",))  # type: ignore[arg-type]
+    with TestClient(create_app(settings, extractor=SiftExtractor())) as c:
+        limit = c.app.state.auth_limiter.limit  # type: ignore[attr-defined]
+        for _ in range(limit):
+            assert c.post("/login", data={"key": "x" * 20}).status_code == 401
+        r = c.post("/login", data={"key": KEY})  # even the right key waits now
+        assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+        assert c.get("/references").status_code == 429  # the API shares the count

@@ -9,7 +9,6 @@ package, .ci/debian-packages.txt). One server and one browser for the module.
 from __future__ import annotations
 
 import shutil
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,11 +17,11 @@ from urllib.parse import urlsplit
 
 import httpx
 import pytest
-from fastapi import FastAPI
 
 from service.api import create_app
 from service.api.live import LiveServer
 from service.settings import Settings
+from service.store import scoped
 from tests.test_service_api import frame_png, latlon
 from tests.test_service_api import world as world  # the module-scoped fixture
 from tiles.extract import SiftExtractor
@@ -40,49 +39,12 @@ FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
 KEY = "browser-k3y-0123456789abcdef"
 HEADERS = {"X-API-Key": KEY}
 FLIGHT = "viewer-test"
-EVENTS = "/flights/{flight}/events"
 TIMEOUT_MS = 15_000
-
-
-def has_event_stream(app: FastAPI) -> bool:
-    return any(getattr(r, "path", None) == EVENTS for r in app.routes)
-
-
-HAS_EVENTS = has_event_stream(create_app(Settings(caches=())))
-
-
-def add_event_stand_in(app: FastAPI) -> None:
-    """STAND-IN for ``GET /flights/{flight}/events`` (built on main, not merged here yet):
-    the documented contract — ``text/event-stream``, ``id: <seq>``, ``event: fix`` with the
-    stored fix JSON — read from the store every 0.2 s. Used only when the app has no such
-    route; the viewer's live path is what the test checks."""
-    import json
-
-    from fastapi.responses import StreamingResponse
-
-    @app.get(EVENTS, include_in_schema=False)
-    def events(flight: str) -> StreamingResponse:
-        store = app.state.ctx.store
-
-        def stream() -> Iterator[str]:
-            sent: set[str] = set()
-            seq = 0
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                for fix in store.fixes(flight):
-                    if fix["frame_id"] not in sent:
-                        sent.add(fix["frame_id"])
-                        seq += 1
-                        yield f"id: {seq}\nevent: fix\ndata: {json.dumps(fix)}\n\n"
-                yield ": keep-alive\n\n"
-                time.sleep(0.2)
-        return StreamingResponse(stream(), media_type="text/event-stream")
 
 
 @dataclass
 class Flight:
     server: LiveServer
-    standin: bool
     world: dict[str, Any]
     posted: int = 0
     drawable: int = 0
@@ -111,19 +73,16 @@ def flight(world: dict[str, Any], tmp_path_factory: pytest.TempPathFactory
     settings = Settings(caches=(world["cache"],), db=tmp / "db.sqlite", model="sift",
                         api_keys=(f"tester={KEY}",))  # type: ignore[arg-type]
     app = create_app(settings, extractor=SiftExtractor())
-    standin = not has_event_stream(app)
-    if standin:
-        add_event_stand_in(app)
     with LiveServer(app) as server:
-        out = Flight(server, standin, world)
+        out = Flight(server, world)
         for i in range(4):
             assert out.post_frame(i)["status"] == "ok"
         store = app.state.ctx.store
         lat, lon = latlon(world, 700, 500)
-        store.put_fix(FLIGHT, "nomatch-a", 1.7e9 + 8, {
+        store.put_fix(scoped(FLIGHT, "tester"), "nomatch-a", 1.7e9 + 8, {
             "status": "no_match", "reason": "no hypothesis verified", "inliers": 3,
             "prior": {"lat": lat, "lon": lon, "prior_sigma_m": 40.0}}, owner="tester")
-        store.put_fix(FLIGHT, "nomatch-b", 1.7e9 + 10, {
+        store.put_fix(scoped(FLIGHT, "tester"), "nomatch-b", 1.7e9 + 10, {
             "status": "no_match", "reason": "featureless frame"}, owner="tester")
         out.posted, out.drawable, out.total = 4, 5, 6
         yield out
@@ -229,16 +188,9 @@ def test_docs_and_redoc_render_offline(tab: Tab, flight: Flight) -> None:
     assert not tab.errors, tab.errors
 
 
-@pytest.mark.xfail(not HAS_EVENTS, strict=True,
-                   reason="GET /flights/{id}/events is being built on main; until it is "
-                          "merged, test_viewer_updates_live runs against a stand-in")
-def test_the_service_has_the_event_stream() -> None:
-    assert HAS_EVENTS
-
-
 def test_viewer_updates_live(tab: Tab, flight: Flight) -> None:
-    """A fix stored while the page is open appears without a reload (EventSource), and the
-    track is re-fetched. Against the stand-in stream while the real one is not merged."""
+    """A fix stored while the page is open arrives over GET /flights/{id}/events
+    (EventSource, with the session cookie) without a reload, and the track is re-fetched."""
     page = tab.page
     page.goto(f"{flight.server.url}/viewer?flight={FLIGHT}")
     page.wait_for_selector('#map[data-state="ready"]')

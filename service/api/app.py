@@ -14,13 +14,14 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, cast
 
-from fastapi import Depends, FastAPI, File, Form, Path, Query, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Header, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.errors import ModelError
+from service.api import events as sse
 from service.api.context import ServiceContext
 from service.api.limits import RESPONSE_429, Admission, AdmissionLimit
 from service.api.observability import REQUEST_ID_HEADER, current_request_id, install_observability
@@ -67,7 +68,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
-from service.store import NewFrame, Store
+from service.store import NewFrame, Store, scoped, unscoped
 from service.trajectory import (
     FORMATS,
     LAYERS,
@@ -95,8 +96,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
                              "free within two frame budgets (Retry-After)"))
 }
 ERRORS[429] = RESPONSE_429
-ERRORS[409] = {**ERRORS[404], "description": "flight id held by another API key, or a frame "
-                                             "id already in the flight (send replace=true)"}
+ERRORS[409] = {**ERRORS[404], "description": "a frame id already in the flight (send "
+                                             "replace=true)"}
 
 
 def problem(status: int, title: str, detail: str, type_: str, instance: str,
@@ -209,7 +210,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
     @app.exception_handler(StarletteHTTPException)
     async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return problem(exc.status_code, str(exc.detail), f"{request.method} "
-                       f"{request.url.path}: {exc.detail}", "about:blank", request.url.path)
+                       f"{request.url.path}: {exc.detail}", "about:blank", request.url.path,
+                       dict(exc.headers or {}))  # 405: Allow
 
     # --- health --------------------------------------------------------------------------
 
@@ -236,7 +238,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         for ref in ctx.references:
             m = ref.store.manifest
             f = m.grid.frame
-            out.append({"name": ref.name, "cache_dir": str(ref.store.cache_dir), "crs": f.crs,
+            out.append({"name": ref.name, "crs": f.crs,
                         "gsd_m": f.gsd_m, "lonlat_bounds": list(m.lonlat_bounds),
                         "tiles": len(m.grid),
                         "keypoints": None if m.stats is None else m.stats.keypoints,
@@ -278,11 +280,10 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         owner = current_owner()
         if flight_id is not None:
             check_flight_id(flight_id)
-            store.check_flight_owner(flight_id, owner)
         if frame_id is not None:
             check_name(frame_id, "frame_id")
             if flight_id is not None and not replace:
-                _check_new_frames(store, flight_id, [frame_id])
+                _check_new_frames(store, flight_id, scoped(flight_id, owner), [frame_id])
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
         name = check_name(frame.filename or "frame", "frame file name")
@@ -294,7 +295,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         out = ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
                                                      "flight_id": flight_id})
         if flight_id is not None:
-            store.put_fix(flight_id, fid, t, out, owner=owner)
+            store.put_fix(scoped(flight_id, owner), fid, t, out, owner=owner)
         return out
 
     # --- flights -------------------------------------------------------------------------
@@ -316,7 +317,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         covariance)."""
         check_flight_id(flight)
         store = ctx.store
-        if store is None or not store.flight_exists(flight, current_owner()):
+        owner = current_owner()
+        if store is None or not store.flight_exists(scoped(flight, owner), owner):
             raise UnknownFlightError(f"no flight {flight[:80]!r}")
         if format not in FORMATS:
             raise InvalidParameterError(f"format {format[:20]!r} is not one of "
@@ -324,7 +326,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         if layer not in LAYERS:
             raise InvalidParameterError(f"layer {layer[:20]!r} is not one of "
                                         f"{', '.join(LAYERS)}")
-        fixes = store.fixes(flight)
+        fixes = store.fixes(scoped(flight, owner))
         track = flight_track(fixes, settings.accel_sigma_mps2)
         if format == "geojson":
             return JSONResponse(to_geojson(track, fixes, cast(Layer, layer)),
@@ -335,6 +337,40 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             return PlainTextResponse(to_csv(track, fixes), media_type="text/csv")
         return JSONResponse({"flight_id": flight, "crs": track.crs, "fixes": fixes,
                              "track": [point_dict(p) for p in track.points]})
+
+    @app.get("/flights/{flight}/events", tags=["flights"],
+             responses={404: ERRORS[404], 422: ERRORS[422], 200: {
+                 "description": "Server-Sent Events: `fix` (a stored fix, as in "
+                                "GET /trajectory) and `progress` (a job step); `id` is the "
+                                "event's sequence number",
+                 "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
+    async def flight_events(
+        request: Request,
+        flight: Annotated[str, Path(description="flight id",
+                                    json_schema_extra=FLIGHT_ID_SCHEMA)],
+        last_event_id: Annotated[str | None, Header(
+            description="resume after this event id (EventSource sends it on reconnect)")]
+        = None,
+        after: Annotated[int | None, Query(ge=0, description="resume after this event id "
+                                                             "(when no Last-Event-ID)")]
+        = None,
+    ) -> StreamingResponse:
+        """The flight's events from the start (or after the given id), then live ones as
+        they are stored."""
+        check_flight_id(flight)
+        start = sse.parse_last_event_id(last_event_id, after)
+        store, owner = ctx.store, current_owner()
+        if store is None or not store.flight_exists(scoped(flight, owner), owner):
+            raise UnknownFlightError(f"no flight {flight[:80]!r}")
+        server = request.app.state
+
+        def stopped() -> bool:
+            return bool(getattr(getattr(server, "server", None), "should_exit", False))
+
+        return StreamingResponse(
+            sse.stream(store, scoped(flight, owner), start, stopped, request.is_disconnected),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     @app.post("/flights/{flight}/frames", status_code=202, response_model=JobAccepted,
               tags=["flights"], dependencies=[Depends(require_form)],
@@ -361,7 +397,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         _, store = ctx.require_ready()
         check_flight_id(flight)
         owner = current_owner()
-        store.check_flight_owner(flight, owner)
+        stored = scoped(flight, owner)
         defaults = {k: _finite(k, v) for k, v in (
             ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
             ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg))
@@ -390,9 +426,9 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             rows.update(parse_telemetry(tf.name, tf.data))
         batch = _batch(frames, rows, defaults, settings.max_frame_pixels)
         if not replace:
-            _check_new_frames(store, flight, [f.frame_id for f in batch])
+            _check_new_frames(store, flight, stored, [f.frame_id for f in batch])
         first = batch[0]
-        history = observations(store.recent_fixes(flight, first.t))
+        history = observations(store.recent_fixes(stored, first.t))
         prior, why = resolve_prior(first.prior, defaults, history, first.t,
                                    settings.accel_sigma_mps2)
         if prior is None:
@@ -406,7 +442,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise OutOfCoverageError(f"flight {flight!r}: the priors are outside every loaded "
                                      "reference (see GET /references)")
         job_id = uuid.uuid4().hex
-        store.create_job(job_id, flight, batch, defaults, owner=owner)
+        store.create_job(job_id, stored, batch, defaults, owner=owner)
         assert ctx.runner is not None
         ctx.runner.submit(job_id)
         return {"job_id": job_id, "flight_id": flight, "frames": len(batch),
@@ -420,7 +456,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         found = None if ctx.store is None else ctx.store.job(job_id, current_owner())
         if found is None:
             raise UnknownJobError(f"no job {job_id[:80]!r}")
-        return found
+        return {**found, "flight_id": unscoped(found["flight_id"])}
 
     install_viewer(app, ctx)  # /, /viewer, /tiles, /login, offline /docs and /redoc
     return app
@@ -434,9 +470,10 @@ def _own_job(ctx: ServiceContext, job_id: str | None) -> str | None:
     return job_id if ctx.store.job(job_id, owner) is not None else None
 
 
-def _check_new_frames(store: Store, flight: str, frame_ids: list[str]) -> None:
-    """409 when the flight already has any of these frame ids (nothing is stored)."""
-    taken = store.existing_frames(flight, frame_ids)
+def _check_new_frames(store: Store, flight: str, stored: str, frame_ids: list[str]) -> None:
+    """409 when the flight (stored as ``stored``) already has any of these frame ids (nothing
+    is stored)."""
+    taken = store.existing_frames(stored, frame_ids)
     if taken:
         more = f" and {len(taken) - 3} more" if len(taken) > 3 else ""
         raise FrameExistsError(f"flight {flight!r} already has frame(s) "

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import html
 import logging
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -24,8 +25,15 @@ from fastapi.staticfiles import StaticFiles
 from service.api.context import ServiceContext
 from service.api.maptiles import MAX_ZOOM, TileRenderer
 from service.api.schemas import Problem
-from service.api.security import SESSION_COOKIE, SESSION_TTL_S, KeyRing
-from service.errors import CrossSiteRequestError
+from service.api.security import (
+    MAX_KEY_CHARS,
+    SESSION_COOKIE,
+    SESSION_TTL_S,
+    FailureLimiter,
+    KeyRing,
+    client_address,
+)
+from service.errors import AuthRateLimitedError, CrossSiteRequestError
 
 log = logging.getLogger(__name__)
 
@@ -136,11 +144,23 @@ def install_viewer(app: FastAPI, ctx: ServiceContext) -> None:
               next: Annotated[str, Form()] = "/") -> Response:
         check_same_origin(request)
         keys = ring()
-        found = keys.authenticate(key.strip()) if keys and key.strip() else None
+        if not keys:
+            return HTMLResponse(login_html(False, "/"))
+        limiter: FailureLimiter = app.state.auth_limiter  # the API's own failure count
+        client = client_address(request.scope)
+        wait_s = limiter.blocked_for_s(client)
+        if wait_s > 0:
+            raise AuthRateLimitedError(f"more than {limiter.limit} failed API key checks from "
+                                       f"this address in {limiter.window_s:g} s; retry in "
+                                       f"{math.ceil(wait_s)} s", max(math.ceil(wait_s), 1))
+        found = keys.authenticate(key.strip()[:MAX_KEY_CHARS + 1]) if key.strip() else None
         if found is None:
-            log.warning("sign-in refused: %s", "unknown API key" if key.strip() else "no key")
-            return HTMLResponse(login_html(bool(keys), safe_next(next), "Unknown API key."),
-                                status_code=401 if keys else 200)
+            limiter.failed(client)
+            log.warning("sign-in refused from %s: %s", client,
+                        "unknown API key" if key.strip() else "no key")
+            return HTMLResponse(login_html(True, safe_next(next), "Unknown API key."),
+                                status_code=401)
+        limiter.succeeded(client, found.name)
         resp = RedirectResponse(_root(request) + safe_next(next), status_code=303)
         resp.set_cookie(SESSION_COOKIE, keys.session_token(found), max_age=SESSION_TTL_S,
                         path="/", httponly=True, samesite="strict",
