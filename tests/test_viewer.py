@@ -104,10 +104,11 @@ def test_a_tile_shows_the_reference_pixels_at_their_place(client: TestClient,
     with rasterio.open(refs["rgb"]) as ds:
         data = ds.read().astype(np.float64)
     valid = data[0] > 0  # nodata 0
-    # this synthetic texture spans under half of 0–255: drawn stretched 2–98 %
-    lo, hi = np.percentile(data[:, valid], (2, 98), axis=1)
-    assert (hi - lo).max() < 128
-    expected = np.clip((data - lo[:, None, None]) / (hi - lo)[:, None, None] * 255, 0, 255)
+    # this synthetic texture spans under half of 0–255: drawn stretched 2–98 %, one range
+    low, high = np.percentile(data[:, valid], (2, 98), axis=1)
+    lo, hi = low.min(), high.max()
+    assert hi - lo < 128
+    expected = np.clip((data - lo) / (hi - lo) * 255, 0, 255)
     for col, row in ((400, 300), (500, 150), (250, 420)):
         lon, lat = lonlat_of(refs["rgb"], col + 0.5, row + 0.5)
         t = tile_of(lon, lat, 20)  # ~0.1 m tile pixels on a 0.5 m reference
@@ -162,14 +163,18 @@ def test_sixteen_bit_grey_is_stretched_and_far_zooms_are_cheap(client: TestClien
     assert time.monotonic() - start < 5 and world[..., 3].max() == 0
 
 
-def test_stretch_keeps_full_range_bytes_and_widens_a_flat_band() -> None:
+def test_stretch_keeps_full_range_bytes_colour_balance_and_widens_a_flat_band() -> None:
     valid = np.ones((4, 4), bool)
     full = np.stack([np.linspace(0, 255, 16).reshape(4, 4)] * 3)
     assert stretch_range("uint8", full, valid) == ((0.0, 255.0),) * 3
     dark = full[:1] / 10  # 8-bit data using a tenth of the range is stretched
     lo, hi = stretch_range("uint8", dark, valid)[0]
     assert 0 <= lo < 2 and 23 < hi < 26
+    sand = np.stack([full[0] / 4 + 120, full[0] / 4 + 100, full[0] / 4 + 60])  # warm cast
+    ranges = stretch_range("uint16", sand, valid)
+    assert len(set(ranges)) == 1 and ranges[0][0] < 62 and ranges[0][1] > 180
     assert stretch_range("uint16", np.full((1, 4, 4), 500.0), valid) == ((499.0, 501.0),)
+    assert stretch_range("uint16", full, np.zeros((4, 4), bool)) == ((0.0, 255.0),) * 3
 
 
 def test_tiles_carry_cache_headers_and_answer_304(client: TestClient,

@@ -165,7 +165,7 @@ def test_viewer_draws_the_flight_over_its_reference_offline(tab: Tab, flight: Fl
         n = sum(f["status"] == status for f in traj["fixes"])
         assert f"{status.replace('_', ' ')}: {n}" in legend, legend
     # markers (fixes + track points), footprint and ellipse polygons, the track line
-    paths = page.eval_on_selector_all(".leaflet-overlay-pane path", "els => els.length")
+    paths = page.eval_on_selector_all(".leaflet-map-pane path", "els => els.length")
     assert paths >= flight.drawable + 2 * flight.posted + len(traj["track"]) + 1
     assert tab.external() == [], tab.external()
     assert not tab.errors, tab.errors

@@ -2,9 +2,10 @@
 
 Each reference cache's manifest records the GeoTIFF it was built from
 (``manifest.reference.path``); rio-tiler reads the tile from it (overviews, nodata, alpha and
-internal masks honoured). Bands are stretched linearly between their 2nd and 98th percentile,
-measured once per reference on a ≤ 1024 px preview, except 8-bit imagery that already spans
-most of 0–255, which is drawn as stored. One band is drawn grey. Pixels outside every
+internal masks honoured). The bands are stretched linearly, all by the same range so that
+colours keep their balance, from the 2nd to the 98th percentile measured once per reference on
+a ≤ 1024 px preview, except 8-bit imagery that already spans half of 0–255 or more, which is
+drawn as stored. One band is drawn grey. Pixels outside every
 reference are transparent; where references overlap, the first loaded one wins.
 """
 
@@ -72,18 +73,21 @@ def check_tile(z: int, x: int, y: int) -> None:
 
 def stretch_range(dtype: str, preview: NDArray[np.floating], valid: NDArray[np.bool_]
                   ) -> tuple[tuple[float, float], ...]:
-    """Per-band display range from the valid preview pixels (bands × H × W): the 2–98th
-    percentiles, except that 8-bit data spanning at least half of 0–255 is drawn as stored.
-    A constant band is drawn mid-grey."""
-    ranges = []
-    for band in preview:
-        values = band[valid]
-        lo, hi = ((float(v) for v in np.percentile(values, STRETCH_PERCENTILES))
-                  if values.size else (0.0, 255.0))
-        ranges.append((lo - 1.0, lo + 1.0) if hi <= lo else (lo, hi))
-    if dtype == "uint8" and max(hi - lo for lo, hi in ranges) >= 128:
-        return tuple((0.0, 255.0) for _ in ranges)
-    return tuple(ranges)
+    """The display range of the bands (one range for all of them, so that colours keep
+    their balance) from the valid preview pixels (bands × H × W): from the lowest band's 2nd
+    to the highest band's 98th percentile, except that 8-bit data spanning at least half of
+    0–255 is drawn as stored. A constant image is drawn mid-grey."""
+    values = preview[:, valid]
+    if values.size == 0:
+        lo, hi = 0.0, 255.0
+    else:
+        low, high = np.percentile(values, STRETCH_PERCENTILES, axis=1)
+        lo, hi = float(low.min()), float(high.max())
+    if dtype == "uint8" and hi - lo >= 128:
+        lo, hi = 0.0, 255.0
+    elif hi <= lo:
+        lo, hi = lo - 1.0, lo + 1.0
+    return tuple((lo, hi) for _ in range(preview.shape[0]))
 
 
 def tile_source(ref: Reference) -> TileSource | None:

@@ -19,9 +19,13 @@
   const flight = new URLSearchParams(location.search).get("flight");
   document.getElementById("flight-input").value = flight || "";
 
-  const map = L.map(mapEl, { zoomSnap: 0.5 });
+  const map = L.map(mapEl);  // whole zoom levels: fractional ones leave hairline tile seams
   map.attributionControl.setPrefix("Leaflet");
   L.control.scale({ imperial: false }).addTo(map);
+  // drawing order, bottom to top, whatever order the layers arrive in
+  ["footprints", "ellipses", "track", "fixes"].forEach((name, i) => {
+    map.createPane(name).style.zIndex = String(410 + 10 * i);
+  });
   const groups = {
     footprints: L.featureGroup().addTo(map),
     fixEllipses: L.featureGroup().addTo(map),
@@ -101,15 +105,17 @@
       const [lat, lon, atPrior] = pos;
       const c = colour(fix.status);
       if (Array.isArray(fix.footprint) && fix.footprint.length >= 3) {
-        L.polygon(fix.footprint.map(([x, y]) => [y, x]), { color: c, weight: 1, opacity: 0.7,
-          fillOpacity: 0.04, interactive: false }).addTo(groups.footprints);
+        L.polygon(fix.footprint.map(([x, y]) => [y, x]), { pane: "footprints", color: c,
+          weight: 1, opacity: 0.7, fillOpacity: 0.04, interactive: false })
+          .addTo(groups.footprints);
       }
       const ring = atPrior ? null : ellipse(lat, lon, fix.covariance_m, 48);
       if (ring) {
-        L.polygon(ring, { color: c, weight: 1, fillOpacity: 0.15, interactive: false })
-          .addTo(groups.fixEllipses);
+        L.polygon(ring, { pane: "ellipses", color: c, weight: 1, fillOpacity: 0.15,
+          interactive: false }).addTo(groups.fixEllipses);
       }
-      L.circleMarker([lat, lon], { radius: 5, color: atPrior ? c : "#fff", weight: atPrior ? 2 : 1,
+      L.circleMarker([lat, lon], { pane: "fixes", radius: 5, color: atPrior ? c : "#fff",
+        weight: atPrior ? 2 : 1,
         dashArray: atPrior ? "2 3" : null, fillColor: c, fillOpacity: atPrior ? 0 : 0.95 })
         .bindPopup(popup([["frame", fix.frame_id], ["status", fix.status],
           ["reason", fix.reason], ["time", fix.time], ["σ (m)", num(fix.sigma_m, 2)],
@@ -129,16 +135,18 @@
     groups.trackEllipses.clearLayers();
     const pts = state.track;
     if (pts.length >= 2) {
-      L.polyline(pts.map((p) => [p.lat, p.lon]), { color: TRACK, weight: 3, opacity: 0.9 })
+      L.polyline(pts.map((p) => [p.lat, p.lon]), { pane: "track", color: TRACK, weight: 3,
+        opacity: 0.9 })
         .addTo(groups.track);
     }
     for (const p of pts) {
       const ring = ellipse(p.lat, p.lon, p.position_cov_m2, 36);
       if (ring) {
-        L.polygon(ring, { color: TRACK, weight: 1, dashArray: "3 3", fill: false,
-          interactive: false }).addTo(groups.trackEllipses);
+        L.polygon(ring, { pane: "ellipses", color: TRACK, weight: 1, dashArray: "3 3",
+          fill: false, interactive: false }).addTo(groups.trackEllipses);
       }
-      L.circleMarker([p.lat, p.lon], { radius: 2.5, color: TRACK, weight: 1, fillOpacity: 1 })
+      L.circleMarker([p.lat, p.lon], { pane: "track", radius: 2.5, color: TRACK, weight: 1,
+        fillOpacity: 1 })
         .bindPopup(popup([["track point", p.frame_id], ["time", p.time],
           ["σ (m)", num(p.sigma_m, 2)], ["speed (m/s)", num(p.speed_mps, 2)],
           ["placed by", p.source], ["gated", p.gated ? "yes (fix rejected)" : ""]]))
@@ -160,7 +168,7 @@
       const row = text("div");
       const dot = text("i");
       dot.style.background = colour(s);
-      row.append(dot, `${s.replace("_", " ")}: ${counts[s] || 0}`);
+      row.append(dot, `${s.replaceAll("_", " ")}: ${counts[s] || 0}`);
       div.append(row);
     }
     const track = text("div");
