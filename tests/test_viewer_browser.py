@@ -146,8 +146,11 @@ def test_viewer_draws_the_flight_over_its_reference_offline(tab: Tab, flight: Fl
     traj = httpx.get(f"{flight.server.url}/trajectory/{FLIGHT}", headers=HEADERS).json()
     page = tab.page
     page.click("text=Map viewer")
+    page.wait_for_selector('#map[data-state="ready"]')  # no flight chosen yet
+    assert map_data(page)["fixCount"] == "0"
     page.fill("#flight-input", FLIGHT)
     page.click("#pick button")
+    page.wait_for_url(f"**/viewer?flight={FLIGHT}")
     page.wait_for_selector('#map[data-state="ready"]')
     data = map_data(page)
     assert int(data["fixCount"]) == flight.drawable  # the fix without a position is not drawn
