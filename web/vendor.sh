@@ -3,8 +3,8 @@
 #
 #   web/vendor.sh            # npm ci (exact lock, no install scripts), copy dist files, write MANIFEST.json
 #
-# Refresh a library: edit its version in web/package.json, `cd web && npm install
-# --package-lock-only --ignore-scripts`, run this script, commit web/ and the vendor folder.
+# Refresh a library: `cd web && npm install --package-lock-only --ignore-scripts --save-exact
+# NAME@VERSION`, run this script, commit web/ and the vendor folder (docs/VIEWER.md).
 # The service never loads anything from a CDN; tests/test_viewer_vendor.py checks the files
 # against MANIFEST.json.
 set -euo pipefail
