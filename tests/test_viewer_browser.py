@@ -209,3 +209,13 @@ def test_viewer_updates_live(tab: Tab, flight: Flight) -> None:
                            arg=int(before["trackPoints"]) + 1)
     assert tab.external() == [], tab.external()
     assert not tab.errors, tab.errors
+
+
+def test_viewer_says_when_a_flight_is_unknown(tab: Tab, flight: Flight) -> None:
+    page = tab.page
+    page.goto(f"{flight.server.url}/viewer?flight=no-such-flight")
+    page.wait_for_selector('#map[data-state="error"]')
+    assert "no-such-flight" in page.inner_text("#status")
+    assert "no flight" in page.inner_text("#status")
+    assert map_data(page)["fixCount"] == "0" and map_data(page)["live"] == "off"
+    assert tab.external() == [], tab.external()

@@ -12,6 +12,7 @@
   const K95 = Math.sqrt(5.991);  // 95 % of a 2-D Gaussian: χ²(2) quantile
   const EARTH_M = 6378137;
   const REFETCH_MS = 600;
+  const DRAW_MS = 100;
   const EMPTY_PNG = "data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAQAAAC1HAwCAAAAC0lEQVR42mNkYAAAAAYAAjCB0C8AAAAASUVORK5CYII=";
 
   const mapEl = document.getElementById("map");
@@ -40,7 +41,7 @@
   }, { collapsed: true }).addTo(map);
 
   const state = { fixes: new Map(), track: [], fitted: false, refBounds: null, timer: null,
-                  live: "off", progress: null };
+                  drawTimer: null, live: "off", progress: null };
 
   function colour(status) { return COLOURS[status] || OTHER; }
 
@@ -252,6 +253,17 @@
     showStatus();
   }
 
+  // a burst of events (the stream first replays the flight's log) is drawn once
+  function scheduleDraw() {
+    if (state.drawTimer) return;
+    state.drawTimer = setTimeout(() => {
+      state.drawTimer = null;
+      drawFixes();
+      if (!state.fitted) fit();
+      showStatus();
+    }, DRAW_MS);
+  }
+
   function scheduleRefetch() {
     clearTimeout(state.timer);
     state.timer = setTimeout(() => {
@@ -274,9 +286,7 @@
       try { fix = JSON.parse(ev.data); } catch (e) { return; }
       if (!fix || fix.frame_id === undefined) return;
       state.fixes.set(String(fix.frame_id), fix);
-      drawFixes();
-      if (!state.fitted) fit();
-      showStatus();
+      scheduleDraw();
       scheduleRefetch();
     });
     es.addEventListener("progress", (ev) => {
