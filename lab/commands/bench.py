@@ -7,6 +7,7 @@
     irfix-lab bench dense         [--offsets 25 50 100]                 # night thermal, engine
     irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
     irfix-lab bench flights       [--methods llfe sift] [--flights ...] # tracking vs cold
+    irfix-lab bench speed         [--requests 20] [--flight-frames 16]  # latency, fps, index
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -120,6 +121,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from lab.bench.flights import add_arguments as flight_arguments
 
     flight_arguments(fl)
+    sp = bsub.add_parser("speed", help="/localize latency over HTTP against one bare SIFT "
+                                       "extraction, batch frames/s, indexing Mpx/s and MiB/km² "
+                                       "(lab.bench.speed)")
+    from lab.bench.speed import add_arguments as speed_arguments
+
+    speed_arguments(sp)
     p.set_defaults(handler=run)
 
 
@@ -341,6 +348,10 @@ def run(args: argparse.Namespace) -> int:
         from lab.bench.odometry_eval import run_command as run_odometry
 
         return run_odometry(args)
+    if args.bench_command == "speed":
+        from lab.bench.speed import run_command as run_speed
+
+        return run_speed(args)
     if args.bench_command == "flights":
         from lab.bench.flights import run_command as run_flights
 
