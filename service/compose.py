@@ -1,4 +1,5 @@
-"""Composition: settings → engine config, the frame extractor and the open references.
+"""Composition: settings → engine config, the frame extractor, the open references and the
+service database.
 
 The one place where ``Settings`` become the objects the engine runs with; the HTTP service
 (``service.api.context``) and the CLI (``irfix localize``) both build from here.
@@ -16,6 +17,7 @@ from models.rotation import rotation_hypotheses, scale_hypotheses
 from service.engine import EngineConfig, PixelSource, Reference
 from service.errors import ConfigurationError
 from service.settings import Settings
+from service.store import ServiceStore, Store
 from tiles.errors import TilesError
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.grid import Bounds
@@ -97,3 +99,13 @@ def reference_pixels(stack: contextlib.ExitStack, store: TileStore) -> PixelSour
         with lock:
             return reader.read_bounds(bounds)
     return read
+
+
+def service_store(settings: Settings) -> ServiceStore:
+    """The service database the settings name: PostgreSQL at ``database_url`` (shared by
+    replicas, job leases of ``job_lease_s``), else the SQLite file ``db`` (one process)."""
+    if settings.database_url is not None:
+        from service.pgstore import PgStore
+
+        return PgStore(settings.database_url.get_secret_value(), lease_s=settings.job_lease_s)
+    return Store(settings.db)

@@ -29,6 +29,15 @@ class Settings(BaseSettings):
                     "extractor the caches were built with")
     db: Path = Field(default=Path("irfix-service.sqlite"),
                      description="SQLite database of flights, fixes and jobs (WAL mode)")
+    database_url: SecretStr | None = Field(
+        default=None,
+        description="PostgreSQL database shared by service replicas instead of the SQLite "
+                    "`db` (postgresql://USER[:PASSWORD]@HOST[:PORT]/DBNAME; psycopg 3, the "
+                    "`postgres` extra; docs/DEPLOYMENT.md); unset: the SQLite file")
+    job_lease_s: float = Field(
+        default=30.0, gt=0,
+        description="with database_url: a replica's lease on the job it runs (renewed every "
+                    "third of it); a killed replica's job is taken over once it expires")
     threads: int = Field(default=0, ge=0, description="onnxruntime threads (0: all cores)")
     max_upload_bytes: int = Field(default=32 << 20, gt=0,
                                   description="largest accepted single frame upload")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import sqlite3
 import threading
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 from service.errors import InvalidParameterError, StoreError
 
@@ -171,8 +172,58 @@ class Event:
     time_utc: str
 
 
+class ServiceStore(Protocol):
+    """What the service needs of its database: ``Store`` (SQLite, one process) and
+    ``service.pgstore.PgStore`` (PostgreSQL, shared by replicas) both provide it.
+
+    Job leases: ``shared`` stores may be used by several replicas at once, so a replica runs a
+    job only while it holds the job's lease (``claim_job`` / ``claim_next_job``, kept alive by
+    ``renew_job``); a lease that is not renewed expires and another replica takes the job over.
+    A store that is not ``shared`` belongs to one process: its claims always succeed and
+    ``unfinished_jobs`` at start-up is the whole recovery."""
+
+    shared: bool
+    lease_s: float
+    """How long a job claim lasts without ``renew_job`` (s)."""
+
+    def __enter__(self) -> ServiceStore: ...
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None: ...
+    def close(self) -> None: ...
+    def flight_exists(self, flight_id: str, owner: str | None = None) -> bool: ...
+    def flights(self) -> list[str]: ...
+    def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
+                job_id: str | None = None, owner: str | None = None) -> None: ...
+    def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]: ...
+    def fixes(self, flight_id: str) -> list[dict[str, Any]]: ...
+    def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
+                     ) -> list[dict[str, Any]]: ...
+    def create_job(self, job_id: str, flight_id: str, frames: Sequence[NewFrame],
+                   defaults: dict[str, Any], owner: str | None = None) -> None: ...
+    def job(self, job_id: str, owner: str | None = None) -> dict[str, Any] | None: ...
+    def pending_frames(self, job_id: str) -> Iterator[PendingFrame]: ...
+    def complete_frame(self, job_id: str, flight_id: str, frame: PendingFrame,
+                       fix: dict[str, Any]) -> bool: ...
+    def set_job_state(self, job_id: str, state: JobState, error: str | None = None) -> None: ...
+    def unfinished_jobs(self) -> list[str]: ...
+    def claim_job(self, job_id: str) -> bool: ...
+    def claim_next_job(self) -> str | None: ...
+    def renew_job(self, job_id: str) -> bool: ...
+    def release_job(self, job_id: str) -> None: ...
+    def job_stats(self) -> tuple[dict[str, int], int]: ...
+    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
+               ) -> list[Event]: ...
+    def last_seq(self) -> int: ...
+    def latest_flight(self) -> str | None: ...
+    def wait_for_events(self, after_seq: int, timeout_s: float) -> bool: ...
+
+
 class Store:
     """Thread-safe access to the service database (one connection behind a lock)."""
+
+    shared = False
+    """One process owns an SQLite database file (``ServiceStore``): its claims never end."""
+    lease_s = math.inf
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -388,6 +439,20 @@ class Store:
         """Jobs queued or interrupted while running, oldest first."""
         return [r[0] for r in self._query(
             "SELECT id FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_utc")]
+
+    def claim_job(self, job_id: str) -> bool:
+        """Always True: this process is the only one running the file's jobs."""
+        return True
+
+    def claim_next_job(self) -> str | None:
+        """None: ``unfinished_jobs`` at start-up found every job there is to resume."""
+        return None
+
+    def renew_job(self, job_id: str) -> bool:
+        return True
+
+    def release_job(self, job_id: str) -> None:
+        """Nothing to release (no leases in a one-process database)."""
 
     def job_stats(self) -> tuple[dict[str, int], int]:
         """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""

@@ -67,7 +67,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.jobs import observations, resolve_prior
 from service.settings import Settings
-from service.store import NewFrame, Store, scoped, unscoped
+from service.store import NewFrame, ServiceStore, scoped, unscoped
 from service.trajectory import (
     FORMATS,
     LAYERS,
@@ -467,7 +467,7 @@ def _own_job(ctx: ServiceContext, job_id: str | None) -> str | None:
     return job_id if ctx.store.job(job_id, owner) is not None else None
 
 
-def _check_new_frames(store: Store, flight: str, stored: str, frame_ids: list[str]) -> None:
+def _check_new_frames(store: ServiceStore, flight: str, stored: str, frame_ids: list[str]) -> None:
     """409 when the flight (stored as ``stored``) already has any of these frame ids (nothing
     is stored)."""
     taken = store.existing_frames(stored, frame_ids)

@@ -14,13 +14,19 @@ from typing import Any
 
 from numpy.typing import NDArray
 
-from service.compose import engine_config, indexing_extractor, open_references, query_extractor
+from service.compose import (
+    engine_config,
+    indexing_extractor,
+    open_references,
+    query_extractor,
+    service_store,
+)
 from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
 from service.errors import BusyError, NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
 from service.settings import Settings
-from service.store import Store
+from service.store import ServiceStore
 from service.stream.publisher import Stream
 from service.trajectory import iso
 from tiles.extract import FeatureExtractor
@@ -42,7 +48,7 @@ class ServiceContext:
     settings: Settings
     extractor: FeatureExtractor | None = None
     references: list[Reference] = field(default_factory=list)
-    store: Store | None = None
+    store: ServiceStore | None = None
     runner: JobRunner | None = None
     stream: Stream | None = None  # NMEA / MAVLink out (docs/AUTOPILOT.md), when configured
     config: EngineConfig = field(default_factory=EngineConfig)
@@ -62,12 +68,12 @@ class ServiceContext:
         indexed = extractor or indexing_extractor(s)
         self.extractor = query_extractor(s, indexed)
         self.references = open_references(self._stack, s.caches, indexed)
-        self.store = self._stack.enter_context(Store(s.db))
+        self.store = self._stack.enter_context(service_store(s))
         if not start_jobs:
             return
         stream = Stream(s, self.store) if Stream.wanted(s) else None  # its port, before jobs
         self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2,
-                                decode=self.decode)
+                                decode=self.decode, poll_s=s.job_poll_s)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)
         if stream is not None:
@@ -90,7 +96,7 @@ class ServiceContext:
             return False, "job runner not running"
         return True, ""
 
-    def require_ready(self) -> tuple[FeatureExtractor, Store]:
+    def require_ready(self) -> tuple[FeatureExtractor, ServiceStore]:
         ok, why = self.ready
         if not ok or self.extractor is None or self.store is None:
             raise NotReadyError(why)

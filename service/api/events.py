@@ -17,7 +17,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from starlette.concurrency import run_in_threadpool
 
 from service.errors import InvalidParameterError
-from service.store import Event, Store
+from service.store import Event, ServiceStore
 
 KEEPALIVE_S = 15.0
 POLL_S = 0.25
@@ -43,7 +43,7 @@ def format_event(event: Event) -> str:
     return f"id: {event.seq}\nevent: {event.kind}\ndata: {data}\n\n"
 
 
-async def stream(store: Store, flight: str, after_seq: int,
+async def stream(store: ServiceStore, flight: str, after_seq: int,
                  stopped: Callable[[], bool], gone: Callable[[], Awaitable[bool]],
                  ) -> AsyncIterator[str]:
     """The flight's events after ``after_seq``, then new ones as they are stored, until

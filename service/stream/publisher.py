@@ -19,7 +19,7 @@ from typing import Protocol
 
 from service.errors import ConfigurationError
 from service.settings import Settings
-from service.store import Event, Store
+from service.store import Event, ServiceStore
 from service.stream.mavlink import MavlinkSender
 from service.stream.nmea_server import NmeaServer, parse_listen
 from service.stream.position import Position
@@ -45,7 +45,7 @@ def newest_fix(events: Sequence[Event], flight_id: str) -> Event | None:
                default=None)
 
 
-def position_at(store: Store, flight_id: str, frame_id: str, t: float,
+def position_at(store: ServiceStore, flight_id: str, frame_id: str, t: float,
                 accel_sigma_mps2: float = 1.5) -> Position:
     """The smoothed position of one frame from the flight's last ``TRACK_WINDOW`` fixes up to
     it; a ``Position`` without coordinates when the track has none there."""
@@ -59,7 +59,7 @@ def position_at(store: Store, flight_id: str, frame_id: str, t: float,
 class Publisher:
     """Follows ``store``'s events in a thread and hands each new position to ``sinks``."""
 
-    def __init__(self, store: Store, sinks: Sequence[Sink], flight_id: str | None = None,
+    def __init__(self, store: ServiceStore, sinks: Sequence[Sink], flight_id: str | None = None,
                  accel_sigma_mps2: float = 1.5) -> None:
         self.store = store
         self.sinks = tuple(sinks)
@@ -119,7 +119,7 @@ class Stream:
     ask (``IRFIX_NMEA_LISTEN``, ``IRFIX_MAVLINK_OUT``, ``IRFIX_MAVLINK_GPS_ID``,
     ``IRFIX_STREAM_FLIGHT``)."""
 
-    def __init__(self, settings: Settings, store: Store) -> None:
+    def __init__(self, settings: Settings, store: ServiceStore) -> None:
         self.nmea: NmeaServer | None = None
         self.mavlink: MavlinkSender | None = None
         if settings.nmea_listen:
