@@ -8,6 +8,7 @@
     irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
     irfix-lab bench flights       [--methods llfe sift] [--flights ...] # tracking vs cold
     irfix-lab bench speed         [--requests 20] [--flight-frames 16]  # latency, fps, index
+    irfix-lab bench failover      [--trials 20] [--frames 40]           # replicas, SIGKILL
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -127,6 +128,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from lab.bench.speed import add_arguments as speed_arguments
 
     speed_arguments(sp)
+    fo = bsub.add_parser("failover", help="service replicas on PostgreSQL: SIGKILL the one "
+                                          "running a job, count lost/duplicated frames "
+                                          "(lab.bench.failover)")
+    from lab.bench.failover import add_arguments as failover_arguments
+
+    failover_arguments(fo)
     p.set_defaults(handler=run)
 
 
@@ -352,6 +359,10 @@ def run(args: argparse.Namespace) -> int:
         from lab.bench.speed import run_command as run_speed
 
         return run_speed(args)
+    if args.bench_command == "failover":
+        from lab.bench.failover import run_command as run_failover
+
+        return run_failover(args)
     if args.bench_command == "flights":
         from lab.bench.flights import run_command as run_flights
 
