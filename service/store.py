@@ -7,6 +7,9 @@ jobs with ``unfinished_jobs`` and resumes them from their pending frames. Comple
 claims it first (``done=0 → 1``), so a frame is never recorded twice, even by two workers.
 ``synchronous=FULL``: a commit (the 202 of an upload, a stored fix) is on disk before the
 answer, so a power cut loses nothing acknowledged either.
+
+``ServiceStore`` is the interface the service uses; ``service.pgstore.PgStore`` implements it
+on PostgreSQL for replicas sharing one database (``IRFIX_DATABASE_URL``, docs/DEPLOYMENT.md).
 """
 
 from __future__ import annotations
