@@ -8,6 +8,7 @@ Stages (one module each): ``raster`` (validated windowed reads in a metric worki
 
 from tiles.errors import (
     CacheError,
+    ClusterError,
     EmptyRasterError,
     IncompleteCacheError,
     NotGeoreferencedError,
@@ -26,7 +27,8 @@ from tiles.raster import RasterPatch, ReferenceReader, open_reference
 from tiles.store import TileFeatures, TileStore, describe_cache, open_store
 
 __all__ = [
-    "Bounds", "CacheError", "EmptyRasterError", "ExtractionSettings", "FeatureExtractor",
+    "Bounds", "CacheError", "ClusterError", "EmptyRasterError", "ExtractionSettings",
+    "FeatureExtractor",
     "IncompleteCacheError", "IndexReport", "IndexSettings", "Manifest", "NotGeoreferencedError",
     "RasterPatch", "RasterReadError", "ReferenceReader", "SiftExtractor", "SpatialIndex",
     "StaleCacheError", "TileFeatures", "TileGrid", "TileKey", "TileStore", "TilesError",

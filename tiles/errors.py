@@ -38,3 +38,8 @@ class StaleCacheError(CacheError):
 
 class IncompleteCacheError(CacheError):
     """The cache has no finished index yet (a build was interrupted or is running)."""
+
+
+class ClusterError(TilesError):
+    """The distributed runtime (Ray) is missing, cannot be reached, or its workers failed or
+    disagree with the driver (another reference file or model on a node)."""

@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 from tiles.errors import CacheError, EmptyRasterError
 from tiles.extract import ExtractionSettings, FeatureExtractor, extract_patch
@@ -86,6 +86,16 @@ class IndexReport:
 ProgressCallback = Callable[[IndexProgress], None]
 
 
+class TileProcessor(Protocol):
+    """Computes the features of the ``todo`` tiles and stores each with ``writer.put`` as it
+    is done (resumability depends on it), reporting ``on_progress`` after each tile. The
+    serial default is ``process_serial``; ``tiles.distributed.RayProcessor`` runs on Ray."""
+
+    def __call__(self, reader: ReferenceReader, grid: TileGrid, extractor: FeatureExtractor,
+                 extraction: ExtractionSettings, writer: TileWriter, todo: list[TileKey],
+                 skipped: int, on_progress: ProgressCallback | None) -> None: ...
+
+
 def preprocessing_settings(reader: ReferenceReader, extractor: FeatureExtractor,
                            settings: IndexSettings) -> dict[str, object]:
     """The preprocessing part of the cache key."""
@@ -134,8 +144,10 @@ def check_cache_dir(cache_dir: Path) -> None:
 
 def build_index(reference: str | Path, cache_dir: str | Path, extractor: FeatureExtractor,
                 settings: IndexSettings = IndexSettings(), *,
-                on_progress: ProgressCallback | None = None) -> IndexReport:
+                on_progress: ProgressCallback | None = None,
+                processor: TileProcessor | None = None) -> IndexReport:
     """Index ``reference`` into ``cache_dir`` with ``extractor``; see the module docstring.
+    ``processor`` computes the missing tiles (default ``process_serial``, in this process).
 
     Raises a ``TilesError`` subclass (``RasterReadError``, ``NotGeoreferencedError``,
     ``UnknownCRSError``, ``UnsupportedRasterError``, ``EmptyRasterError``, ``CacheError``).
@@ -154,7 +166,8 @@ def build_index(reference: str | Path, cache_dir: str | Path, extractor: Feature
             raise CacheError(f"{cache}: cannot create the cache directory: {exc}") from exc
         try:
             with locked(cache):
-                return _build_locked(reader, cache, draft, extractor, settings, on_progress)
+                return _build_locked(reader, cache, draft, extractor, settings, on_progress,
+                                     processor or process_serial)
         except BaseException as exc:
             if created_dir and not isinstance(exc, KeyboardInterrupt):
                 shutil.rmtree(cache, ignore_errors=True)
@@ -163,7 +176,8 @@ def build_index(reference: str | Path, cache_dir: str | Path, extractor: Feature
 
 def _build_locked(reader: ReferenceReader, cache: Path, draft: Manifest,
                   extractor: FeatureExtractor, settings: IndexSettings,
-                  on_progress: ProgressCallback | None) -> IndexReport:
+                  on_progress: ProgressCallback | None,
+                  processor: TileProcessor) -> IndexReport:
     start = time.monotonic()
     try:
         current = read_manifest(cache)
@@ -186,7 +200,7 @@ def _build_locked(reader: ReferenceReader, cache: Path, draft: Manifest,
             todo = [k for k in draft.grid.tile_keys() if k not in done]
             if done:
                 log.info("resuming: %d of %d tiles already done", len(done), total)
-            _process(reader, draft.grid, extractor, settings.extraction, writer, todo,
+            processor(reader, draft.grid, extractor, settings.extraction, writer, todo,
                      len(done), on_progress)
             tiles_done, with_data, with_kp, keypoints = writer.counts()
             if with_data == 0:
@@ -211,9 +225,10 @@ def _build_locked(reader: ReferenceReader, cache: Path, draft: Manifest,
     return IndexReport(str(cache), status, final, total, total - len(todo), len(todo), elapsed)
 
 
-def _process(reader: ReferenceReader, grid: TileGrid, extractor: FeatureExtractor,
-             extraction: ExtractionSettings, writer: TileWriter, todo: list[TileKey],
-             skipped: int, on_progress: ProgressCallback | None) -> None:
+def process_serial(reader: ReferenceReader, grid: TileGrid, extractor: FeatureExtractor,
+                   extraction: ExtractionSettings, writer: TileWriter, todo: list[TileKey],
+                   skipped: int, on_progress: ProgressCallback | None) -> None:
+    """The ``TileProcessor`` of a local build: tile after tile, in this process."""
     start = time.monotonic()
     keypoints = 0
     log_every = max(len(todo) // 10, 1)

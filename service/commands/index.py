@@ -1,6 +1,7 @@
 """``irfix index``: precompute LLFE features of a reference GeoTIFF into a tile cache.
 
     irfix index REFERENCE.tif --cache DIR [--gsd METRES] [--tile PX] [--overlap PX]
+    irfix index REFERENCE.tif --cache DIR --ray local|auto|HOST:PORT [--ray-workers N]
     irfix index --info DIR
 """
 
@@ -9,13 +10,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from models.registry import DEFAULT_MODEL
+from tiles.distributed import RayOptions, RayProcessor, RayStats
 from tiles.errors import TilesError
 from tiles.extract import ExtractionSettings, FeatureExtractor, load_extractor
-from tiles.index import IndexProgress, IndexReport, IndexSettings, build_index
+from tiles.index import IndexProgress, IndexReport, IndexSettings, TileProcessor, build_index
 from tiles.store import CacheInfo, describe_cache
 
 log = logging.getLogger(__name__)
@@ -46,6 +49,12 @@ def register(subparsers: Any) -> None:
                    help="keypoints per tile (default 2048)")
     p.add_argument("--checksum", action="store_true",
                    help="identify the reference by sha256 instead of path + size + mtime")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="extract tiles on Ray: 'local' (a runtime on this machine), 'auto' (the "
+                        "cluster this node joined) or HOST:PORT of a head; the cache is written "
+                        "here (docs/INDEXING.md)")
+    p.add_argument("--ray-workers", type=int, metavar="N",
+                   help="Ray workers, one CPU each (default: every CPU of the cluster)")
     p.set_defaults(handler=run)
 
 
@@ -62,8 +71,10 @@ def run(args: argparse.Namespace) -> int:
             extraction=ExtractionSettings(max_keypoints=args.max_keypoints),
             checksum=args.checksum)
         _check_settings(settings)
-        extractor = load_extractor(args.model)
-        report = build_with_progress(args.reference, args.cache, extractor, settings)
+        processor = _ray_processor(args)
+        extractor = load_extractor(args.model, threads=1 if processor is not None else 0)
+        report = build_with_progress(args.reference, args.cache, extractor, settings,
+                                     processor=processor)
     except TilesError as exc:
         return _fail(str(exc))
     except (ValueError, OSError) as exc:
@@ -73,13 +84,29 @@ def run(args: argparse.Namespace) -> int:
             return _fail(f"model {args.model!r}: {exc}")
         raise
     print(format_report(report))
+    if processor is not None and processor.stats is not None:
+        print(format_ray_stats(processor.stats))
     return 0
 
 
+def _ray_processor(args: argparse.Namespace) -> RayProcessor | None:
+    """The Ray tile processor of ``--ray`` (None without it); ``ValueError`` on bad options."""
+    if args.ray is None:
+        if args.ray_workers is not None:
+            raise ValueError("--ray-workers needs --ray ADDRESS")
+        return None
+    options = RayOptions(address=args.ray, workers=args.ray_workers)
+    model = Path(args.model)
+    name = str(model.resolve()) if model.exists() else args.model  # workers' cwd differs
+    return RayProcessor(options, partial(load_extractor, name, threads=1))
+
+
 def build_with_progress(reference: str | Path, cache: str | Path, extractor: FeatureExtractor,
-                        settings: IndexSettings) -> IndexReport:
+                        settings: IndexSettings, *,
+                        processor: TileProcessor | None = None) -> IndexReport:
     """``build_index`` with a tqdm progress bar on stderr (shown on a terminal only); also
-    what ``irfix localize`` indexes a reference with on first use."""
+    what ``irfix localize`` indexes a reference with on first use. ``processor``: see
+    ``build_index`` (e.g. ``tiles.distributed.RayProcessor``)."""
     from tqdm import tqdm
 
     bar: Any = None
@@ -93,7 +120,8 @@ def build_with_progress(reference: str | Path, cache: str | Path, extractor: Fea
         bar.set_postfix(keypoints=p.keypoints, refresh=False)
 
     try:
-        return build_index(reference, cache, extractor, settings, on_progress=progress)
+        return build_index(reference, cache, extractor, settings, on_progress=progress,
+                           processor=processor)
     finally:
         if bar is not None:
             bar.close()
@@ -133,6 +161,14 @@ def format_report(report: IndexReport) -> str:
     return (f"{report.cache_dir}: {report.status}; {report.tiles_total} tiles "
             f"({report.tiles_computed} computed, {report.tiles_skipped} reused), {kp} keypoints, "
             f"{report.elapsed_s:.1f} s{rate}")
+
+
+def format_ray_stats(s: RayStats) -> str:
+    """Where a Ray build's time went (worker times summed over the workers)."""
+    return (f"ray: {s.workers} workers on {s.nodes} node(s), {s.tiles} tiles in {s.batches} "
+            f"batches, {s.restarts} restarted; start {s.startup_s:.1f} s, extraction "
+            f"{s.elapsed_s:.1f} s (workers: read {s.read_s:.1f} s, extract {s.extract_s:.1f} s; "
+            f"driver: fetch {s.fetch_s:.1f} s, write {s.write_s:.1f} s, idle {s.wait_s:.1f} s)")
 
 
 def format_info(info: CacheInfo) -> str:
