@@ -236,6 +236,7 @@ def ray_runtime(options: RayOptions) -> Iterator[Any]:
     """Connect to (or start) the Ray runtime of ``options``; shut down what this started. An
     already connected process (a library caller's own ``ray.init``) is used as it is."""
     ray = import_ray()
+    check_reachable(options.address)
     if ray.is_initialized():
         yield ray
         return
@@ -245,7 +246,6 @@ def ray_runtime(options: RayOptions) -> Iterator[Any]:
         kwargs.update(num_cpus=options.workers, include_dashboard=False,
                       _node_ip_address="127.0.0.1")
     else:
-        check_reachable(options.address)
         kwargs["address"] = options.address
     try:
         ray.init(**kwargs)

@@ -8,6 +8,7 @@
     irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
     irfix-lab bench flights       [--methods llfe sift] [--flights ...] # tracking vs cold
     irfix-lab bench speed         [--requests 20] [--flight-frames 16]  # latency, fps, index
+    irfix-lab bench indexing-ray  [--workers 1 2] [--model NAME]        # serial vs Ray index
 
 Common flags: ``--methods`` (default all available), ``--model PATH.onnx`` (extra LLFE
 weights, repeatable), ``--keypoints 2048 6144``, ``--limit N`` (pairs per dataset / frames per
@@ -127,6 +128,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from lab.bench.speed import add_arguments as speed_arguments
 
     speed_arguments(sp)
+    ir = bsub.add_parser("indexing-ray", help="reference indexing serial vs Ray with 1, 2, … "
+                                              "local workers (lab.bench.indexing_ray)")
+    from lab.bench.indexing_ray import add_arguments as indexing_ray_arguments
+
+    indexing_ray_arguments(ir)
     p.set_defaults(handler=run)
 
 
@@ -352,6 +358,10 @@ def run(args: argparse.Namespace) -> int:
         from lab.bench.speed import run_command as run_speed
 
         return run_speed(args)
+    if args.bench_command == "indexing-ray":
+        from lab.bench.indexing_ray import run_command as run_indexing_ray
+
+        return run_indexing_ray(args)
     if args.bench_command == "flights":
         from lab.bench.flights import run_command as run_flights
 
