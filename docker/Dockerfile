@@ -6,7 +6,9 @@ COPY pyproject.toml README.md ./
 COPY models models
 COPY tiles tiles
 COPY service service
-RUN pip wheel --no-cache-dir --wheel-dir /wheels .
+# IRFIX_EXTRAS=ray adds Ray for `irfix index --ray` (docker/ray-compose.yaml)
+ARG IRFIX_EXTRAS=""
+RUN pip wheel --no-cache-dir --wheel-dir /wheels ".${IRFIX_EXTRAS:+[$IRFIX_EXTRAS]}"
 
 FROM python:3.11-slim
 RUN apt-get update \

@@ -62,6 +62,27 @@ class RunRow:
     differing_tiles: int | None = None
 
 
+def _spin(n: int) -> float:
+    """Seconds of a fixed pure-Python loop (one core's worth of work)."""
+    start = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i * i
+    return time.perf_counter() - start
+
+
+def cpu_parallelism(processes: int = 2, n: int = 4_000_000) -> float:
+    """How many cores' worth of work ``processes`` concurrent processes get done right now
+    (``processes`` on an idle machine with that many free cores; less when they share)."""
+    import multiprocessing
+
+    alone = min(_spin(n) for _ in range(2))
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        pool.map(_spin, [n // 10] * processes)  # start-up out of the timing
+        together = pool.map(_spin, [n] * processes)
+    return round(processes * alone / max(together), 2)
+
+
 def tile_digests(cache: Path) -> dict[tuple[int, int], str]:
     """sha256 of every stored tile row (bounds, counts, keypoints, scores, descriptors)."""
     m = read_manifest(cache)
@@ -188,6 +209,9 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"{prog}: error: --workers and --batch-tiles must be ≥ 1", file=sys.stderr)
         return 2
     settings = IndexSettings(gsd_m=args.gsd, tile_px=args.tile, overlap_px=args.overlap)
+    load, parallel = os.getloadavg(), cpu_parallelism(max(args.workers))
+    print(f"load average {load[0]:.2f} before the run; {max(args.workers)} busy processes "
+          f"get {parallel:.2f} cores' worth of work done")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         default, serial = run_serial(args.reference, args.model, settings, 0, work)
@@ -202,5 +226,7 @@ def run_command(args: argparse.Namespace) -> int:
             "benchmark": "indexing-ray", "command": "irfix-lab " + " ".join(sys.argv[1:]),
             "reference": str(args.reference), "model": args.model,
             "date": time.strftime("%Y-%m-%d"), "machine": _machine(),
+            "load_average": load, "cpu_parallelism": parallel,
+            "cpu_parallelism_after": cpu_parallelism(max(args.workers)),
             "rows": [asdict(r) for r in rows]}, indent=1))
     return 0
