@@ -25,6 +25,7 @@ from tiles.distributed import (
     RayOptions,
     RayProcessor,
     WorkerInfo,
+    batch_size,
     batches,
     build_index_ray,
     parse_address,
@@ -128,6 +129,8 @@ def test_addresses_and_batches() -> None:
         RayOptions(workers=0)
     keys = [TileKey(c, 0) for c in range(7)]
     assert batches(keys, 3) == [keys[:3], keys[3:6], keys[6:]]
+    assert batch_size(1000, 10, 4) == 4 and batch_size(42, 2, 4) == 4
+    assert batch_size(9, 2, 4) == 1 and batch_size(40, 4, 8) == 2 and batch_size(1, 8, 4) == 1
 
 
 def test_workers_that_disagree_with_the_driver_are_refused(reference: Path) -> None:

@@ -81,7 +81,14 @@ class RayOptions:
 
 @dataclass(frozen=True)
 class RayStats:
-    """Where the time of a distributed build went (``*_s`` of workers are summed over them)."""
+    """Where the time of a distributed build went.
+
+    ``startup_s``: joining or starting Ray and the workers' start (reference opened, model
+    loaded); ``elapsed_s``: first batch queued → last tile written; ``read_s``, ``extract_s``:
+    the workers' window reads and extraction, summed over them; ``fetch_s``, ``write_s``,
+    ``wait_s``: the driver getting results, writing SQLite, and idle; ``restarts``: worker
+    processes that replaced a dead one.
+    """
 
     workers: int
     nodes: int
@@ -154,6 +161,12 @@ def worker_path(path: str) -> str:
 def batches(keys: Sequence[TileKey], size: int) -> list[list[TileKey]]:
     """``keys`` in consecutive runs of ``size`` (neighbouring tiles share source blocks)."""
     return [list(keys[i:i + size]) for i in range(0, len(keys), size)]
+
+
+def batch_size(tiles: int, workers: int, largest: int) -> int:
+    """Tiles per task: ``largest``, smaller when fewer than 4 batches per worker would be left
+    (the last batches would leave workers idle)."""
+    return max(1, min(largest, tiles // (4 * workers)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,15 +301,17 @@ class RayProcessor:
         with ray_runtime(self.options) as ray:
             job = WorkerJob(worker_path(reader.path), grid, extraction, self.factory)
             actors = self._start(ray, job, reader.info, extractor)
+            startup_s = time.monotonic() - start
             try:
                 run = _Run(ray, actors, self.options.in_flight, writer, len(grid), skipped,
                            on_progress)
-                run.drive(batches(todo, self.options.batch_tiles))
+                run.drive(batches(todo, batch_size(len(todo), len(actors),
+                                                   self.options.batch_tiles)))
             finally:
                 for actor in actors:
                     ray.kill(actor)
                 self.worker_pids = []
-        self.stats = run.stats(len(actors), self._nodes, time.monotonic() - start)
+        self.stats = run.stats(len(actors), self._nodes, startup_s)
 
     def _start(self, ray: Any, job: WorkerJob, info: ReferenceInfo,
                extractor: FeatureExtractor) -> list[Any]:
@@ -370,6 +385,7 @@ class _Run:
         self.read_s = self.extract_s = self.fetch_s = self.write_s = self.wait_s = 0.0
         self.pids: set[int] = set()
         self.start = time.monotonic()
+        self.end: float | None = None
 
     def drive(self, work: list[list[TileKey]]) -> None:
         queue = deque(work)
@@ -392,6 +408,7 @@ class _Run:
             if self.batches % log_every == 0 or not self.pending:
                 log.info("tile %d/%d (%d keypoints, %.2f tiles/s)", self.skipped + self.done,
                          self.total, self.keypoints, self.done / self._elapsed())
+        self.end = time.monotonic()
 
     def _submit(self, actor: Any, queue: deque[list[TileKey]]) -> None:
         if queue:
@@ -413,13 +430,13 @@ class _Run:
         self.extract_s += result.extract_s
 
     def _elapsed(self) -> float:
-        return max(time.monotonic() - self.start, 1e-9)
+        return max((self.end or time.monotonic()) - self.start, 1e-9)
 
-    def stats(self, workers: int, nodes: int, total_s: float) -> RayStats:
+    def stats(self, workers: int, nodes: int, startup_s: float) -> RayStats:
         elapsed = self._elapsed()
         return RayStats(workers=workers, nodes=nodes, tiles=self.done, batches=self.batches,
                         restarts=max(len(self.pids) - workers, 0),
-                        startup_s=round(total_s - elapsed, 3), elapsed_s=round(elapsed, 3),
+                        startup_s=round(startup_s, 3), elapsed_s=round(elapsed, 3),
                         read_s=round(self.read_s, 3), extract_s=round(self.extract_s, 3),
                         fetch_s=round(self.fetch_s, 3), write_s=round(self.write_s, 3),
                         wait_s=round(self.wait_s, 3))

@@ -181,8 +181,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"model name, .onnx path or 'sift' (default {DEFAULT_MODEL})")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2],
                         help="Ray worker counts to run (default 1 2)")
-    parser.add_argument("--batch-tiles", type=int, default=1,
-                        help="tiles per Ray task (default 1: small references balance best)")
+    parser.add_argument("--batch-tiles", type=int, default=RayOptions.batch_tiles,
+                        help="most tiles per Ray task (default as irfix index: "
+                             f"{RayOptions.batch_tiles}, fewer on small references)")
     parser.add_argument("--tile", type=int, default=512)
     parser.add_argument("--overlap", type=int, default=64)
     parser.add_argument("--gsd", type=float, default=None)
