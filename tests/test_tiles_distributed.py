@@ -5,13 +5,18 @@ One local Ray runtime (2 CPUs, loopback) for the module; SIFT on a small synthet
 
 from __future__ import annotations
 
+import contextlib
+import http.server
 import logging
 import os
+import re
 import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -59,6 +64,56 @@ class OtherSift(SiftExtractor):
 
     def __init__(self) -> None:
         super().__init__(contrast_threshold=0.03)
+
+
+class RangeHandler(http.server.BaseHTTPRequestHandler):
+    """Serves the files of ``directory`` with HTTP range requests, as a COG host does."""
+
+    protocol_version = "HTTP/1.1"
+    directory = Path()
+
+    def _serve(self, body: bool) -> None:
+        path = self.directory / Path(self.path.split("?")[0]).name
+        data = path.read_bytes() if path.is_file() else b""
+        match = re.fullmatch(r"bytes=(\d+)-(\d*)", self.headers.get("Range", ""))
+        if not data:
+            self.send_response(404)
+        elif match:
+            start, end = int(match[1]), min(int(match[2] or len(data) - 1), len(data) - 1)
+            self.send_response(206)
+            self.send_header("Content-Range", f"bytes {start}-{end}/{len(data)}")
+            data = data[start:end + 1]
+        else:
+            self.send_response(200)
+        self.send_header("Accept-Ranges", "bytes")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        if body:
+            self.wfile.write(data)
+
+    def do_GET(self) -> None:
+        self._serve(True)
+
+    def do_HEAD(self) -> None:
+        self._serve(False)
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def http_server(directory: Path) -> Iterator[str]:
+    """``directory`` served on a free loopback port for the ``with`` block; yields its URL."""
+    handler = type("Handler", (RangeHandler,), {"directory": directory})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(5)
 
 
 def tile_rows(cache: Path) -> dict[tuple[int, int], tuple[object, ...]]:
@@ -220,6 +275,22 @@ def test_killed_driver_resumes_identical(cluster: str, reference: Path, serial: 
     assert f"resumed; {TILES} tiles ({TILES - done} computed, {done} reused)" in out
     assert "ray: 2 workers on 1 node(s)" in out
     assert_identical(cache, serial)
+
+
+def test_workers_read_the_reference_over_http(cluster: str, reference: Path, serial: Path,
+                                              tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    no_listing = {"GDAL_DISABLE_READDIR_ON_OPEN": "EMPTY_DIR"}  # as docs/INDEXING.md says
+    monkeypatch.setenv("GDAL_DISABLE_READDIR_ON_OPEN", "EMPTY_DIR")
+    options = RayOptions(workers=2, runtime_env={"env_vars": no_listing})
+    with http_server(reference.parent) as base:
+        url = f"{base}/{reference.name}"
+        build_index(url, tmp_path / "c", SiftExtractor(), SETTINGS,
+                    processor=RayProcessor(options, SiftExtractor))
+    m = read_manifest(tmp_path / "c")
+    assert m is not None and m.complete
+    assert m.reference.path == url and m.reference.size_bytes is None  # identified by its URL
+    assert tile_rows(tmp_path / "c") == tile_rows(serial)
 
 
 def test_worker_with_another_model_is_refused(cluster: str, reference: Path,

@@ -61,6 +61,7 @@ class RayOptions:
     ``workers``: actors, one CPU each (default: every CPU of the cluster; for ``local`` also
     the runtime's CPU count). ``batch_tiles`` tiles per task, ``in_flight`` tasks queued per
     worker (bounds the driver's memory), ``max_restarts`` per worker and retries per task.
+    ``runtime_env``: Ray's runtime environment of the workers (e.g. ``{"env_vars": {…}}``).
     """
 
     address: str = "local"
@@ -253,8 +254,7 @@ def ray_runtime(options: RayOptions) -> Iterator[Any]:
     if ray.is_initialized():
         yield ray
         return
-    kwargs: dict[str, Any] = {"logging_level": logging.WARNING,
-                              "runtime_env": dict(options.runtime_env or {}) or None}
+    kwargs: dict[str, Any] = {"logging_level": logging.WARNING}
     if options.address == "local":
         kwargs.update(num_cpus=options.workers, include_dashboard=False,
                       _node_ip_address="127.0.0.1")
@@ -324,7 +324,7 @@ class RayProcessor:
         retries = self.options.max_restarts
         actor_cls = ray.remote(TileWorker).options(
             num_cpus=1, max_restarts=retries, max_task_retries=retries,
-            scheduling_strategy="SPREAD")
+            scheduling_strategy="SPREAD", runtime_env=dict(self.options.runtime_env or {}) or None)
         actors = [actor_cls.remote(job) for _ in range(count)]
         try:
             infos: list[WorkerInfo] = ray.get([a.ready.remote() for a in actors],
