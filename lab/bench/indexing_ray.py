@@ -172,6 +172,19 @@ def table(rows: Sequence[RunRow]) -> str:
     return "\n".join(lines)
 
 
+def ceiling(rows: Sequence[RunRow]) -> str:
+    """Where one driver stops scaling: its per-tile time in the widest run against a worker's
+    per-tile time in the least contended run (on a cluster every worker has its own core)."""
+    ray_rows = [r for r in rows if r.workers]
+    r = max(ray_rows, key=lambda r: r.workers)
+    driver_s = ((r.fetch_s or 0.0) + (r.write_s or 0.0)) / r.tiles
+    worker_s = min(((w.extract_s or 0.0) + (w.read_s or 0.0)) / w.tiles for w in ray_rows)
+    limit = 1 / max(driver_s, 1e-6)
+    return (f"driver: {driver_s * 1e3:.1f} ms per tile fetched and written → at most "
+            f"{limit:.0f} tiles/s from one driver; a worker takes {worker_s:.2f} s per tile "
+            f"(read + extract) → one driver keeps up with about {limit * worker_s:.0f} workers")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """This benchmark's options (``irfix-lab bench indexing-ray``)."""
     parser.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE,
@@ -221,6 +234,7 @@ def run_command(args: argparse.Namespace) -> int:
                                         args.batch_tiles, work, serial)
                                 for n in args.workers)]
     print(table(rows))
+    print(ceiling(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
