@@ -319,3 +319,28 @@ def test_cli_ray_errors_exit_2(case: str, cluster: str, reference: Path, tmp_pat
             "zero_workers": "workers must be ≥ 1"}[case] in err
     assert not cache.exists()
 
+
+
+# --- the benchmark's report (no Ray needed) ---------------------------------------------------
+
+
+def test_bench_table_speedup_identity_and_driver_ceiling(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    from lab.bench.indexing_ray import RunRow, ceiling, table
+    from lab.cli import main as lab_main
+
+    split = {"read_s": 0.5, "fetch_s": 0.02, "write_s": 0.08, "idle_s": 3.0}
+    rows = [RunRow("serial, 1 thread", 0, 10, 5.0, 5.0, 2.0, 0.2, 2.0),
+            RunRow("Ray, 1 worker", 1, 10, 11.0, 8.0, 1.25, 0.12, 0.9, startup_s=5.0,
+                   extract_s=7.5, identical=True, differing_tiles=0, **split),
+            RunRow("Ray, 2 workers", 2, 10, 9.0, 5.0, 2.0, 0.2, 1.1, startup_s=5.0,
+                   extract_s=9.5, identical=False, differing_tiles=2, **split)]
+    md = table(rows).splitlines()
+    assert md[3].startswith("| Ray, 1 worker | 1.25 |") and "| 1.00× |" in md[3]
+    assert "| 1.60× |" in md[4] and md[4].endswith("| no (2 tiles) |")
+    # driver: 0.1 s per 10 tiles → 100 tiles/s; a worker at best 0.8 s per tile → 80 workers
+    assert ceiling(rows).endswith("0.80 s per tile (read + extract) → one driver keeps up "
+                                  "with about 80 workers")
+    assert lab_main(["bench", "indexing-ray", "--reference", str(tmp_path / "none.tif")]) == 2
+    assert "reference not found" in capsys.readouterr().err
