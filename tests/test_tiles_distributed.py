@@ -255,17 +255,21 @@ def test_killed_driver_resumes_identical(cluster: str, reference: Path, serial: 
                                          capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(reference), str(cache),
-                               cluster], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 60
-        while stored_tiles(cache) < 8 and driver.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert driver.poll() is None, driver.stderr.read().decode() if driver.stderr else ""
-        driver.send_signal(signal.SIGKILL)
-    finally:
-        driver.wait(30)
+    log_path = tmp_path / "driver.log"
+    with log_path.open("wb") as log_file:
+        driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(reference), str(cache),
+                                   cluster], cwd=REPO, env=env, stdout=log_file,
+                                  stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 60
+            while (stored_tiles(cache) < 8 and driver.poll() is None
+                   and time.monotonic() < deadline):
+                time.sleep(0.02)
+            assert driver.poll() is None, log_path.read_text()
+            driver.send_signal(signal.SIGKILL)
+        finally:
+            driver.kill()
+            driver.wait(30)
     done = stored_tiles(cache)
     assert 8 <= done < TILES and read_manifest(cache) is None
     rc = cli_main(["index", str(reference), "--cache", str(cache), *CLI_GRID,

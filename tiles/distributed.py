@@ -176,7 +176,8 @@ def batch_size(tiles: int, workers: int, largest: int) -> int:
 
 class TileWorker:
     """A Ray actor: opens the reference and builds the extractor once (lazily, so that a
-    restarted process reopens them), then extracts batches of tiles."""
+    restarted process reopens them), then extracts batches of tiles. The reader stays open
+    for the life of the process (``ray.kill`` ends it)."""
 
     def __init__(self, job: WorkerJob) -> None:
         self._job = job
@@ -213,9 +214,6 @@ class TileWorker:
             tiles.append(make_tile_features(grid, key, features, float(patch.valid.mean())))
             read_s, extract_s = read_s + t1 - t0, extract_s + time.perf_counter() - t1
         return BatchResult(tuple(tiles), os.getpid(), read_s, extract_s)
-
-    def close(self) -> None:
-        self._stack.close()
 
 
 # ---------------------------------------------------------------------------------------------
