@@ -253,11 +253,10 @@ def ray_runtime(options: RayOptions) -> Iterator[Any]:
         yield ray
         return
     kwargs: dict[str, Any] = {"logging_level": logging.WARNING}
+    kwargs["address"] = options.address  # "local": a new runtime, whatever RAY_ADDRESS says
     if options.address == "local":
         kwargs.update(num_cpus=options.workers, include_dashboard=False,
                       _node_ip_address="127.0.0.1")
-    else:
-        kwargs["address"] = options.address
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
