@@ -36,7 +36,7 @@ from tiles.distributed import (
     parse_address,
     raster_fingerprint,
 )
-from tiles.errors import ClusterError
+from tiles.errors import ClusterError, RasterReadError
 from tiles.extract import SiftExtractor
 from tiles.grid import TileKey
 from tiles.index import IndexProgress, IndexSettings, build_index
@@ -295,6 +295,23 @@ def test_workers_read_the_reference_over_http(cluster: str, reference: Path, ser
     assert m is not None and m.complete
     assert m.reference.path == url and m.reference.size_bytes is None  # identified by its URL
     assert tile_rows(tmp_path / "c") == tile_rows(serial)
+
+
+def test_workers_that_cannot_read_the_reference_fail_the_build(
+        cluster: str, reference: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The driver reads the URL; the workers' HTTP goes to a closed port (a node that cannot
+    reach the host): their ``RasterReadError`` ends the build, and nothing is left behind."""
+    monkeypatch.setenv("GDAL_DISABLE_READDIR_ON_OPEN", "EMPTY_DIR")
+    blocked = {"GDAL_DISABLE_READDIR_ON_OPEN": "EMPTY_DIR", "GDAL_HTTP_PROXY": "127.0.0.1:1",
+               "GDAL_HTTP_MAX_RETRY": "0"}
+    options = RayOptions(workers=2, runtime_env={"env_vars": blocked})
+    with http_server(reference.parent) as base, pytest.raises(RasterReadError,
+                                                               match="open") as failed:
+        build_index(f"{base}/{reference.name}", tmp_path / "c", SiftExtractor(), SETTINGS,
+                    processor=RayProcessor(options, SiftExtractor))
+    assert isinstance(failed.value.__cause__, ray.exceptions.RayTaskError)  # from a worker
+    assert not (tmp_path / "c").exists()
 
 
 def test_worker_with_another_model_is_refused(cluster: str, reference: Path,

@@ -326,17 +326,17 @@ class RayProcessor:
         try:
             infos: list[WorkerInfo] = ray.get([a.ready.remote() for a in actors],
                                               timeout=self.options.start_timeout_s)
-        except ray.exceptions.GetTimeoutError as exc:
-            for actor in actors:
-                ray.kill(actor)
-            raise ClusterError(f"{count} Ray workers did not start within "
-                               f"{self.options.start_timeout_s:g} s (the cluster has {cpus} "
-                               "CPUs)") from exc
+            self._check(infos, info, extractor)
         except BaseException as exc:
             for actor in actors:
                 ray.kill(actor)
-            raise _worker_error(ray, exc) from exc
-        self._check(infos, info, extractor)
+            if isinstance(exc, ray.exceptions.GetTimeoutError):
+                raise ClusterError(f"{count} Ray workers did not start within "
+                                   f"{self.options.start_timeout_s:g} s (the cluster has "
+                                   f"{cpus} CPUs)") from exc
+            if isinstance(exc, ray.exceptions.RayTaskError | ray.exceptions.RayActorError):
+                raise _worker_error(ray, exc) from exc
+            raise
         self.worker_pids = [i.pid for i in infos]
         self._nodes = len({i.host for i in infos})
         log.info("%d Ray workers on %d nodes ready in %.1f s", count, self._nodes,
@@ -358,16 +358,15 @@ class RayProcessor:
                                    f"{info.identity.path}: every node must see the same file")
 
 
-def _worker_error(ray: Any, exc: BaseException) -> BaseException:
-    """A worker's own ``TilesError`` as it is; any other failure as a ``ClusterError``."""
+def _worker_error(ray: Any, exc: BaseException) -> TilesError:
+    """A worker's failure: its own ``TilesError`` as it is, anything else as a
+    ``ClusterError`` (an actor that died more often than it may restart, a bug)."""
     if isinstance(exc, ray.exceptions.RayTaskError):
         cause = getattr(exc, "cause", None)
         if isinstance(cause, TilesError):
             return cause
         return ClusterError(f"a Ray worker failed: {_first_line(cause or exc)}")
-    if isinstance(exc, ray.exceptions.RayActorError):
-        return ClusterError(f"a Ray worker died and could not be restarted: {_first_line(exc)}")
-    return exc
+    return ClusterError(f"a Ray worker died and could not be restarted: {_first_line(exc)}")
 
 
 class _Run:
