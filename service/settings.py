@@ -77,8 +77,9 @@ class Settings(BaseSettings):
         default=1, ge=0, le=4,
         description="times the winning hypothesis' frame is warped onto the reference grid and "
                     "matched again (models.refine), each pass kept when it verifies at least "
-                    "half as many inliers as the estimate before it; 0: off; each pass costs "
-                    "about one more extraction and match")
+                    "half as many inliers as the estimate before it, and none when the first "
+                    "homography is within 5 % / 0.05 rad of a translation; 0: off; each pass "
+                    "costs about one more extraction and match")
     dense: Literal["fallback", "only", "off"] = Field(
         default="fallback",
         description="dense registration of the frame in the window around the prior "
