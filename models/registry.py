@@ -38,6 +38,11 @@ MODELS: dict[str, ModelSpec] = {
         ModelSpec("llfe-fast-fr", "llfe-fast-fr.onnx",
                   "9b90fedaa730ab588da00b6d2c5bb4cd1e768c0a4274fe9202c22fc4f2faeea6",
                   "llfe-fast-fr"),
+        # llfe-fast-fr distilled into narrower layers (lab.training.distill): half the
+        # extraction time, a little less accurate (models/MODEL_CARD.md)
+        ModelSpec("llfe-lite", "llfe-lite.onnx",
+                  "572b5ff1038746c9bbf55af2f96e32680ecffe9967b83de76fce792f45569a6e",
+                  "llfe-lite"),
         # the stage-1 model it was fine-tuned from, kept for comparison and old caches
         ModelSpec("llfe-fast-stage1", "llfe-fast-stage1.onnx",
                   "b9b8c3aaf07d7cab89082d74796907bb780b1c848f32fd105728fdc03c0c8c6c",

@@ -91,6 +91,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     hd.add_argument("--device", default=None, help="torch device (default: cuda if present)")
     _add_tilt(hd)
     hd.set_defaults(handler=run_head)
+    ds = stages.add_parser("distill", help="distil a shipped model into llfe-lite "
+                           "(lab.training.distill): the teacher labels, the student learns")
+    ds.add_argument("--data", type=Path, required=True,
+                    help="training root as for stage1 (e.g. ../shared/data/train) or a pack")
+    ds.add_argument("--out", type=Path, required=True, help="run directory (checkpoint, log)")
+    ds.add_argument("--teacher", default="llfe-fast-fr", help="registered teacher model")
+    ds.add_argument("--minutes", type=float, default=55.0,
+                    help="wall time of the run (the learning rate's cosine spans it)")
+    ds.add_argument("--steps", type=int, default=0,
+                    help="a number of steps instead of --minutes (0: by time)")
+    ds.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ds.set_defaults(handler=run_distill)
 
 
 def _add_tilt(parser: argparse.ArgumentParser) -> None:
@@ -244,6 +256,29 @@ def run_head(args: argparse.Namespace) -> int:
         print(f"irfix-lab train: error: {exc}", file=sys.stderr)
         return 2
     print(path)
+    return 0
+
+
+def run_distill(args: argparse.Namespace) -> int:
+    """Distil ``--teacher`` into ``llfe-lite`` (``lab.training.distill``)."""
+    try:
+        from lab.training.distill import DistillConfig, distill
+    except ImportError as exc:
+        return _missing_extra("training", exc)
+    from models.registry import MODELS
+
+    error = None
+    if args.teacher not in MODELS or not MODELS[args.teacher].path.exists():
+        error = f"--teacher {args.teacher!r} is not a shipped model ({', '.join(MODELS)})"
+    elif args.minutes <= 0 and args.steps < 1:
+        error = "give --minutes > 0 or --steps >= 1"
+    error = error or _sources_error(args.data, args.out)
+    if error:
+        print(f"irfix-lab train: error: {error}", file=sys.stderr)
+        return 2
+    cfg = DistillConfig(teacher=args.teacher, minutes=args.minutes, steps=args.steps,
+                        threads=args.threads)
+    print(distill(args.data, args.out, cfg))
     return 0
 
 

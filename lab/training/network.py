@@ -62,7 +62,15 @@ FAST = NetConfig(
     stem_stride=2,
 )
 FAST_FR = NetConfig(name="llfe-fast-fr", layers=FAST.layers, stem_stride=2, fine_head=16)
-CONFIGS: dict[str, NetConfig] = {c.name: c for c in (REFERENCE, FAST, FAST_FR)}
+LITE = NetConfig(
+    name="llfe-lite",
+    layers=((16, 3, 1), (16, 3, 1), (32, 3, 1), (32, 3, 2), (48, 3, 2), (64, 3, 4),
+            (64, 2, 4), (64, 2, 8), (128, 2, 8)),
+    stem_stride=2, fine_head=16,
+)
+"""``llfe-fast-fr`` distilled into 36 % of its multiply-adds (``lab.training.distill``): the
+same receptive field and 128-d descriptors, narrower layers."""
+CONFIGS: dict[str, NetConfig] = {c.name: c for c in (REFERENCE, FAST, FAST_FR, LITE)}
 
 
 class FineDetector(nn.Module):
