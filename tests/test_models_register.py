@@ -8,6 +8,7 @@ import pytest
 from lab.bench.synthetic import texture
 from models.homography import HomographyConfig
 from models.match import Matches, match_features
+from models.refine import RefineConfig
 from models.register import RegisterConfig, register_frame, verify
 from models.rotation import ROTATIONS_45, rotate_image, scale_hypotheses
 from models.runtime import load_model
@@ -73,9 +74,13 @@ def _shifted_pair(model):  # type: ignore[no-untyped-def]
     return frame, model.extract(grey, max_keypoints=1024)
 
 
+ALWAYS = RegisterConfig(refine=RefineConfig(min_distortion=0.0))
+"""A pure shift is within ``min_distortion`` of a translation: these tests force the pass."""
+
+
 def test_refinement_keeps_the_right_answer_and_reports_itself(model) -> None:  # type: ignore[no-untyped-def]
     frame, reference = _shifted_pair(model)
-    reg = register_frame(_extractor(model), frame, reference)
+    reg = register_frame(_extractor(model), frame, reference, ALWAYS)
     assert reg.ok and reg.refined is not None and reg.refined.accepted
     assert reg.first.ok and reg.first_matches >= reg.first.n_inliers
     h = reg.homography.matrix
@@ -83,6 +88,10 @@ def test_refinement_keeps_the_right_answer_and_reports_itself(model) -> None:  #
     got = h @ np.array([100.0, 50.0, 1.0])
     assert np.allclose(got[:2] / got[2], [114.0, 60.0], atol=0.5)
     assert reg.points0.shape == reg.points1.shape and reg.matches == len(reg.points0)
+    # by default a shift needs no pass: the first estimate stands, and says why
+    plain = register_frame(_extractor(model), frame, reference)
+    assert plain.ok and plain.refined is not None and not plain.refined.accepted
+    assert plain.homography is plain.first and "not needed" in plain.refined.reason
 
 
 def test_an_implausible_winner_is_a_rejection_with_the_check_s_reason(model) -> None:  # type: ignore[no-untyped-def]
@@ -100,7 +109,7 @@ def test_an_implausible_refinement_falls_back_to_the_first_estimate(model) -> No
         calls.append(1)
         return "" if len(calls) == 1 else "refined estimate implausible"
 
-    reg = register_frame(_extractor(model), frame, reference, check=check)
+    reg = register_frame(_extractor(model), frame, reference, ALWAYS, check=check)
     assert reg.ok and reg.refined is not None and not reg.refined.accepted
     assert reg.refined.reason == "refined estimate implausible"
     assert reg.homography is reg.first
