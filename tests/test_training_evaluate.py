@@ -138,8 +138,8 @@ def test_evaluate_cli_writes_strict_json_with_the_new_rows(tmp_path: Path) -> No
 
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--data", str(DATA), "--split", "validation", "--pairs", "1",
-                 "--models", "llfe-fast-fr", "--refine",
-                 "--stretch-breakdown", "--json", str(out)]) == 0
+                 "--models", "llfe-fast-fr", "--refine", "--suites", "naip-rgb",
+                 "--no-timing", "--stretch-breakdown", "--json", str(out)]) == 0
 
     def no_constants(name: str) -> None:
         raise AssertionError(f"non-standard JSON constant {name}")

@@ -76,6 +76,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "descriptor's part of what tilt costs each method; for the repeatable "
                         "ones, how often the descriptor's nearest neighbour is right and how "
                         "similar it stays to its true partner")
+    p.add_argument("--no-timing", action="store_true",
+                   help="skip the 640×512 extraction-time table (every model on onnxruntime "
+                        "and every architecture on torch: about half a minute)")
     p.add_argument("--json", type=Path, default=None, help="write results here")
     p.set_defaults(handler=run)
 
@@ -204,21 +207,25 @@ def run(args: argparse.Namespace) -> int:
                    if args.stretch_breakdown else {})
         sweep = (rotation_sweep(args.data, trained, args.rotation_sweep)
                  if args.rotation_sweep > 0 else {})
-        timing_methods = {f"{m} onnxruntime": fn for m, fn in single.items() if m != "sift"}
-        for net_name in CONFIGS:
-            timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
-                                                                  args.max_keypoints)
-        timing_methods["sift"] = single["sift"]
-        timing = time_extraction(timing_methods)
+        timing: dict[str, float] = {}
+        if not args.no_timing:
+            timing_methods = {f"{m} onnxruntime": fn for m, fn in single.items()
+                              if m != "sift"}
+            for net_name in CONFIGS:
+                timing_methods[f"{net_name} torch"] = torch_extractor(None, net_name,
+                                                                      args.max_keypoints)
+            timing_methods["sift"] = single["sift"]
+            timing = time_extraction(timing_methods)
     print(markdown(results))
     print()
     if versus:
         print(compare_markdown(versus, args.compare_to))
         print()
-    print("| 640×512 extraction | ms (median of 5) | × SIFT |")
-    print("|---|---|---|")
-    for name, ms in timing.items():
-        print(f"| {name} | {ms:.0f} | {ms / timing['sift']:.1f} |")
+    if timing:
+        print("| 640×512 extraction | ms (median of 5) | × SIFT |")
+        print("|---|---|---|")
+        for name, ms in timing.items():
+            print(f"| {name} | {ms:.0f} | {ms / timing['sift']:.1f} |")
     if stretch:
         print()
         print(stretch_markdown(stretch))
