@@ -31,7 +31,6 @@ import time
 import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from types import TracebackType
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
@@ -39,11 +38,11 @@ from service.errors import ConfigurationError, InvalidParameterError, StoreError
 from service.store import (
     EVENT_POLL_S,
     TRACK_FIELDS,
-    Event,
     EventKind,
     JobState,
     NewFrame,
     PendingFrame,
+    SqlReads,
     scoped,
     unscoped,
     utc_now,
@@ -119,10 +118,11 @@ def _psycopg() -> Any:
     return psycopg
 
 
-class PgStore:
+class PgStore(SqlReads):
     """Thread-safe access to a PostgreSQL service database (a small pool of connections)."""
 
     shared = True
+    PARAM = "%s"
 
     def __init__(self, url: str, *, lease_s: float = 30.0, replica: str | None = None) -> None:
         self.url = check_url(url)
@@ -145,10 +145,6 @@ class PgStore:
 
     def __enter__(self) -> PgStore:
         return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def close(self) -> None:
         self._closed.set()
@@ -261,16 +257,6 @@ class PgStore:
 
     # flights and fixes ---------------------------------------------------------------------
 
-    def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
-        """Whether the stored flight id exists (and, given an owner, belongs to it)."""
-        if owner is None:
-            return bool(self._query("SELECT 1 FROM flights WHERE id=%s", (flight_id,)))
-        return bool(self._query("SELECT 1 FROM flights WHERE id=%s AND owner=%s",
-                                (flight_id, owner)))
-
-    def flights(self) -> list[str]:
-        return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
-
     @staticmethod
     def _ensure_flight(db: Any, flight_id: str, owner: str | None = None) -> None:
         if owner is not None and flight_id != scoped(unscoped(flight_id), owner):
@@ -300,15 +286,6 @@ class PgStore:
                     fix.get("lon"), json.dumps(fix, allow_nan=False)))
         return flight_id, "fix", {**fix, "frame_id": frame_id, "t": t, "received_utc": now,
                                   "job_id": job_id}
-
-    def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
-        """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
-        of its unfinished jobs."""
-        wanted = set(frame_ids)
-        rows = self._query("SELECT frame_id FROM fixes WHERE flight_id=%s UNION "
-                           "SELECT f.frame_id FROM job_frames f JOIN jobs j ON j.id=f.job_id "
-                           "WHERE j.flight_id=%s AND f.done=0", (flight_id, flight_id))
-        return sorted(r[0] for r in rows if r[0] in wanted)
 
     def fixes(self, flight_id: str) -> list[dict[str, Any]]:
         """A flight's fixes in timestamp order (whatever order they arrived in)."""
@@ -464,37 +441,7 @@ class PgStore:
         owner, left = rows[0]
         return owner, None if left is None else float(left)
 
-    def job_stats(self) -> tuple[dict[str, int], int]:
-        """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""
-        states = {str(k): int(v) for k, v in
-                  self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
-        pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
-                              "WHERE state IN ('queued', 'running')")
-        return states, int(pending[0][0])
-
     # the event log (reads) -----------------------------------------------------------------
-
-    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
-               ) -> list[Event]:
-        """Events after ``after_seq`` in order, of one flight (or of all, for ``None``)."""
-        sql = "SELECT seq, flight_id, kind, data, time_utc FROM events WHERE seq>%s"
-        args: list[Any] = [after_seq]
-        if flight_id is not None:
-            sql += " AND flight_id=%s"
-            args.append(flight_id)
-        rows = self._query(sql + " ORDER BY seq LIMIT %s", [*args, max(int(limit), 1)])
-        return [Event(int(seq), flight, kind, json.loads(data), when)
-                for seq, flight, kind, data, when in rows]
-
-    def last_seq(self) -> int:
-        """The newest event's ``seq`` (0 when there is none)."""
-        return int(self._query("SELECT COALESCE(MAX(seq), 0) FROM events")[0][0])
-
-    def latest_flight(self) -> str | None:
-        """The flight of the newest fix event (None before any fix)."""
-        rows = self._query("SELECT flight_id FROM events WHERE kind='fix' "
-                           "ORDER BY seq DESC LIMIT 1")
-        return str(rows[0][0]) if rows else None
 
     def wait_for_events(self, after_seq: int, timeout_s: float) -> bool:
         """Block until an event after ``after_seq`` exists (True) or ``timeout_s`` passes

@@ -221,7 +221,76 @@ class ServiceStore(Protocol):
     def wait_for_events(self, after_seq: int, timeout_s: float) -> bool: ...
 
 
-class Store:
+class SqlReads:
+    """The reads both stores share, written once: a subclass gives ``_query`` and its
+    driver's parameter marker ``PARAM`` (``?`` for sqlite3, ``%s`` for psycopg)."""
+
+    PARAM = "?"
+
+    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
+        """Whether the stored flight id exists (and, given an owner, belongs to it)."""
+        q = self.PARAM
+        if owner is None:
+            return bool(self._query(f"SELECT 1 FROM flights WHERE id={q}", (flight_id,)))
+        return bool(self._query(f"SELECT 1 FROM flights WHERE id={q} AND owner={q}",
+                                (flight_id, owner)))
+
+    def flights(self) -> list[str]:
+        return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
+
+    def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
+        """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
+        of its unfinished jobs."""
+        q = self.PARAM
+        wanted = set(frame_ids)
+        rows = self._query(f"SELECT frame_id FROM fixes WHERE flight_id={q} UNION "
+                           "SELECT f.frame_id FROM job_frames f JOIN jobs j ON j.id=f.job_id "
+                           f"WHERE j.flight_id={q} AND f.done=0", (flight_id, flight_id))
+        return sorted(r[0] for r in rows if r[0] in wanted)
+
+    def job_stats(self) -> tuple[dict[str, int], int]:
+        """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""
+        states = {str(k): int(v) for k, v in
+                  self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
+        pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
+                              "WHERE state IN ('queued', 'running')")
+        return states, int(pending[0][0])
+
+    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
+               ) -> list[Event]:
+        """Events after ``after_seq`` in order, of one flight (or of all, for ``None``)."""
+        q = self.PARAM
+        sql = f"SELECT seq, flight_id, kind, data, time_utc FROM events WHERE seq>{q}"
+        args: list[Any] = [after_seq]
+        if flight_id is not None:
+            sql += f" AND flight_id={q}"
+            args.append(flight_id)
+        rows = self._query(sql + f" ORDER BY seq LIMIT {q}", [*args, max(int(limit), 1)])
+        return [Event(int(seq), flight, kind, json.loads(data), when)
+                for seq, flight, kind, data, when in rows]
+
+    def last_seq(self) -> int:
+        """The newest event's ``seq`` (0 when there is none)."""
+        return int(self._query("SELECT COALESCE(MAX(seq), 0) FROM events")[0][0])
+
+    def latest_flight(self) -> str | None:
+        """The flight of the newest fix event (None before any fix)."""
+        rows = self._query("SELECT flight_id FROM events WHERE kind='fix' "
+                           "ORDER BY seq DESC LIMIT 1")
+        return str(rows[0][0]) if rows else None
+
+
+class Store(SqlReads):
     """Thread-safe access to the service database (one connection behind a lock)."""
 
     shared = False
@@ -246,10 +315,6 @@ class Store:
 
     def __enter__(self) -> Store:
         return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     def close(self) -> None:
         with self._lock:
@@ -284,16 +349,6 @@ class Store:
                 raise StoreError(f"{self.path}: database read failed: {exc}") from exc
 
     # flights and fixes ---------------------------------------------------------------------
-
-    def flight_exists(self, flight_id: str, owner: str | None = None) -> bool:
-        """Whether the stored flight id exists (and, given an owner, belongs to it)."""
-        if owner is None:
-            return bool(self._query("SELECT 1 FROM flights WHERE id=?", (flight_id,)))
-        return bool(self._query("SELECT 1 FROM flights WHERE id=? AND owner=?",
-                                (flight_id, owner)))
-
-    def flights(self) -> list[str]:
-        return [r[0] for r in self._query("SELECT id FROM flights ORDER BY id")]
 
     @staticmethod
     def _ensure_flight(db: sqlite3.Connection, flight_id: str, owner: str | None = None,
@@ -337,15 +392,6 @@ class Store:
             cls._event(db, flight, "progress", {
                 "job_id": job_id, "state": state, "done": done, "total": total,
                 "progress": round(done / total, 4) if total else 1.0})
-
-    def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]:
-        """Those of ``frame_ids`` that the flight already has: a fix, or a pending frame of one
-        of its unfinished jobs."""
-        wanted = set(frame_ids)
-        rows = self._query("SELECT frame_id FROM fixes WHERE flight_id=? UNION "
-                           "SELECT f.frame_id FROM job_frames f JOIN jobs j ON j.id=f.job_id "
-                           "WHERE j.flight_id=? AND f.done=0", (flight_id, flight_id))
-        return sorted(r[0] for r in rows if r[0] in wanted)
 
     def fixes(self, flight_id: str) -> list[dict[str, Any]]:
         """A flight's fixes in timestamp order (whatever order they arrived in)."""
@@ -457,37 +503,7 @@ class Store:
     def release_job(self, job_id: str) -> None:
         """Nothing to release (no leases in a one-process database)."""
 
-    def job_stats(self) -> tuple[dict[str, int], int]:
-        """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""
-        states = {str(k): int(v) for k, v in
-                  self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
-        pending = self._query("SELECT COALESCE(SUM(total - done), 0) FROM jobs "
-                              "WHERE state IN ('queued', 'running')")
-        return states, int(pending[0][0])
-
     # the event log -------------------------------------------------------------------------
-
-    def events(self, flight_id: str | None, after_seq: int = 0, limit: int = 1000,
-               ) -> list[Event]:
-        """Events after ``after_seq`` in order, of one flight (or of all, for ``None``)."""
-        sql = "SELECT seq, flight_id, kind, data, time_utc FROM events WHERE seq>?"
-        args: list[Any] = [after_seq]
-        if flight_id is not None:
-            sql += " AND flight_id=?"
-            args.append(flight_id)
-        rows = self._query(sql + " ORDER BY seq LIMIT ?", [*args, max(int(limit), 1)])
-        return [Event(int(seq), flight, kind, json.loads(data), when)
-                for seq, flight, kind, data, when in rows]
-
-    def last_seq(self) -> int:
-        """The newest event's ``seq`` (0 when there is none)."""
-        return int(self._query("SELECT COALESCE(MAX(seq), 0) FROM events")[0][0])
-
-    def latest_flight(self) -> str | None:
-        """The flight of the newest fix event (None before any fix)."""
-        rows = self._query("SELECT flight_id FROM events WHERE kind='fix' "
-                           "ORDER BY seq DESC LIMIT 1")
-        return str(rows[0][0]) if rows else None
 
     def wait_for_events(self, after_seq: int, timeout_s: float) -> bool:
         """Block until an event after ``after_seq`` exists (True) or ``timeout_s`` passes
