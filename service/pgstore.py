@@ -37,7 +37,6 @@ from urllib.parse import urlsplit, urlunsplit
 from service.errors import ConfigurationError, InvalidParameterError, StoreError
 from service.store import (
     EVENT_POLL_S,
-    TRACK_FIELDS,
     EventKind,
     JobState,
     NewFrame,
@@ -123,6 +122,7 @@ class PgStore(SqlReads):
 
     shared = True
     PARAM = "%s"
+    FRAME_ORDER = 'frame_id COLLATE "C"'
 
     def __init__(self, url: str, *, lease_s: float = 30.0, replica: str | None = None) -> None:
         self.url = check_url(url)
@@ -286,28 +286,6 @@ class PgStore(SqlReads):
                     fix.get("lon"), json.dumps(fix, allow_nan=False)))
         return flight_id, "fix", {**fix, "frame_id": frame_id, "t": t, "received_utc": now,
                                   "job_id": job_id}
-
-    def fixes(self, flight_id: str) -> list[dict[str, Any]]:
-        """A flight's fixes in timestamp order (whatever order they arrived in)."""
-        rows = self._query("SELECT frame_id, t, received_utc, job_id, result FROM fixes "
-                           "WHERE flight_id=%s ORDER BY t, frame_id COLLATE \"C\"",
-                           (flight_id,))
-        return [{**json.loads(result), "frame_id": frame_id, "t": t, "received_utc": received,
-                 "job_id": job_id} for frame_id, t, received, job_id, result in rows]
-
-    def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
-                     ) -> list[dict[str, Any]]:
-        """The last ``limit`` fixes of a flight at or before ``before_t``, in time order."""
-        rows = self._query("SELECT frame_id, t, status, lat, lon, result FROM fixes "
-                           "WHERE flight_id=%s AND t<=%s "
-                           "ORDER BY t DESC, frame_id COLLATE \"C\" DESC LIMIT %s",
-                           (flight_id, before_t, limit))
-        out = []
-        for frame_id, t, status, lat, lon, result in reversed(rows):
-            fix = json.loads(result)
-            out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
-                        **{k: fix.get(k) for k in TRACK_FIELDS}})
-        return out
 
     # jobs ----------------------------------------------------------------------------------
 

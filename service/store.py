@@ -226,6 +226,8 @@ class SqlReads:
     driver's parameter marker ``PARAM`` (``?`` for sqlite3, ``%s`` for psycopg)."""
 
     PARAM = "?"
+    FRAME_ORDER = "frame_id"
+    """How frame ids sort after the time: byte order in both (PostgreSQL needs ``COLLATE``)."""
 
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         raise NotImplementedError
@@ -257,6 +259,30 @@ class SqlReads:
                            "SELECT f.frame_id FROM job_frames f JOIN jobs j ON j.id=f.job_id "
                            f"WHERE j.flight_id={q} AND f.done=0", (flight_id, flight_id))
         return sorted(r[0] for r in rows if r[0] in wanted)
+
+    def fixes(self, flight_id: str) -> list[dict[str, Any]]:
+        """A flight's fixes in timestamp order (whatever order they arrived in)."""
+        rows = self._query("SELECT frame_id, t, received_utc, job_id, result FROM fixes "
+                           f"WHERE flight_id={self.PARAM} ORDER BY t, {self.FRAME_ORDER}",
+                           (flight_id,))
+        return [{**json.loads(result), "frame_id": frame_id, "t": t, "received_utc": received,
+                 "job_id": job_id} for frame_id, t, received, job_id, result in rows]
+
+    def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
+                     ) -> list[dict[str, Any]]:
+        """The last ``limit`` fixes of a flight at or before ``before_t``, in time order (what
+        the motion model needs to carry the track forward; bounded work per frame)."""
+        q = self.PARAM
+        rows = self._query("SELECT frame_id, t, status, lat, lon, result FROM fixes "
+                           f"WHERE flight_id={q} AND t<={q} "
+                           f"ORDER BY t DESC, {self.FRAME_ORDER} DESC LIMIT {q}",
+                           (flight_id, before_t, limit))
+        out = []
+        for frame_id, t, status, lat, lon, result in reversed(rows):
+            fix = json.loads(result)
+            out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
+                        **{k: fix.get(k) for k in TRACK_FIELDS}})
+        return out
 
     def job_stats(self) -> tuple[dict[str, int], int]:
         """({state: number of jobs}, frames of queued/running jobs not yet done) for metrics."""
@@ -392,30 +418,6 @@ class Store(SqlReads):
             cls._event(db, flight, "progress", {
                 "job_id": job_id, "state": state, "done": done, "total": total,
                 "progress": round(done / total, 4) if total else 1.0})
-
-    def fixes(self, flight_id: str) -> list[dict[str, Any]]:
-        """A flight's fixes in timestamp order (whatever order they arrived in)."""
-        rows = self._query("SELECT frame_id, t, received_utc, job_id, result FROM fixes "
-                           "WHERE flight_id=? ORDER BY t, frame_id", (flight_id,))
-        out = []
-        for frame_id, t, received, job_id, result in rows:
-            out.append({**json.loads(result), "frame_id": frame_id, "t": t,
-                        "received_utc": received, "job_id": job_id})
-        return out
-
-    def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
-                     ) -> list[dict[str, Any]]:
-        """The last ``limit`` fixes of a flight at or before ``before_t``, in time order (what
-        the motion model needs to carry the track forward; bounded work per frame)."""
-        rows = self._query("SELECT frame_id, t, status, lat, lon, result FROM fixes "
-                           "WHERE flight_id=? AND t<=? ORDER BY t DESC, frame_id DESC LIMIT ?",
-                           (flight_id, before_t, limit))
-        out = []
-        for frame_id, t, status, lat, lon, result in reversed(rows):
-            fix = json.loads(result)
-            out.append({"frame_id": frame_id, "t": t, "status": status, "lat": lat, "lon": lon,
-                        **{k: fix.get(k) for k in TRACK_FIELDS}})
-        return out
 
     # jobs ----------------------------------------------------------------------------------
 
