@@ -23,7 +23,8 @@ from typing import Any
 import pytest
 from affine import Affine
 
-from lab.commands.load import ServerProcess, build_reference, frame_png, pixel_latlon
+from lab.commands.load import ServerProcess, build_reference
+from lab.drivers.failover import flight_upload
 from service.jobs import JobRunner
 from service.store import NewFrame, Store
 from tests.conftest_tiles import textured, write_geotiff
@@ -42,23 +43,6 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("crash")
     cache, grey = build_reference(tmp)
     return {"cache": cache, "grey": grey}
-
-
-def flight_upload(world: dict[str, Any]) -> list[tuple[str, tuple[str, bytes, str]]]:
-    """N_FRAMES frames along a diagonal with JSON telemetry (priors ~10 m off), reversed."""
-    files, telemetry = [], []
-    for i in range(N_FRAMES):
-        col, row = 180 + 16 * i, 180 + 11 * i
-        lat, lon = pixel_latlon(col + 14, row)
-        name = f"f{i:03d}.png"
-        files.append(("files", (name, frame_png(world["grey"], col, row, FRAME_PX),
-                                "image/png")))
-        telemetry.append({"file": name, "timestamp": 1_717_000_000 + i, "lat": lat, "lon": lon,
-                          "prior_sigma_m": 30})
-    files.reverse()
-    files.append(("telemetry", ("telemetry.json", json.dumps(telemetry).encode(),
-                                "application/json")))
-    return files
 
 
 def db_rows(db: Path, sql: str, args: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
@@ -91,7 +75,7 @@ def start_job_and_interrupt(world: dict[str, Any], db: Path, log: Path,
     """Upload the flight, send ``sig`` once 3+ frames are done: (job id, exit status, seconds
     from the signal to the exit)."""
     with server(world, db, log) as proc, httpx.Client(base_url=proc.url, timeout=60) as http:
-        r = http.post("/flights/crash/frames", files=flight_upload(world))
+        r = http.post("/flights/crash/frames", files=flight_upload(world["grey"], N_FRAMES))
         assert r.status_code == 202, r.text
         job_id = r.json()["job_id"]
         deadline = time.monotonic() + 60

@@ -61,7 +61,7 @@ class TrialResult:
 def flight_upload(grey: NDArray[np.uint8], frames: int,
                   ) -> list[tuple[str, tuple[str, bytes, str]]]:
     """``frames`` frames along a diagonal of the synthetic reference with JSON telemetry
-    (priors ~10 m off), posted in reverse order (as the crash test does)."""
+    (priors ~10 m off), posted in reverse order (tests/test_reliability_crash.py uses it too)."""
     files, telemetry = [], []
     for i in range(frames):
         col, row = 180 + 16 * (i % 40), 180 + 11 * (i % 40)
