@@ -686,6 +686,18 @@ components:
             - type: "null"
           title: "Hfov Deg"
           description: "horizontal field of view"
+        pitch_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Pitch Deg"
+          description: "camera tilt off nadir toward the frame's top edge (deg; 0 = straight down); with hfov_deg the frame is rectified to a nadir view"
+        roll_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Roll Deg"
+          description: "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
         flight_id:
           anyOf:
             - type: "string"
@@ -767,6 +779,18 @@ components:
             - type: "number"
             - type: "null"
           title: "Hfov Deg"
+        pitch_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Pitch Deg"
+          description: "camera tilt off nadir toward the frame's top edge (deg; 0 = straight down); with hfov_deg the frame is rectified to a nadir view"
+        roll_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Roll Deg"
+          description: "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
         replace:
           type: "boolean"
           title: "Replace"

@@ -132,3 +132,55 @@ class Hypothesis:
     matches: int
     inliers: int
     scale: float = 1.0
+
+
+def camera_tilt(pitch_deg: float, roll_deg: float) -> Matrix:
+    """(3, 3) rotation of a camera's rays, nadir camera → a camera whose optical axis is tilted
+    ``pitch_deg`` toward the frame's top edge and ``roll_deg`` toward its right edge (pitch
+    first; x right, y down, z along the optical axis)."""
+    p, r = math.radians(pitch_deg), math.radians(roll_deg)
+    rx = np.array([[1, 0, 0], [0, math.cos(p), math.sin(p)], [0, -math.sin(p), math.cos(p)]])
+    ry = np.array([[math.cos(r), 0, -math.sin(r)], [0, 1, 0], [math.sin(r), 0, math.cos(r)]])
+    out: Matrix = rx @ ry
+    return out
+
+
+MAX_TILT_DEG = 45.0
+
+
+def off_nadir_deg(pitch_deg: float, roll_deg: float) -> float:
+    """Angle between the optical axis of ``camera_tilt`` and the nadir (deg)."""
+    return math.degrees(math.acos(min(1.0, float(camera_tilt(pitch_deg, roll_deg)[2, 2]))))
+
+
+def rectify_image(image: NDArray[np.generic], hfov_deg: float, pitch_deg: float,
+                  roll_deg: float) -> RotatedImage:
+    """An oblique frame as a nadir camera at the same place would see it (bilinear, onto a
+    canvas that holds all of it): the homography K·Rᵀ·K⁻¹ of ``camera_tilt``, with the
+    principal point at the frame's centre and the focal length from ``hfov_deg``. The nadir
+    view has one ground sample distance everywhere, the one the frame has at its centre when
+    pointed straight down.
+
+    Raises ``ValueError`` beyond ``MAX_TILT_DEG`` off nadir (the far edge nears the horizon)."""
+    height, width = image.shape[:2]
+    off_nadir = off_nadir_deg(pitch_deg, roll_deg)
+    if off_nadir > MAX_TILT_DEG:
+        raise ValueError(f"the camera is {off_nadir:.0f}° off nadir (pitch {pitch_deg:g}°, "
+                         f"roll {roll_deg:g}°); at most {MAX_TILT_DEG:g}° is supported")
+    focal = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
+    k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]], np.float64)
+    h = k @ camera_tilt(pitch_deg, roll_deg).T @ np.linalg.inv(k)
+    corners = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]],
+                       np.float64) @ h.T
+    xy = corners[:, :2] / corners[:, 2:]
+    lo = np.floor(xy.min(axis=0))
+    new_w, new_h = (int(v) for v in np.ceil(xy.max(axis=0) - lo))
+    m = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]], np.float64) @ h
+    m = m / m[2, 2]
+    mi = corner_to_index(m)
+    out = cv2.warpPerspective(np.asarray(image), mi, (new_w, new_h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    valid = cv2.warpPerspective(np.ones((height, width), np.uint8), mi, (new_w, new_h),
+                                flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0).astype(bool)
+    return RotatedImage(out, valid, m, 0.0, 1.0)

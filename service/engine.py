@@ -47,11 +47,19 @@ from numpy.typing import NDArray
 
 from models.dense import DenseConfig, DenseResult, register_dense
 from models.errors import ImageInputError
-from models.homography import HomographyConfig, HomographyResult, jacobian
+from models.homography import HomographyConfig, HomographyResult, corner_to_index, jacobian
 from models.match import MatchConfig
 from models.refine import RefineConfig
 from models.register import RegisterConfig, refine, verify
-from models.rotation import ROTATIONS_45, resize_image, rotate_image, scale_hypotheses
+from models.rotation import (
+    MAX_TILT_DEG,
+    ROTATIONS_45,
+    off_nadir_deg,
+    rectify_image,
+    resize_image,
+    rotate_image,
+    scale_hypotheses,
+)
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
@@ -98,6 +106,8 @@ class Prior:
     heading_deg: float | None = None
     hfov_deg: float | None = None
     heading_hint_deg: float | None = None
+    pitch_deg: float | None = None
+    roll_deg: float | None = None
     predicted_px: tuple[tuple[float, ...], ...] | None = None
     predicted_reference: str | None = None
 
@@ -303,21 +313,31 @@ def frame_gsd_m(width_px: int, altitude_m: float, hfov_deg: float) -> float:
 def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
                   rotation_deg: float, max_side_px: int = 2048,
                   scale_factor: float = 1.0) -> PreparedFrame:
-    """Rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) times the hypothesis
-    ``scale_factor``, and rotate the image clockwise by ``rotation_deg`` (so a frame whose top
-    faces that heading becomes north-up)."""
+    """Rectify an oblique frame to a nadir view (when ``prior`` has its camera's pitch or roll
+    and the FOV), rescale to ``target_gsd_m`` (when ``prior`` has altitude and FOV) times the
+    hypothesis ``scale_factor``, and rotate the image clockwise by ``rotation_deg`` (so a frame
+    whose top faces that heading becomes north-up)."""
     h, w = image.shape[:2]
     scale = scale_factor
     if prior.altitude_m is not None and prior.hfov_deg is not None:
         scale *= frame_gsd_m(w, prior.altitude_m, prior.hfov_deg) / target_gsd_m
-    scale = min(scale, max_side_px / max(w, h))
     out = np.asarray(image)
     m = np.eye(3)
+    if prior.hfov_deg is not None and (prior.pitch_deg or prior.roll_deg):
+        nadir = rectify_image(out, prior.hfov_deg, prior.pitch_deg or 0.0, prior.roll_deg or 0.0)
+        out, m = nadir.image, nadir.from_original
+    scale = min(scale, max_side_px / max(out.shape[:2]))
     if abs(scale - 1.0) > 0.02:
-        out, m = resize_image(out, scale, min_side_px=16)
+        out, m_scale = resize_image(out, scale, min_side_px=16)
+        m = m_scale @ m
     turned = rotate_image(out, rotation_deg)
-    return PreparedFrame(turned.image, turned.valid, turned.from_original @ m, (w, h),
-                         turned.rotation_deg, float(scale))
+    full = turned.from_original @ m
+    valid = turned.valid
+    if not np.allclose(full[2], [0, 0, 1]):  # rectified: the frame's own outline
+        th, tw = turned.image.shape[:2]
+        valid = cv2.warpPerspective(np.ones((h, w), np.uint8), corner_to_index(full), (tw, th),
+                                    flags=cv2.INTER_NEAREST).astype(bool)
+    return PreparedFrame(turned.image, valid, full, (w, h), turned.rotation_deg, float(scale))
 
 
 def extract_frame(extractor: FeatureExtractor, frame: PreparedFrame,
@@ -811,6 +831,12 @@ def validate_prior(prior: Prior) -> list[str]:
         problems.append(f"heading_deg {prior.heading_deg} is not finite")
     if prior.heading_hint_deg is not None and not math.isfinite(prior.heading_hint_deg):
         problems.append(f"heading_hint_deg {prior.heading_hint_deg} is not finite")
+    tilt = (prior.pitch_deg or 0.0, prior.roll_deg or 0.0)
+    if not all(math.isfinite(v) for v in tilt):
+        problems.append("pitch_deg and roll_deg must be finite")
+    elif off_nadir_deg(*tilt) > MAX_TILT_DEG:
+        problems.append(f"pitch_deg/roll_deg put the camera {off_nadir_deg(*tilt):.0f}° off "
+                        f"nadir; at most {MAX_TILT_DEG:g}° is supported")
     return problems
 
 

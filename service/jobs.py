@@ -52,7 +52,8 @@ LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
 DecodeFn = Callable[[bytes, str], NDArray[Any]]
 """(frame bytes, frame name) → pixels (raises ``InvalidImageError``)."""
 
-PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg")
+PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg",
+                "pitch_deg", "roll_deg")
 MIN_CARRIED_SIGMA_M = 10.0
 MAX_CARRIED_SIGMA_M = 500.0
 DEFAULT_TELEMETRY_SIGMA_M = 60.0
@@ -98,7 +99,9 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                  sigma_m=_opt(merged.get("prior_sigma_m")),
                  altitude_m=_opt(merged.get("altitude_m")),
                  heading_deg=_opt(merged.get("heading_deg")),
-                 hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint), source
+                 hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint,
+                 pitch_deg=_opt(merged.get("pitch_deg")),
+                 roll_deg=_opt(merged.get("roll_deg"))), source
 
 
 def _carried(predicted: tuple[float, float, float]) -> dict[str, float]:

@@ -1,6 +1,8 @@
-"""Rotation and scale hypotheses: the canvas geometry."""
+"""Rotation and scale hypotheses: the canvas geometry; rectification of oblique frames."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -8,6 +10,9 @@ import pytest
 from models.rotation import (
     ROTATIONS_45,
     SCALES_SQRT2,
+    camera_tilt,
+    off_nadir_deg,
+    rectify_image,
     rotate_image,
     rotation_hypotheses,
     scale_hypotheses,
@@ -73,3 +78,50 @@ def test_rotate_image_with_scale_maps_a_pixel_where_the_matrix_says(angle: float
 def test_rotate_image_rejects_a_non_positive_scale() -> None:
     with pytest.raises(ValueError, match="scale"):
         rotate_image(np.zeros((8, 8), np.float32), 0.0, 0.0)
+
+
+def _ground_view(pitch_deg: float, roll_deg: float, size: tuple[int, int], hfov_deg: float,
+                 points: np.ndarray, height_m: float) -> np.ndarray:
+    """Pixels of ground points (X right, Y toward the nadir camera's bottom edge, metres) in a
+    camera ``height_m`` above them, tilted as ``camera_tilt`` says (pinhole, own projection)."""
+    w, h = size
+    f = 0.5 * w / math.tan(math.radians(hfov_deg) / 2)
+    rays = np.c_[points, np.full(len(points), height_m)] @ camera_tilt(pitch_deg, roll_deg).T
+    return np.c_[w / 2 + f * rays[:, 0] / rays[:, 2], h / 2 + f * rays[:, 1] / rays[:, 2]]
+
+
+def test_camera_tilt_convention() -> None:
+    """A camera pitched toward its top edge sees the ground below it under the frame's centre;
+    one rolled toward its right edge sees it left of the centre."""
+    below = camera_tilt(20.0, 0.0) @ np.array([0.0, 0.0, 1.0])
+    assert below[1] == pytest.approx(math.sin(math.radians(20.0))) and abs(below[0]) < 1e-12
+    left = camera_tilt(0.0, 20.0) @ np.array([0.0, 0.0, 1.0])
+    assert left[0] == pytest.approx(-math.sin(math.radians(20.0))) and abs(left[1]) < 1e-12
+    assert off_nadir_deg(20.0, 0.0) == pytest.approx(20.0)
+
+
+@pytest.mark.parametrize(("pitch", "roll"), [(20.0, 0.0), (-12.0, 15.0), (0.0, -25.0)])
+def test_rectify_image_gives_the_nadir_view(pitch: float, roll: float) -> None:
+    """Ground points seen by an oblique camera, through ``rectify_image``'s homography, lie
+    as a nadir camera sees them: one scale (f / height) everywhere, no rotation."""
+    size, hfov, height = (320, 256), 50.0, 100.0
+    rng = np.random.default_rng(3)
+    ground = rng.uniform(-30, 30, (40, 2))
+    raw = _ground_view(pitch, roll, size, hfov, ground, height)
+    out = rectify_image(np.zeros(size[::-1], np.uint8), hfov, pitch, roll)
+    got = np.c_[raw, np.ones(len(raw))] @ out.from_original.T
+    got = got[:, :2] / got[:, 2:]
+    f = 0.5 * size[0] / math.tan(math.radians(hfov) / 2)
+    moved = got - got[0]
+    assert moved == pytest.approx((ground - ground[0]) * f / height, abs=1e-6)
+    assert out.valid is not None and out.valid.shape == out.image.shape[:2]
+    seen = (raw[:, 0] > 2) & (raw[:, 0] < size[0] - 2) & (raw[:, 1] > 2) & \
+        (raw[:, 1] < size[1] - 2)
+    assert seen.sum() >= 10
+    inside = got[seen].astype(int)
+    assert out.valid[inside[:, 1], inside[:, 0]].all()
+
+
+def test_rectify_image_refuses_views_near_the_horizon() -> None:
+    with pytest.raises(ValueError, match="off nadir"):
+        rectify_image(np.zeros((64, 64), np.uint8), 50.0, 40.0, 30.0)

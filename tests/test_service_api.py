@@ -138,6 +138,9 @@ def test_bad_requests_are_problems(client: TestClient, world: dict[str, Any]) ->
     is_problem(client.post("/localize", data={"lat": str(lat), "lon": str(lon),
                                               "prior_sigma_m": "-3"},
                            files={"frame": ("f.png", good)}), 422, "prior_sigma_m")
+    is_problem(client.post("/localize", data={"lat": str(lat), "lon": str(lon),
+                                              "pitch_deg": "30", "roll_deg": "40"},
+                           files={"frame": ("f.png", good)}), 422, "off nadir")
     is_problem(client.post("/localize", data={"lat": "10", "lon": "10"},
                            files={"frame": ("f.png", good)}), 422, "outside every")
     is_problem(client.get("/trajectory/nope"), 404, "nope")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from models.rotation import ROTATIONS_45, rotate_image
+from models.rotation import ROTATIONS_45, camera_tilt, rotate_image
 from models.types import Features
 from service.engine import (
     EngineConfig,
@@ -259,6 +260,27 @@ def test_a_frame_at_twice_the_gsd_is_found_under_the_scale_hypotheses(
     assert told.status == "ok" and len(told.diagnostics["hypotheses"]) == 1
 
 
+def test_prepare_frame_rectifies_an_oblique_frame_to_the_reference_gsd() -> None:
+    """With pitch and roll, the prepared frame is a nadir view at the target GSD: ground points
+    seen by the tilted camera (``camera_tilt``) land one GSD apart per metre, north up."""
+    w, h, hfov, height, heading = 320, 240, 50.0, 80.0, 30.0
+    f = 0.5 * w / math.tan(math.radians(hfov) / 2)
+    rng = np.random.default_rng(5)
+    ground = rng.uniform(-20, 20, (30, 2))  # east, south of the camera (m)
+    c, s = math.cos(math.radians(heading)), math.sin(math.radians(heading))
+    cam = ground @ np.array([[c, s], [-s, c]]).T  # into the frame's axes (top edge = heading)
+    rays = np.c_[cam, np.full(len(cam), height)] @ camera_tilt(15.0, -10.0).T
+    raw = np.c_[w / 2 + f * rays[:, 0] / rays[:, 2], h / 2 + f * rays[:, 1] / rays[:, 2]]
+    prior = Prior(0, 0, altitude_m=height, hfov_deg=hfov, pitch_deg=15.0, roll_deg=-10.0)
+    p = prepare_frame(np.zeros((h, w), np.uint8), prior, target_gsd_m=0.5, rotation_deg=heading)
+    got = np.c_[raw, np.ones(len(raw))] @ p.from_original.T
+    got = got[:, :2] / got[:, 2:]
+    # (canvas sides are whole pixels, rounded per axis: a quarter pixel)
+    assert got - got[0] == pytest.approx((ground - ground[0]) / 0.5, abs=0.25)
+    assert p.valid is not None and p.valid.shape == p.image.shape[:2]
+    assert 0.3 < p.valid.mean() < 0.9  # the trapezoid of the oblique view, turned
+
+
 def test_refinement_undoes_what_a_tilted_view_costs_a_non_covariant_extractor(
         fixed_scale_world: dict[str, Any]) -> None:
     w = fixed_scale_world
@@ -343,6 +365,7 @@ def test_validate_prior_names_the_problem() -> None:
     problems = validate_prior(Prior(95, 200, sigma_m=-1, hfov_deg=0))
     assert any("lat" in p for p in problems) and any("lon" in p for p in problems)
     assert any("prior_sigma_m" in p for p in problems) and any("hfov" in p for p in problems)
+    assert any("off nadir" in p for p in validate_prior(Prior(10, 20, pitch_deg=46)))
 
 
 def test_engine_config_defaults_try_every_45_degrees_right_angles_first() -> None:

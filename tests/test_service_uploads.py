@@ -86,3 +86,16 @@ def test_real_dji_telemetry_and_gnss_trajectory() -> None:
         assert haversine_m(o.lat, o.lon, p.lat, p.lon) < 6.0
     speeds = [p.speed_mps for p in track.points]
     assert 0.5 < sorted(speeds)[12] < 15.0  # a survey flight, not a jet
+
+
+def test_camera_tilt_telemetry() -> None:
+    """pitch/roll columns, DJI's GimbalPitchDegree (−90° is straight down) as the tilt off
+    nadir, and tilts beyond 45° refused."""
+    rows = parse_telemetry("t.csv", b"file,pitch_deg,roll_deg\na.png,12,-3\n")
+    assert rows["a.png"].prior == {"pitch_deg": 12.0, "roll_deg": -3.0}
+    dji = parse_telemetry("t.csv", b"SourceFile,GimbalPitchDegree,GimbalRollDegree\n"
+                                   b"b.jpg,-70.0,1.5\n")
+    assert dji["b.jpg"].prior == {"pitch_deg": pytest.approx(20.0), "roll_deg": 1.5}
+    for bad in (b"file,pitch_deg\na.png,50\n", b"file,pitch_deg,roll_deg\na.png,35,35\n"):
+        with pytest.raises(InvalidParameterError, match="off nadir"):
+            parse_telemetry("t.csv", bad)

@@ -63,6 +63,7 @@ PATHS: tuple[tuple[str, float, tuple[int, int], tuple[float, float], tuple[float
 FRAMES_PER_PATH = 8
 WRONG_OK_M = 20.0
 GT_SHIFT_PX = (6.0, 1.0)  # the data README: best gradient alignment is this far from GT.json
+ATTITUDE_ERROR_DEG = 2.0  # the pitch and roll the prior gives are off by up to this
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ class Frame:
     centre_px: tuple[float, float]  # truth: the frame centre in satellite px
     heading_deg: float  # truth
     gsd_m: float  # truth
+    pitch_deg: float = 0.0  # truth: the camera's tilt (service convention, models.rotation)
+    roll_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,15 @@ def frame_warp(centre: tuple[float, float], size: tuple[int, int], heading_deg: 
     return shift @ m
 
 
+def attitude(tilt_deg: float, axis_deg: float) -> tuple[float, float]:
+    """(pitch, roll) in the service's convention of ``frame_warp``'s tilt: the direction of
+    the nadir in the tilted camera, R·(0, 0, 1) = (−sin r, sin p·cos r, cos p·cos r)."""
+    a = math.radians(axis_deg)
+    rot, _ = cv2.Rodrigues(np.array([math.cos(a), math.sin(a), 0.0]) * math.radians(tilt_deg))
+    d = rot @ np.array([0.0, 0.0, 1.0])
+    return math.degrees(math.atan2(d[1], d[2])), -math.degrees(math.asin(float(d[0])))
+
+
 def cut_flights(thermal: NDArray[np.uint8], seed: int = 0) -> list[Frame]:
     """The frames of ``PATHS`` with their truth (see the module docstring)."""
     rng = np.random.default_rng(seed)
@@ -130,14 +142,15 @@ def cut_flights(thermal: NDArray[np.uint8], seed: int = 0) -> list[Frame]:
         for i in range(FRAMES_PER_PATH):
             centre = (start[0] + i * step[0], start[1] + i * step[1])
             gsd = float(rng.uniform(0.9, 1.1))
-            m = frame_warp(centre, size, heading, gsd, float(rng.uniform(0, 20)),
-                           float(rng.uniform(0, 360)))
+            tilt, axis = float(rng.uniform(0, 20)), float(rng.uniform(0, 360))
+            m = frame_warp(centre, size, heading, gsd, tilt, axis)
             img = cv2.warpPerspective(thermal, m, size, flags=cv2.WARP_INVERSE_MAP |
                                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             noisy = img.astype(np.float32) + rng.normal(0, 2.0, img.shape)
             image = np.clip(cv2.GaussianBlur(noisy, (0, 0), 0.7), 0, 255).astype(np.uint8)
             out.append(Frame(name, i, image, (centre[0] + THERMAL_OFFSET,
-                                              centre[1] + THERMAL_OFFSET), heading, gsd))
+                                              centre[1] + THERMAL_OFFSET), heading, gsd,
+                             *attitude(tilt, axis)))
     return out
 
 
@@ -146,8 +159,10 @@ def to_lonlat(col: float, row: float) -> tuple[float, float]:
     return float(lon), float(lat)
 
 
-def prior_for(frame: Frame, offset_m: float, rng: np.random.Generator) -> Prior:
-    """The prior of a frame: heading and altitude with their errors, position off by
+def prior_for(frame: Frame, offset_m: float, rng: np.random.Generator,
+              with_attitude: bool = True) -> Prior:
+    """The prior of a frame: heading and altitude with their errors, the camera's pitch and
+    roll within ±``ATTITUDE_ERROR_DEG`` (unless not ``with_attitude``), position off by
     ``offset_m`` in a random direction."""
     a = rng.uniform(0, 2 * math.pi)
     lon, lat = to_lonlat(frame.centre_px[0] + offset_m * math.cos(a),
@@ -155,8 +170,12 @@ def prior_for(frame: Frame, offset_m: float, rng: np.random.Generator) -> Prior:
     scale_error = float(rng.uniform(0.9, 1.1))
     width = frame.image.shape[1]
     altitude = frame.gsd_m * scale_error * width / (2 * math.tan(math.radians(HFOV_DEG) / 2))
+    heading = (frame.heading_deg + float(rng.uniform(-10, 10))) % 360
+    pitch, roll = (frame.pitch_deg + float(rng.uniform(-1, 1)) * ATTITUDE_ERROR_DEG,
+                   frame.roll_deg + float(rng.uniform(-1, 1)) * ATTITUDE_ERROR_DEG)
     return Prior(lat=lat, lon=lon, sigma_m=offset_m, altitude_m=altitude, hfov_deg=HFOV_DEG,
-                 heading_deg=(frame.heading_deg + float(rng.uniform(-10, 10))) % 360)
+                 heading_deg=heading, pitch_deg=pitch if with_attitude else None,
+                 roll_deg=roll if with_attitude else None)
 
 
 def error_and_nees(fix: Fix, frame: Frame,
@@ -190,10 +209,11 @@ def index_reference(tmp: Path, name: str, satellite: NDArray[np.uint8],
     return cache
 
 
-METHODS: dict[str, tuple[str, str]] = {  # name → (extractor, dense mode)
-    "sift": ("sift", "off"),
-    "llfe-sparse": ("llfe-fast-fr", "off"),
-    "dense-cfog": ("llfe-fast-fr", "only"),
+METHODS: dict[str, tuple[str, str, bool]] = {  # name → (extractor, dense mode, attitude)
+    "sift": ("sift", "off", True),
+    "llfe-sparse": ("llfe-fast-fr", "off", True),
+    "dense-cfog": ("llfe-fast-fr", "only", True),
+    "dense-cfog-no-attitude": ("llfe-fast-fr", "only", False),
 }
 
 
@@ -204,7 +224,7 @@ def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
     rows: list[Row] = []
     extractors: dict[str, FeatureExtractor] = {}
     for method in methods:
-        ext_name, dense = METHODS[method]
+        ext_name, dense, with_attitude = METHODS[method]
         if ext_name not in extractors:
             extractors[ext_name] = load_extractor(ext_name, threads=0)
         extractor = extractors[ext_name]
@@ -217,7 +237,7 @@ def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
             for offset in offsets:
                 rng = np.random.default_rng(seed + int(offset))
                 for frame in frames:
-                    prior = prior_for(frame, offset, rng)
+                    prior = prior_for(frame, offset, rng, with_attitude)
                     for negative, ref in ((False, true_ref), (True, elsewhere)):
                         rows.append(_one(method, frame, prior, [ref], extractor, config,
                                          offset, negative))

@@ -81,6 +81,10 @@ from service.trajectory import (
 )
 from tiles.errors import TilesError
 
+PITCH_HELP = ("camera tilt off nadir toward the frame's top edge (deg; 0 = straight down); with "
+              "hfov_deg the frame is rectified to a nadir view")
+ROLL_HELP = "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
+
 log = logging.getLogger(__name__)
 
 PROBLEM_JSON = "application/problem+json"
@@ -260,6 +264,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         heading_deg: Annotated[float | None, Form(description="frame top edge heading, deg "
                                                               "clockwise from north")] = None,
         hfov_deg: Annotated[float | None, Form(description="horizontal field of view")] = None,
+        pitch_deg: Annotated[float | None, Form(description=PITCH_HELP)] = None,
+        roll_deg: Annotated[float | None, Form(description=ROLL_HELP)] = None,
         flight_id: Annotated[str | None, Form(description="record the fix in this flight",
                                               json_schema_extra=FLIGHT_ID_SCHEMA)]
         = None,
@@ -275,7 +281,9 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                   "prior_sigma_m": _finite("prior_sigma_m", prior_sigma_m),
                   "altitude_m": _finite("altitude_m", altitude_m),
                   "heading_deg": _finite("heading_deg", heading_deg),
-                  "hfov_deg": _finite("hfov_deg", hfov_deg)}
+                  "hfov_deg": _finite("hfov_deg", hfov_deg),
+                  "pitch_deg": _finite("pitch_deg", pitch_deg),
+                  "roll_deg": _finite("roll_deg", roll_deg)}
         check_prior_fields(fields, "request")
         owner = current_owner()
         if flight_id is not None:
@@ -287,7 +295,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
         name = check_name(frame.filename or "frame", "frame file name")
-        prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading_deg, hfov_deg)
+        prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading_deg, hfov_deg,
+                      pitch_deg=pitch_deg, roll_deg=roll_deg)
         if not ctx.covered(prior):
             raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
                                      "reference (see GET /references)")
@@ -389,6 +398,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         altitude_m: Annotated[float | None, Form()] = None,
         heading_deg: Annotated[float | None, Form()] = None,
         hfov_deg: Annotated[float | None, Form()] = None,
+        pitch_deg: Annotated[float | None, Form(description=PITCH_HELP)] = None,
+        roll_deg: Annotated[float | None, Form(description=ROLL_HELP)] = None,
         replace: Annotated[bool, Form(description="replace fixes of frame ids the flight "
                                                   "already has (else 409)")] = False,
     ) -> dict[str, Any]:
@@ -400,7 +411,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         stored = scoped(flight, owner)
         defaults = {k: _finite(k, v) for k, v in (
             ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
-            ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg))
+            ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg),
+            ("pitch_deg", pitch_deg), ("roll_deg", roll_deg))
             if v is not None}
         if ("lat" in defaults) != ("lon" in defaults):
             raise InvalidParameterError("give both lat and lon, or neither")

@@ -26,6 +26,7 @@ from typing import Any
 
 from starlette.requests import Request
 
+from models.rotation import MAX_TILT_DEG, off_nadir_deg
 from service.errors import (
     InvalidImageError,
     InvalidParameterError,
@@ -49,7 +50,11 @@ ALIASES: dict[str, tuple[str, ...]] = {
                    "agl", "altitude"),
     "heading_deg": ("heading_deg", "heading", "yaw", "gimbalyawdegree", "camera_yaw"),
     "hfov_deg": ("hfov_deg", "hfov", "fov_deg"),
+    "pitch_deg": ("pitch_deg", "camera_pitch_deg"),
+    "roll_deg": ("roll_deg", "camera_roll_deg", "gimbalrolldegree"),
 }
+PRIOR_KEYS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg",
+              "pitch_deg", "roll_deg")
 DJI_NAME_TIME = re.compile(r"(20\d{12})(?:_|\b)")
 #: Accepted times, seconds since the epoch: 1970-01-01 to 2100-01-01 (UTC).
 MIN_TIME_S = 0.0
@@ -221,10 +226,15 @@ def normalise_row(raw: Mapping[str, Any], where: str) -> TelemetryRow:
     name = check_name(PurePosixPath(str(row["name"]).strip()).name, f"{where}: file name")
     ts = parse_timestamp(row["timestamp"], f"{where} timestamp") if "timestamp" in row else None
     prior: dict[str, float] = {}
-    for key in ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg"):
+    for key in PRIOR_KEYS:
         v = _float(row, key, where)
         if v is not None:
             prior[key] = v
+    if "pitch_deg" not in prior and low.get("gimbalpitchdegree") not in (None, ""):
+        # DJI's gimbal pitch is -90° straight down; ours is the tilt off nadir
+        pitch = _float({"pitch_deg": low["gimbalpitchdegree"]}, "pitch_deg", where)
+        if pitch is not None:
+            prior["pitch_deg"] = pitch + 90.0
     if ("lat" in prior) != ("lon" in prior):
         raise InvalidParameterError(f"{where}: give both lat and lon, or neither")
     check_prior_fields(prior, where)
@@ -251,6 +261,15 @@ def check_prior_fields(prior: Mapping[str, float | None], where: str) -> None:
         v = prior.get(key)
         if v is not None and not math.isfinite(v):
             raise InvalidParameterError(f"{where}: {key} must be finite")
+    pitch, roll = prior.get("pitch_deg"), prior.get("roll_deg")
+    for key, v in (("pitch_deg", pitch), ("roll_deg", roll)):
+        if v is not None and not math.isfinite(v):
+            raise InvalidParameterError(f"{where}: {key} must be finite")
+    if pitch is not None or roll is not None:
+        off = off_nadir_deg(pitch or 0.0, roll or 0.0)
+        if off > MAX_TILT_DEG:
+            raise InvalidParameterError(f"{where}: pitch_deg/roll_deg put the camera {off:.0f}° "
+                                        f"off nadir; at most {MAX_TILT_DEG:g}° is supported")
 
 
 def parse_telemetry(name: str, data: bytes,

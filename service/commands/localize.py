@@ -1,7 +1,8 @@
 """``irfix localize``: localize frames against a reference GeoTIFF in one command.
 
     irfix localize REFERENCE.tif FRAME|FOLDER... --lat LAT --lon LON [--prior-sigma-m S]
-                   [--heading-deg H] [--altitude-m A --hfov-deg F] [--cache DIR] [--json]
+                   [--heading-deg H] [--altitude-m A --hfov-deg F] [--pitch-deg P]
+                   [--roll-deg R] [--cache DIR] [--json]
                    [--flight ID --db FILE] [--model NAME]
 
 Same engine, same answer as ``POST /localize``. The reference is indexed on first use (as
@@ -99,6 +100,11 @@ def register(subparsers: Any) -> None:
                    help="frame top edge heading, deg clockwise from north (trusted)")
     p.add_argument("--altitude-m", type=float, metavar="A", help="height above ground (m)")
     p.add_argument("--hfov-deg", type=float, metavar="F", help="horizontal field of view (deg)")
+    p.add_argument("--pitch-deg", type=float, metavar="P",
+                   help="camera tilt off nadir toward the frame's top edge (deg); with "
+                        "--hfov-deg the frame is rectified to a nadir view")
+    p.add_argument("--roll-deg", type=float, metavar="R",
+                   help="camera tilt off nadir toward the frame's right edge (deg)")
     p.add_argument("--cache", metavar="DIR", type=Path,
                    help="root of the reference indexes (default: the user cache directory)")
     p.add_argument("--json", action="store_true", help="one JSON object per frame and line")
@@ -142,7 +148,7 @@ def _note(message: str) -> None:
 def check_arguments(args: argparse.Namespace) -> Prior:
     """The prior of the command line; ``InputError`` naming what is wrong."""
     prior = Prior(args.lat, args.lon, args.prior_sigma_m, args.altitude_m, args.heading_deg,
-                  args.hfov_deg)
+                  args.hfov_deg, pitch_deg=args.pitch_deg, roll_deg=args.roll_deg)
     problems = validate_prior(prior)
     if (args.altitude_m is None) != (args.hfov_deg is None):
         problems.append("give --altitude-m and --hfov-deg together")
