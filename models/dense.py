@@ -74,6 +74,7 @@ class DenseResult:
         subwindows: sub-windows with enough texture to be tried.
         src, dst: (N, 2) sub-window centres that agree, frame px → window px.
         rmse_px: RMS residual of ``src`` → ``dst`` under ``matrix``, window px.
+        mosaic_frames: frames in the registered mosaic (1: the frame alone).
     """
 
     matrix: Matrix
@@ -87,6 +88,7 @@ class DenseResult:
     src: NDArray[np.float64]
     dst: NDArray[np.float64]
     rmse_px: float
+    mosaic_frames: int = 1
 
     @property
     def margin(self) -> float:
@@ -147,12 +149,20 @@ def reduce_map(values: NDArray[np.float32], factor: int) -> NDArray[np.float32]:
 @dataclass(frozen=True)
 class WindowSpectrum:
     """A window map prepared for repeated correlation: per-channel spectra and the spectrum of
-    its summed energy, at FFT size ``shape``."""
+    its summed energy, at FFT size ``shape`` (OpenCV's packed real spectra, float32)."""
 
     values: NDArray[np.float32]
-    spectra: NDArray[np.complex64]
-    energy: NDArray[np.complex64]
+    spectra: NDArray[np.float32]
+    energy: NDArray[np.float32]
     shape: tuple[int, int]
+
+
+def _spectrum(values: NDArray[np.float32], shape: tuple[int, int]) -> NDArray[np.float32]:
+    """Packed spectrum of an (h, w) array zero-padded to ``shape`` (``cv2.dft``: several times
+    faster than numpy's FFT on one core)."""
+    padded = np.zeros(shape, np.float32)
+    padded[:values.shape[0], :values.shape[1]] = values
+    return np.asarray(cv2.dft(padded), np.float32)
 
 
 def window_spectrum(values: NDArray[np.float32], template_hw: tuple[int, int]) -> WindowSpectrum:
@@ -162,11 +172,12 @@ def window_spectrum(values: NDArray[np.float32], template_hw: tuple[int, int]) -
     _, h, w = values.shape
     th, tw = template_hw
     box = (max(3, tw | 1), max(3, th | 1))
-    centred = np.stack([ch - cv2.blur(ch, box, borderType=cv2.BORDER_REFLECT) for ch in values])
+    centred = np.stack([ch - cv2.blur(ch, box, borderType=cv2.BORDER_REFLECT)
+                        for ch in values]).astype(np.float32)
     shape = (cv2.getOptimalDFTSize(h + th), cv2.getOptimalDFTSize(w + tw))
-    spectra = np.fft.rfft2(centred, s=shape).astype(np.complex64)
-    energy = np.fft.rfft2((centred ** 2).sum(axis=0), s=shape).astype(np.complex64)
-    return WindowSpectrum(centred.astype(np.float32), spectra, energy, shape)
+    spectra = np.stack([_spectrum(ch, shape) for ch in centred])
+    energy = _spectrum((centred ** 2).sum(axis=0), shape)
+    return WindowSpectrum(centred, spectra, energy, shape)
 
 
 def correlate(template: NDArray[np.float32], mask: NDArray[np.bool_],
@@ -179,11 +190,15 @@ def correlate(template: NDArray[np.float32], mask: NDArray[np.bool_],
         raise ImageInputError(f"template {h}×{w} does not fit in window {big_h}×{big_w}")
     m = mask.astype(np.float32)
     n = max(float(m.sum()), 1.0)
-    t = (template - (template * m).sum(axis=(1, 2), keepdims=True) / n) * m
+    t = ((template - (template * m).sum(axis=(1, 2), keepdims=True) / n) * m).astype(np.float32)
     t_norm = math.sqrt(max(float((t ** 2).sum()), 1e-12))
-    spec_t = np.conj(np.fft.rfft2(t, s=window.shape))
-    num = np.fft.irfft2((spec_t * window.spectra).sum(axis=0), s=window.shape)
-    den = np.fft.irfft2(np.conj(np.fft.rfft2(m, s=window.shape)) * window.energy, s=window.shape)
+    acc = np.zeros(window.shape, np.float32)
+    for k in range(t.shape[0]):  # Σ_k W_k · conj(T_k): the cross-correlation's spectrum
+        acc += cv2.mulSpectrums(window.spectra[k], _spectrum(t[k], window.shape), 0, conjB=True)
+    flags = cv2.DFT_INVERSE | cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
+    num = cv2.dft(acc, flags=flags)
+    den = cv2.dft(cv2.mulSpectrums(window.energy, _spectrum(m, window.shape), 0, conjB=True),
+                  flags=flags)
     oh, ow = big_h - h + 1, big_w - w + 1
     num, den = num[:oh, :ow], den[:oh, :ow]
     floor = 0.05 * max(float(np.median(den)), 1e-12)

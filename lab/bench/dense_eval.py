@@ -42,7 +42,10 @@ from affine import Affine
 from numpy.typing import NDArray
 
 from service.compose import open_references
-from service.engine import EngineConfig, Fix, Prior, Reference, localize
+from service.engine import EarlierFrame, EngineConfig, Fix, Prior, Reference, fix_to_dict, localize
+from service.imageio import decode_image
+from service.jobs import JobRunner
+from service.store import NewFrame, Store
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
 from tiles.index import IndexSettings, build_index
@@ -245,6 +248,92 @@ def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
     return rows
 
 
+FLIGHT_METHODS: dict[str, int] = {  # name → frames in the dense stage's mosaic
+    "flight: dense-cfog, mosaic 8": 8,
+    "flight: dense-cfog, mosaic 4": 4,
+    "flight: dense-cfog, frame alone": 1,
+}
+FRAME_INTERVAL_S = 1.0
+
+
+@dataclass
+class _FlightEngine:
+    """The job runner's localize function for one reference, timing each frame."""
+
+    reference: Reference
+    extractor: FeatureExtractor
+    config: EngineConfig
+    latency_ms: dict[str, float]
+
+    def __call__(self, blob: bytes, name: str, prior: Prior, extra: dict[str, Any],
+                 earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+        image = decode_image(blob, name)[0]
+        t = time.perf_counter()
+        fix = localize(image, prior, [self.reference], self.extractor, self.config,
+                       earlier=earlier)
+        self.latency_ms[name] = (time.perf_counter() - t) * 1000
+        return {**fix_to_dict(fix), **extra}
+
+
+def run_flights(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
+                seed: int = 0) -> list[Row]:
+    """Each path as one batch job through ``service.jobs.JobRunner`` (the service's path:
+    frame-to-frame odometry, the dense stage with the flight's latest frames as a mosaic),
+    every frame with its own prior as telemetry; negatives against the elsewhere reference."""
+    satellite, thermal = stgl_images(data)
+    frames = cut_flights(thermal, seed)
+    extractor = load_extractor("llfe-fast-fr", threads=0)
+    caches = [index_reference(tmp, "stgl", satellite, extractor),
+              index_reference(tmp, "elsewhere", np.ascontiguousarray(
+                  satellite.transpose(1, 0, 2)), extractor)]
+    rows: list[Row] = []
+    with contextlib.ExitStack() as stack:
+        refs = open_references(stack, caches, extractor)
+        for method in methods:
+            config = dataclasses.replace(EngineConfig(), dense="only",
+                                         dense_mosaic_frames=FLIGHT_METHODS[method])
+            for offset in offsets:
+                rng = np.random.default_rng(seed + int(offset))
+                priors = [prior_for(f, offset, rng) for f in frames]
+                for negative, ref in ((False, refs[0]), (True, refs[1])):
+                    engine = _FlightEngine(ref, extractor, config, {})
+                    for path in dict.fromkeys(f.path for f in frames):
+                        picked = [(f, p) for f, p in zip(frames, priors, strict=True)
+                                  if f.path == path]
+                        rows += _flight(method, picked, engine, offset, negative, tmp)
+                log.info("%s, prior %g m: done", method, offset)
+    return rows
+
+
+def _flight(method: str, picked: Sequence[tuple[Frame, Prior]], engine: _FlightEngine,
+            offset: float, negative: bool, tmp: Path) -> list[Row]:
+    """One path uploaded as one job: its rows."""
+    upload = []
+    for f, p in picked:
+        ok, png = cv2.imencode(".png", f.image)
+        assert ok
+        upload.append(NewFrame(f"{f.path}-{f.index:02d}.png", FRAME_INTERVAL_S * f.index, {
+            "lat": p.lat, "lon": p.lon, "prior_sigma_m": p.sigma_m, "altitude_m": p.altitude_m,
+            "heading_deg": p.heading_deg, "hfov_deg": p.hfov_deg, "pitch_deg": p.pitch_deg,
+            "roll_deg": p.roll_deg}, png.tobytes()))
+    db = tmp / f"flight-{len(list(tmp.glob('flight-*.sqlite')))}.sqlite"
+    with Store(db) as store:
+        store.create_job("j", "f", upload, {})
+        JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0],
+                  mosaic_frames=engine.config.dense_mosaic_frames).run_job("j")
+        fixes = {fx["frame_id"]: fx for fx in store.fixes("f")}
+    out = []
+    for f, _ in picked:
+        name = f"{f.path}-{f.index:02d}.png"
+        fx = fixes[name]
+        fix = Fix(fx["status"], fx.get("reason", ""), lat=fx.get("lat"), lon=fx.get("lon"),
+                  covariance_m=fx.get("covariance_m"))
+        err, en, nees = error_and_nees(fix, f)
+        out.append(Row(method, offset, negative, f.path, f.index, fx["status"], err, en, nees,
+                       engine.latency_ms.get(name, float("nan")), fx.get("reason", "")))
+    return out
+
+
 def _one(method: str, frame: Frame, prior: Prior, refs: list[Reference],
          extractor: FeatureExtractor, config: EngineConfig, offset: float,
          negative: bool) -> Row:
@@ -311,8 +400,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="data root holding cross_modal/stgl_boson")
     parser.add_argument("--offsets", type=float, nargs="+", default=[25.0, 50.0, 100.0],
                         help="prior offsets in metres (also the prior's σ)")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS),
-                        help="methods to run")
+    parser.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS),
+                        help="methods to run frame by frame")
+    parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),
+                        choices=list(FLIGHT_METHODS),
+                        help="methods to run with each path uploaded as one batch")
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame and prior errors")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/dense"),
                         help="write dense.md and dense.json here")
@@ -323,6 +415,8 @@ def run_command(args: argparse.Namespace) -> int:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             rows = run(args.data, args.offsets, args.methods, Path(tmp), args.seed)
+            rows += run_flights(args.data, args.offsets, args.flight_methods, Path(tmp),
+                                args.seed)
     except FileNotFoundError as exc:
         print(f"irfix-lab bench dense: error: {exc}", file=sys.stderr)
         return 2
