@@ -24,7 +24,7 @@ rotated and scaled to the window's pixel grid up to the searched errors.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -74,7 +74,6 @@ class DenseResult:
         subwindows: sub-windows with enough texture to be tried.
         src, dst: (N, 2) sub-window centres that agree, frame px → window px.
         rmse_px: RMS residual of ``src`` → ``dst`` under ``matrix``, window px.
-        mosaic_frames: frames in the registered mosaic (1: the frame alone).
     """
 
     matrix: Matrix
@@ -88,7 +87,6 @@ class DenseResult:
     src: NDArray[np.float64]
     dst: NDArray[np.float64]
     rmse_px: float
-    mosaic_frames: int = 1
 
     @property
     def margin(self) -> float:
@@ -342,68 +340,6 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
     if textured_fraction(f01, fv) < MIN_TEXTURED_FRACTION:
         return None  # uniform or featureless
     f_map, w_map = (maps or cfog_pair(config))(f01, w01)
-    return register_maps(f_map, fv, w_map, wv, config)
-
-
-@dataclass(frozen=True)
-class Layer:
-    """One frame of a mosaic: (h, w[, C]) pixels of any dtype, their valid mask (None: all)
-    and ``to_canvas``, (3, 3) frame px → mosaic canvas px (full resolution)."""
-
-    image: NDArray[np.generic]
-    valid: NDArray[np.bool_] | None
-    to_canvas: Matrix
-
-
-def mosaic_maps(layers: Sequence[Layer], canvas_hw: tuple[int, int],
-                config: DenseConfig = DenseConfig(),
-                ) -> tuple[NDArray[np.float32], NDArray[np.bool_], float]:
-    """The CFOG map of a mosaic of frames, at the base stride: (C, H/s, W/s) map, its mask and
-    the share of textured pixels (``textured_fraction`` over all layers).
-
-    Each frame's map is computed on its own pixels (warped with replicated borders, so no seam
-    between frames becomes an edge) and the first layer that covers a canvas pixel gives it."""
-    s = config.base_stride
-    h, w = max(1, canvas_hw[0] // s), max(1, canvas_hw[1] // s)
-    out = np.zeros((config.cfog_bins, h, w), np.float32)
-    taken = np.zeros((h, w), bool)
-    textured = counted = 0.0
-    for layer in layers:
-        img01, valid = _reduced(layer.image, layer.valid, s)
-        m = (_scaling(1.0 / s) @ layer.to_canvas @ _scaling(s))
-        warped = cv2.warpPerspective(img01, m, (w, h), flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REPLICATE)
-        inside = cv2.warpPerspective(valid.astype(np.uint8), m, (w, h),
-                                     flags=cv2.INTER_NEAREST) > 0
-        inside = cv2.erode(inside.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        fresh = inside & ~taken
-        if not fresh.any():
-            continue
-        n = float(inside.sum())
-        textured += textured_fraction(np.asarray(warped, np.float32), inside) * n
-        counted += n
-        layer_map = structure_map(np.asarray(warped, np.float32), config.cfog_bins,
-                                  config.cfog_sigma_px)
-        out[:, fresh] = layer_map[:, fresh]
-        taken |= fresh
-    return out, taken, textured / counted if counted else 0.0
-
-
-def register_mosaic(layers: Sequence[Layer], canvas_hw: tuple[int, int],
-                    window: NDArray[np.generic], *,
-                    window_valid: NDArray[np.bool_] | None = None,
-                    config: DenseConfig = DenseConfig()) -> DenseResult | None:
-    """``register_dense`` for a mosaic of frames (e.g. a flight's latest frames put on the
-    newest one's grid by odometry): its larger ground area makes the correlation peak
-    distinctive where one frame's is not. The result's matrix maps canvas px → window px."""
-    if min(canvas_hw) < MIN_FRAME_PX:
-        raise ImageInputError(f"mosaic {canvas_hw[1]}×{canvas_hw[0]} px is smaller than "
-                              f"{MIN_FRAME_PX} px")
-    f_map, fv, textured = mosaic_maps(layers, canvas_hw, config)
-    if textured < MIN_TEXTURED_FRACTION:
-        return None
-    w01, wv = _reduced(window, window_valid, config.base_stride)
-    w_map = structure_map(w01, config.cfog_bins, config.cfog_sigma_px)
     return register_maps(f_map, fv, w_map, wv, config)
 
 

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.dense import DenseConfig, DenseResult, Layer, register_dense, register_mosaic
+from models.dense import DenseConfig, DenseResult, register_dense
 from models.errors import ImageInputError
 from models.homography import HomographyConfig, HomographyResult, corner_to_index, jacobian
 from models.match import MatchConfig
@@ -140,8 +140,6 @@ class EngineConfig:
     dense: DenseMode = "fallback"  # dense registration: when sparse fails, instead, or never
     dense_config: DenseConfig = field(default_factory=DenseConfig)
     dense_sigma_floor_px: float = 8.0
-    dense_mosaic_frames: int = 8  # a flight's latest frames (this one included) in the mosaic
-    dense_mosaic_growth: float = 2.0  # the mosaic's longer side, at most × the frame's
     frame_budget_s: float = 5.0  # no new hypothesis or stage starts after this (wall clock)
 
     def __post_init__(self) -> None:
@@ -648,16 +646,6 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
 
 
 @dataclass(frozen=True)
-class EarlierFrame:
-    """An earlier frame of the same flight for the dense stage's mosaic: its pixels and
-    ``to_frame``, (3, 3) its px → the frame being localized's px (the chained frame-to-frame
-    odometry)."""
-
-    image: NDArray[Any]
-    to_frame: Matrix
-
-
-@dataclass(frozen=True)
 class DenseEstimate:
     """A dense placement in working-frame pixels and the frame it was found for."""
 
@@ -679,17 +667,12 @@ def dense_rotations(prior: Prior, config: EngineConfig) -> tuple[tuple[float, De
     return tuple((r, wide) for r in rotations)
 
 
-def dense_window(reference: Reference, prior: Prior, radius_m: float,
-                 offset_m: NDArray[np.float64] | None = None) -> RasterPatch:
-    """Reference pixels of the square of half-side ``radius_m`` around the prior, moved by
-    ``offset_m`` (metres east, south: a mosaic's centre relative to the frame's)."""
+def dense_window(reference: Reference, prior: Prior, radius_m: float) -> RasterPatch:
+    """Reference pixels of the square of half-side ``radius_m`` around the prior."""
     assert reference.pixels is not None
     f = reference.grid.frame
     px, py = prior_xy(reference, prior)
     r = metres_to_map_units(f.pyproj_crs, prior.lon, prior.lat, radius_m)
-    if offset_m is not None:
-        k = r / radius_m if radius_m > 0 else 1.0  # map units per metre here
-        px, py = px + float(offset_m[0]) * k, py - float(offset_m[1]) * k
     return reference.pixels(Bounds(px - r, py - r, px + r, py + r))
 
 
@@ -714,10 +697,8 @@ def valid_fraction(valid: NDArray[np.bool_], matrix: Matrix, size: tuple[int, in
 
 def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radius_m: float,
                    config: EngineConfig, progress: Progress | None = None,
-                   earlier: Sequence[EarlierFrame] = ()) -> DenseEstimate | str:
+                   ) -> DenseEstimate | str:
     """The best dense placement of the frame in the window around the prior, or why none.
-    With ``earlier`` frames of its flight, the frame is registered as the mosaic of itself and
-    them (``mosaic_layers``).
 
     With ``progress``, no rotation hypothesis starts once its budget is spent, and each one
     started is counted there."""
@@ -725,7 +706,10 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         return "dense stage: no reference pixels (the indexed GeoTIFF is not readable)"
     if prior.altitude_m is None or prior.hfov_deg is None:
         return "dense stage: needs altitude_m and hfov_deg (the frame's scale)"
-    best: tuple[DenseResult, PreparedFrame, RasterPatch] | None = None
+    patch = dense_window(reference, prior, radius_m)
+    if not patch.valid.any():
+        return "dense stage: no reference pixels around the prior"
+    best: tuple[DenseResult, PreparedFrame] | None = None
     started = 0
     for rotation, dc in dense_rotations(prior, config):
         if progress is not None:
@@ -735,36 +719,20 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         started += 1
         prepared = prepare_frame(image, prior, reference.gsd_m, rotation,
                                  config.max_prepared_side_px)
-        layers, canvas_hw, to_canvas = mosaic_layers(prepared, earlier, config)
-        # the window holds the whole mosaic wherever the prior's 3σ put the frame
-        ph, pw = prepared.image.shape[:2]
-        frame_half_m = 0.5 * math.hypot(ph, pw) * reference.gsd_m
-        back: Matrix = np.asarray(np.linalg.inv(to_canvas), np.float64)
-        centre = _project(back, np.array([[canvas_hw[1] / 2, canvas_hw[0] / 2]]))[0][0]
-        offset = (centre - np.array([pw / 2, ph / 2])) * reference.gsd_m
-        half = radius_m - frame_half_m + 0.5 * math.hypot(*canvas_hw) * reference.gsd_m
-        patch = dense_window(reference, prior, max(half, radius_m), offset)
-        if not patch.valid.any():
-            return "dense stage: no reference pixels around the prior"
-        if canvas_hw[0] > patch.height or canvas_hw[1] > patch.width:
+        if prepared.image.shape[0] > patch.height or prepared.image.shape[1] > patch.width:
             return "dense stage: the frame is larger than the searched window"
         try:
-            if len(layers) > 1:
-                res = register_mosaic(layers, canvas_hw, patch.pixels, window_valid=patch.valid,
-                                      config=dc)
-                res = None if res is None else _from_canvas(res, to_canvas, len(layers))
-            else:
-                res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
-                                     window_valid=patch.valid, config=dc)
+            res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
+                                 window_valid=patch.valid, config=dc)
         except ImageInputError as exc:
             return f"dense stage: {exc}"
         if res is not None and (best is None or res.peak > best[0].peak):
-            best = (res, prepared, patch)
+            best = (res, prepared)
     if best is None and started < len(dense_rotations(prior, config)):
         return f"dense stage: time budget spent after {started} rotation hypotheses"
     if best is None:
         return "dense stage: the frame has no structure to correlate"
-    res, prepared, patch = best
+    res, prepared = best
     h, w = prepared.image.shape[:2]
     covered = valid_fraction(patch.valid, res.matrix, (w, h))
     if covered < DENSE_MIN_VALID_FRACTION:
@@ -787,44 +755,6 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
     return DenseEstimate(est, prepared, res, (patch.width, patch.height))
 
 
-def mosaic_layers(prepared: PreparedFrame, earlier: Sequence[EarlierFrame],
-                  config: EngineConfig) -> tuple[list[Layer], tuple[int, int], Matrix]:
-    """The frame and up to ``dense_mosaic_frames`` − 1 earlier frames (latest first) on one
-    canvas of the prepared frame's grid: the layers, the canvas (h, w) and prepared px →
-    canvas px. An earlier frame is left out once the canvas would outgrow
-    ``dense_mosaic_growth`` × the frame's longer side."""
-    h, w = prepared.image.shape[:2]
-    limit = config.dense_mosaic_growth * max(h, w)
-    boxes = [np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)]
-    maps = [np.eye(3)]
-    images: list[NDArray[Any]] = [prepared.image]
-    for e in earlier[:max(config.dense_mosaic_frames - 1, 0)]:
-        m = prepared.from_original @ e.to_frame
-        eh, ew = e.image.shape[:2]
-        box = _project(m, np.array([[0, 0], [ew, 0], [ew, eh], [0, eh]], np.float64))[0]
-        every = np.vstack([*boxes, box])
-        if not np.isfinite(box).all() or float(np.ptp(every, axis=0).max()) > limit:
-            break
-        boxes.append(box)
-        maps.append(m)
-        images.append(e.image)
-    every = np.vstack(boxes)
-    lo = np.floor(every.min(axis=0))
-    size = np.ceil(every.max(axis=0) - lo).astype(int)
-    shift = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]], np.float64)
-    layers = [Layer(images[0], prepared.valid, shift)]
-    layers += [Layer(img, None, shift @ m) for img, m in zip(images[1:], maps[1:], strict=True)]
-    return layers, (int(size[1]), int(size[0])), shift
-
-
-def _from_canvas(res: DenseResult, to_canvas: Matrix, frames: int) -> DenseResult:
-    """A mosaic's placement (canvas px → window px) as the prepared frame's."""
-    back: Matrix = np.asarray(np.linalg.inv(to_canvas), np.float64)
-    return dataclasses.replace(res, matrix=res.matrix @ to_canvas,
-                               src=_project(back, res.src)[0] if len(res.src) else res.src,
-                               mosaic_frames=frames)
-
-
 def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: EngineConfig,
               diagnostics: dict[str, Any]) -> Fix:
     """The fix of a dense placement: always ``low_confidence`` (no single-frame test separates
@@ -835,7 +765,7 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
         "peak": round(res.peak, 4), "second": round(res.second, 4), "psr": round(res.psr, 2),
         "subwindows_agree": res.subwindows_agree, "subwindows": res.subwindows,
         "rotation_error_deg": res.rotation_deg, "scale_error": round(res.scale, 4),
-        "window_px": list(found.window_px), "mosaic_frames": res.mosaic_frames}
+        "window_px": list(found.window_px)}
     fix = make_fix(found.estimate, found.prepared, reference, prior, config, diagnostics)
     rmse = res.rmse_px if math.isfinite(res.rmse_px) else 0.0
     sigma_m = max(rmse, config.dense_sigma_floor_px) * reference.gsd_m
@@ -1034,11 +964,9 @@ def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: Fe
 
 def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
              extractor: FeatureExtractor, config: EngineConfig = EngineConfig(), *,
-             timings_ms: Mapping[str, float] | None = None,
-             earlier: Sequence[EarlierFrame] = ()) -> Fix:
+             timings_ms: Mapping[str, float] | None = None) -> Fix:
     """Localize one frame (H, W[, C], any dtype) near ``prior`` within the frame's time
-    budget; see the module docstring. ``earlier`` frames of its flight (latest first) join
-    the frame in the dense stage's mosaic."""
+    budget; see the module docstring."""
     progress = Progress(Budget(config.frame_budget_s, time.monotonic()))
     t_all = time.perf_counter()
     timings: dict[str, float] = dict(timings_ms or {})
@@ -1071,7 +999,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     diag["frame_size"] = [w, h]
     if search.best is None:
         return done(_without_keypoints(image, prior, near, config, progress, search, diag,
-                                       timings, earlier))
+                                       timings))
     est, prepared, ref, ref_feats = search.best
     if tracked is None and config.refine_passes > 0 and progress.allows("refinement"):
         t = time.perf_counter()
@@ -1090,14 +1018,14 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
 
 def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,
                        progress: Progress, search: Search, diag: dict[str, Any],
-                       timings: dict[str, float], earlier: Sequence[EarlierFrame] = ()) -> Fix:
+                       timings: dict[str, float]) -> Fix:
     """No keypoint hypothesis verified: the dense stage's fix when it finds one, else
     ``no_match`` saying why (the budget first when it cut the search short)."""
     fix, why = None, ""
     if config.dense != "off":
         progress.total += sum(dense_hypotheses(prior, ref, config) for ref, _, _ in near)
         t = time.perf_counter()
-        fix, why = _dense_fallback(image, prior, near, config, diag, progress, earlier)
+        fix, why = _dense_fallback(image, prior, near, config, diag, progress)
         _lap(timings, "dense", t)
     if fix is not None:
         return fix
@@ -1108,7 +1036,7 @@ def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: En
 
 def _dense_fallback(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,
                     diag: dict[str, Any], progress: Progress | None = None,
-                    earlier: Sequence[EarlierFrame] = ()) -> tuple[Fix | None, str]:
+                    ) -> tuple[Fix | None, str]:
     """The dense stage over the covering references: the best placement's fix, or why none."""
     best: tuple[DenseEstimate, Reference] | None = None
     reasons = []
@@ -1117,7 +1045,7 @@ def _dense_fallback(image: NDArray[Any], prior: Prior, near: Near, config: Engin
         if progress is not None and not progress.allows("dense"):
             reasons.append("dense stage: not started (time budget spent)")
             break
-        found = dense_estimate(image, prior, ref, radius, config, progress, earlier)
+        found = dense_estimate(image, prior, ref, radius, config, progress)
         if isinstance(found, str):
             reasons.append(found)
         elif best is None or found.result.peak > best[0].result.peak:

@@ -26,14 +26,13 @@ import logging
 import math
 import queue
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from numpy.typing import NDArray
 
 from models.odometry import FrameFeatures, OdometryConfig
-from service.engine import EarlierFrame, Prior
+from service.engine import Prior
 from service.errors import InvalidImageError, StoreError
 from service.odometry import (
     DEFAULT_ODOMETRY,
@@ -48,10 +47,8 @@ from tiles.geodesy import haversine_m
 
 log = logging.getLogger(__name__)
 
-LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any], Sequence[EarlierFrame]],
-                      dict[str, Any]]
-"""(frame bytes, frame name, prior, extra fields for the fix, the flight's latest frames for
-the dense stage's mosaic) → fix dictionary."""
+LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
+"""(frame bytes, frame name, prior, extra fields for the fix) → fix dictionary."""
 DecodeFn = Callable[[bytes, str], NDArray[Any]]
 """(frame bytes, frame name) → pixels (raises ``InvalidImageError``)."""
 
@@ -60,17 +57,6 @@ PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfo
 MIN_CARRIED_SIGMA_M = 10.0
 MAX_CARRIED_SIGMA_M = 500.0
 DEFAULT_TELEMETRY_SIGMA_M = 60.0
-
-
-def linked(recent: Sequence[EarlierFrame], record: dict[str, Any] | None,
-           ) -> list[EarlierFrame]:
-    """The flight's latest frames carried onto the new frame's pixels by its odometry step
-    (``record["matrix"]``: new frame px → previous frame px); none when the step did not
-    verify (the chain is broken)."""
-    if not recent or record is None or "matrix" not in record:
-        return []
-    back = np.linalg.inv(np.array(record["matrix"], np.float64))
-    return [EarlierFrame(e.image, back @ e.to_frame) for e in recent]
 
 
 def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
@@ -144,12 +130,9 @@ class JobRunner:
     def __init__(self, store: ServiceStore, localize: LocalizeFn, *, accel_sigma: float = 1.5,
                  decode: DecodeFn | None = None,
                  odometry: OdometryConfig | None = DEFAULT_ODOMETRY,
-                 poll_s: float = 0.5, heartbeat_s: float | None = None,
-                 mosaic_frames: int = 8) -> None:
+                 poll_s: float = 0.5, heartbeat_s: float | None = None) -> None:
         """``decode`` and ``odometry`` (both set): consecutive frames of a job are registered
-        to each other and the step is stored with the later frame's fix, and the latest
-        ``mosaic_frames`` − 1 frames linked by verified steps go with each frame to the dense
-        stage's mosaic. ``poll_s``: how often
+        to each other and the step is stored with the later frame's fix. ``poll_s``: how often
         an idle worker of a shared store looks for a job to take over; ``heartbeat_s``: how
         often it renews the lease of its job (default a third of the store's lease)."""
         self.store = store
@@ -158,7 +141,6 @@ class JobRunner:
         self.decode = decode
         self.odometry = odometry
         self.poll_s = poll_s
-        self.mosaic_frames = mosaic_frames
         self.heartbeat_s = heartbeat_s or store.lease_s / 3
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._stop = threading.Event()
@@ -283,7 +265,6 @@ class JobRunner:
         defaults = job["defaults"]
         self.store.set_job_state(job_id, "running")
         previous: SequenceFrame | None = None
-        recent: list[EarlierFrame] = []  # latest first, → the previous frame's px
         for frame in self.store.pending_frames(job_id):
             if self._stop.is_set():
                 log.info("job %s paused at frame %s (shutdown)", job_id, frame.frame_id)
@@ -300,16 +281,12 @@ class JobRunner:
                                            odometry=step_of(record)))
                 hint = predicted_heading(previous, record)
                 predicted = predicted_homography(previous, record)
-            earlier = linked(recent, record)
-            fix = self._one(frame, defaults, history, hint, predicted, earlier)
+            fix = self._one(frame, defaults, history, hint, predicted)
             if record is not None:
                 fix["odometry"] = record
-            recent = []
             if image is not None:
                 telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
                 previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features)
-                recent = [EarlierFrame(previous.image, np.eye(3)),
-                          *earlier[:max(self.mosaic_frames - 2, 0)]]
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
@@ -334,7 +311,7 @@ class JobRunner:
     def _one(self, frame: PendingFrame, defaults: dict[str, Any], history: list[Observation],
              hint: float | None = None,
              predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
-             earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+             ) -> dict[str, Any]:
         prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
                                       heading_hint_deg=hint)
         if prior is not None and predicted is not None:
@@ -351,6 +328,6 @@ class JobRunner:
         extra["prior"] = {k: v for k, v in prior.__dict__.items()
                           if v is not None and not (isinstance(v, float) and math.isnan(v))}
         try:
-            return self.localize(frame.data, frame.frame_id, prior, extra, earlier)
+            return self.localize(frame.data, frame.frame_id, prior, extra)
         except InvalidImageError as exc:  # validated at upload; a decoder change could still
             return {**extra, "status": "no_match", "reason": str(exc)}

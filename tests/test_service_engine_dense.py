@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from service.compose import reference_pixels
-from service.engine import EarlierFrame, EngineConfig, Prior, Reference, frame_gsd_m, localize
-from service.jobs import linked
+from service.engine import EngineConfig, Prior, Reference, frame_gsd_m, localize
 from tests.conftest_tiles import utm_geotiff
 from tiles.extract import SiftExtractor
 from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
@@ -89,34 +88,6 @@ def test_dense_only_places_a_frame_sparse_matching_is_not_asked_about(
     assert fix.sigma_m is not None and fix.sigma_m >= DENSE_ONLY.dense_sigma_floor_px * GSD
     assert "dense" in fix.diagnostics and "dense" in fix.timings_ms
     assert fix.diagnostics["hypotheses"] == []  # sparse matching did not run
-
-
-def test_a_flight_mosaic_places_the_newest_frame_with_its_earlier_frames(
-        world: dict[str, Any]) -> None:
-    """Three frames of a flight, each 40 px further east: the earlier ones, carried onto the
-    newest frame's pixels by the chained odometry (``jobs.linked``), join it on one canvas,
-    and the placement is the newest frame's."""
-    store, size, step = world["store"], 160, 40.0
-    cols = [430.0, 470.0, 510.0]
-    row = 400.0
-    frames = [thermal_like(world["pixels"], c, row, size, turn_deg=0.0) for c in cols]
-    shift = np.array([[1, 0, -step], [0, 1, 0], [0, 0, 1.0]])  # previous px → next px
-    record = {"matrix": np.linalg.inv(shift).tolist()}  # next frame px → previous px
-    recent: list[EarlierFrame] = []
-    for image in frames[:-1]:
-        recent = [EarlierFrame(image, np.eye(3)), *linked(recent, record)]
-    earlier = linked(recent, record)
-    assert earlier[1].to_frame == pytest.approx(shift @ shift)
-    prior = prior_near(store, cols[-1], row, size, heading_deg=0.0)
-    fix = localize(frames[-1], prior, [world["ref"]], world["extractor"], DENSE_ONLY,
-                   earlier=earlier)
-    assert fix.status == "low_confidence", fix.reason
-    assert fix.diagnostics["dense"]["mosaic_frames"] == 3
-    assert fix.lat is not None and fix.lon is not None
-    assert haversine_m(*latlon(store, cols[-1], row), fix.lat, fix.lon) < 2.0
-    assert fix.frame_gsd_m == pytest.approx(GSD, rel=0.05)
-    lone = localize(frames[-1], prior, [world["ref"]], world["extractor"], DENSE_ONLY)
-    assert lone.diagnostics["dense"]["mosaic_frames"] == 1
 
 
 def test_fallback_keeps_a_verified_sparse_fix(world: dict[str, Any]) -> None:

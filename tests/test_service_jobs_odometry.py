@@ -68,8 +68,7 @@ def _engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
     """Stand-in for the engine: the truth ±0.5 m as an ok fix, no_match inside the gap."""
     rng = np.random.default_rng(0)
 
-    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any],
-                 earlier: Any = ()) -> dict[str, Any]:
+    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
         seen.append(prior)
         if name in gap:
             return {**extra, "status": "no_match", "reason": "stand-in gap"}

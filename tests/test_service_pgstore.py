@@ -192,8 +192,7 @@ def test_two_runners_share_the_jobs_and_store_each_fix_once(pg_url: str) -> None
     ran: dict[str, list[str]] = {"a": [], "b": []}
 
     def localize(name: str, delay: float) -> Any:
-        def fn(data: bytes, frame: str, prior: Any, extra: dict[str, Any],
-               earlier: Any = ()) -> dict[str, Any]:
+        def fn(data: bytes, frame: str, prior: Any, extra: dict[str, Any]) -> dict[str, Any]:
             ran[name].append(frame)
             time.sleep(delay)  # a stand-in for the engine's time per frame (test only)
             return {**extra, "status": "ok", "lat": prior.lat, "lon": prior.lon,

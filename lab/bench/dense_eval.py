@@ -42,7 +42,7 @@ from affine import Affine
 from numpy.typing import NDArray
 
 from service.compose import open_references
-from service.engine import EarlierFrame, EngineConfig, Fix, Prior, Reference, fix_to_dict, localize
+from service.engine import EngineConfig, Fix, Prior, Reference, fix_to_dict, localize
 from service.imageio import decode_image
 from service.jobs import JobRunner
 from service.store import NewFrame, Store
@@ -248,11 +248,7 @@ def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
     return rows
 
 
-FLIGHT_METHODS: dict[str, int] = {  # name → frames in the dense stage's mosaic
-    "flight: dense-cfog, mosaic 8": 8,
-    "flight: dense-cfog, mosaic 4": 4,
-    "flight: dense-cfog, frame alone": 1,
-}
+FLIGHT_METHODS = ("flight: dense-cfog",)
 FRAME_INTERVAL_S = 1.0
 
 
@@ -266,11 +262,10 @@ class _FlightEngine:
     latency_ms: dict[str, float]
 
     def __call__(self, blob: bytes, name: str, prior: Prior, extra: dict[str, Any],
-                 earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+                 ) -> dict[str, Any]:
         image = decode_image(blob, name)[0]
         t = time.perf_counter()
-        fix = localize(image, prior, [self.reference], self.extractor, self.config,
-                       earlier=earlier)
+        fix = localize(image, prior, [self.reference], self.extractor, self.config)
         self.latency_ms[name] = (time.perf_counter() - t) * 1000
         return {**fix_to_dict(fix), **extra}
 
@@ -278,8 +273,8 @@ class _FlightEngine:
 def run_flights(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
                 seed: int = 0) -> list[Row]:
     """Each path as one batch job through ``service.jobs.JobRunner`` (the service's path:
-    frame-to-frame odometry, the dense stage with the flight's latest frames as a mosaic),
-    every frame with its own prior as telemetry; negatives against the elsewhere reference."""
+    frame-to-frame odometry, the track narrowing each frame's search), every frame with its
+    own prior as telemetry; negatives against the elsewhere reference."""
     satellite, thermal = stgl_images(data)
     frames = cut_flights(thermal, seed)
     extractor = load_extractor("llfe-fast-fr", threads=0)
@@ -290,8 +285,7 @@ def run_flights(data: Path, offsets: Sequence[float], methods: Sequence[str], tm
     with contextlib.ExitStack() as stack:
         refs = open_references(stack, caches, extractor)
         for method in methods:
-            config = dataclasses.replace(EngineConfig(), dense="only",
-                                         dense_mosaic_frames=FLIGHT_METHODS[method])
+            config = dataclasses.replace(EngineConfig(), dense="only")
             for offset in offsets:
                 rng = np.random.default_rng(seed + int(offset))
                 priors = [prior_for(f, offset, rng) for f in frames]
@@ -319,8 +313,7 @@ def _flight(method: str, picked: Sequence[tuple[Frame, Prior]], engine: _FlightE
     db = tmp / f"flight-{len(list(tmp.glob('flight-*.sqlite')))}.sqlite"
     with Store(db) as store:
         store.create_job("j", "f", upload, {})
-        JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0],
-                  mosaic_frames=engine.config.dense_mosaic_frames).run_job("j")
+        JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0]).run_job("j")
         fixes = {fx["frame_id"]: fx for fx in store.fixes("f")}
     out = []
     for f, _ in picked:

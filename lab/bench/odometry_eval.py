@@ -327,8 +327,7 @@ def service_track(data: Path, seq: Sequence_) -> Track:
         frames.append(NewFrame(row["file"], 1.6 * k, prior, (base / row["file"]).read_bytes()))
     extractor = SiftExtractor()
 
-    def engine(blob: bytes, name: str, prior: Any, extra: dict[str, Any],
-               earlier: Any = ()) -> dict[str, Any]:
+    def engine(blob: bytes, name: str, prior: Any, extra: dict[str, Any]) -> dict[str, Any]:
         image = decode_image(blob, name)[0]
         return {**to_dict(localize(image, prior, [], extractor)), **extra}
 

@@ -9,7 +9,6 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,15 +21,7 @@ from service.compose import (
     query_extractor,
     service_store,
 )
-from service.engine import (
-    EarlierFrame,
-    EngineConfig,
-    Prior,
-    Reference,
-    covering,
-    fix_to_dict,
-    localize,
-)
+from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict, localize
 from service.errors import BusyError, NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
@@ -82,8 +73,7 @@ class ServiceContext:
             return
         stream = Stream(s, self.store) if Stream.wanted(s) else None  # its port, before jobs
         self.runner = JobRunner(self.store, self.localize_queued, accel_sigma=s.accel_sigma_mps2,
-                                decode=self.decode, poll_s=s.job_poll_s,
-                                mosaic_frames=self.config.dense_mosaic_frames)
+                                decode=self.decode, poll_s=s.job_poll_s)
         resumed = self.runner.start()
         self._stack.callback(self.runner.stop)
         if stream is not None:
@@ -125,26 +115,25 @@ class ServiceContext:
         """A frame's pixels, as ``localize_bytes`` decodes them (for the flight odometry)."""
         return decode_image(data, name, max_pixels=self.settings.max_frame_pixels)[0]
 
-    def localize_bytes(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
-                       earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+    def localize_bytes(self, data: bytes, name: str, prior: Prior,
+                       extra: dict[str, Any]) -> dict[str, Any]:
         """Decode and localize one frame of an HTTP request; the fix as a JSON-ready dict
-        merged with ``extra``. ``BusyError`` (503) when no slot comes free in ``slot_wait_s``.
-        ``earlier``: the flight's latest frames for the dense stage's mosaic."""
-        return self._localize(data, name, prior, extra, self.slot_wait_s, earlier)
+        merged with ``extra``. ``BusyError`` (503) when no slot comes free in ``slot_wait_s``."""
+        return self._localize(data, name, prior, extra, self.slot_wait_s)
 
-    def localize_queued(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
-                        earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+    def localize_queued(self, data: bytes, name: str, prior: Prior,
+                        extra: dict[str, Any]) -> dict[str, Any]:
         """``localize_bytes`` for the background job runner, waiting for a slot as long as it
         takes (a queued flight has no client waiting on the socket). It goes through
         ``self.localize_bytes``, so an instance override (the metrics) sees job frames too."""
         token = _WAIT_ON.set(True)
         try:
-            return self.localize_bytes(data, name, prior, extra, earlier)
+            return self.localize_bytes(data, name, prior, extra)
         finally:
             _WAIT_ON.reset(token)
 
     def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
-                  wait_s: float | None, earlier: Sequence[EarlierFrame] = ()) -> dict[str, Any]:
+                  wait_s: float | None) -> dict[str, Any]:
         if _WAIT_ON.get():
             wait_s = None
         extractor, _ = self.require_ready()
@@ -169,7 +158,7 @@ class ServiceContext:
                             f"{self.config.frame_budget_s:g} s); retry in {retry} s", retry)
         try:
             fix = localize(image, prior, self.references, extractor, self.config,
-                           timings_ms={"decode": decode_ms}, earlier=earlier)
+                           timings_ms={"decode": decode_ms})
         finally:
             self._slots.release()
         out = fix_to_dict(fix)

@@ -187,11 +187,11 @@ def instrument_localize(ctx: ServiceContext, metrics: Metrics) -> None:
     inner = ctx.localize_bytes
 
     def localize_bytes(data: bytes, name: str, prior: Any, extra: dict[str, Any],
-                       earlier: Any = ()) -> dict[str, Any]:
+                       ) -> dict[str, Any]:
         t0 = time.perf_counter()
         metrics.in_flight.inc()
         try:
-            out = inner(data, name, prior, extra, earlier)
+            out = inner(data, name, prior, extra)
         finally:
             metrics.in_flight.dec()
             metrics.localize_seconds.observe(time.perf_counter() - t0)
