@@ -153,6 +153,19 @@ def off_nadir_deg(pitch_deg: float, roll_deg: float) -> float:
     return math.degrees(math.acos(min(1.0, float(camera_tilt(pitch_deg, roll_deg)[2, 2]))))
 
 
+def tilt_problem(pitch_deg: float | None, roll_deg: float | None) -> str | None:
+    """Why a camera attitude cannot be rectified (not finite, or beyond ``MAX_TILT_DEG`` off
+    nadir); None when it can. A missing angle is 0."""
+    p, r = pitch_deg or 0.0, roll_deg or 0.0
+    if not (math.isfinite(p) and math.isfinite(r)):
+        return "pitch_deg and roll_deg must be finite"
+    off = off_nadir_deg(p, r)
+    if off > MAX_TILT_DEG:
+        return (f"pitch_deg {p:g}/roll_deg {r:g} put the camera {off:.0f}° off nadir; at most "
+                f"{MAX_TILT_DEG:g}° is supported")
+    return None
+
+
 def rectify_image(image: NDArray[np.generic], hfov_deg: float, pitch_deg: float,
                   roll_deg: float) -> RotatedImage:
     """An oblique frame as a nadir camera at the same place would see it (bilinear, onto a
@@ -163,10 +176,9 @@ def rectify_image(image: NDArray[np.generic], hfov_deg: float, pitch_deg: float,
 
     Raises ``ValueError`` beyond ``MAX_TILT_DEG`` off nadir (the far edge nears the horizon)."""
     height, width = image.shape[:2]
-    off_nadir = off_nadir_deg(pitch_deg, roll_deg)
-    if off_nadir > MAX_TILT_DEG:
-        raise ValueError(f"the camera is {off_nadir:.0f}° off nadir (pitch {pitch_deg:g}°, "
-                         f"roll {roll_deg:g}°); at most {MAX_TILT_DEG:g}° is supported")
+    problem = tilt_problem(pitch_deg, roll_deg)
+    if problem:
+        raise ValueError(problem)
     focal = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
     k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]], np.float64)
     h = k @ camera_tilt(pitch_deg, roll_deg).T @ np.linalg.inv(k)

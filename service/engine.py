@@ -52,13 +52,12 @@ from models.match import MatchConfig
 from models.refine import RefineConfig
 from models.register import RegisterConfig, refine, verify
 from models.rotation import (
-    MAX_TILT_DEG,
     ROTATIONS_45,
-    off_nadir_deg,
     rectify_image,
     resize_image,
     rotate_image,
     scale_hypotheses,
+    tilt_problem,
 )
 from models.types import Features
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
@@ -323,9 +322,10 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
         scale *= frame_gsd_m(w, prior.altitude_m, prior.hfov_deg) / target_gsd_m
     out = np.asarray(image)
     m = np.eye(3)
+    rectified = False
     if prior.hfov_deg is not None and (prior.pitch_deg or prior.roll_deg):
         nadir = rectify_image(out, prior.hfov_deg, prior.pitch_deg or 0.0, prior.roll_deg or 0.0)
-        out, m = nadir.image, nadir.from_original
+        out, m, rectified = nadir.image, nadir.from_original, True
     scale = min(scale, max_side_px / max(out.shape[:2]))
     if abs(scale - 1.0) > 0.02:
         out, m_scale = resize_image(out, scale, min_side_px=16)
@@ -333,7 +333,7 @@ def prepare_frame(image: NDArray[Any], prior: Prior, target_gsd_m: float,
     turned = rotate_image(out, rotation_deg)
     full = turned.from_original @ m
     valid = turned.valid
-    if not np.allclose(full[2], [0, 0, 1]):  # rectified: the frame's own outline
+    if rectified:  # the frame's own outline, not the rotated canvas
         th, tw = turned.image.shape[:2]
         valid = cv2.warpPerspective(np.ones((h, w), np.uint8), corner_to_index(full), (tw, th),
                                     flags=cv2.INTER_NEAREST).astype(bool)
@@ -831,12 +831,9 @@ def validate_prior(prior: Prior) -> list[str]:
         problems.append(f"heading_deg {prior.heading_deg} is not finite")
     if prior.heading_hint_deg is not None and not math.isfinite(prior.heading_hint_deg):
         problems.append(f"heading_hint_deg {prior.heading_hint_deg} is not finite")
-    tilt = (prior.pitch_deg or 0.0, prior.roll_deg or 0.0)
-    if not all(math.isfinite(v) for v in tilt):
-        problems.append("pitch_deg and roll_deg must be finite")
-    elif off_nadir_deg(*tilt) > MAX_TILT_DEG:
-        problems.append(f"pitch_deg/roll_deg put the camera {off_nadir_deg(*tilt):.0f}° off "
-                        f"nadir; at most {MAX_TILT_DEG:g}° is supported")
+    tilt = tilt_problem(prior.pitch_deg, prior.roll_deg)
+    if tilt:
+        problems.append(tilt)
     return problems
 
 

@@ -26,7 +26,7 @@ from typing import Any
 
 from starlette.requests import Request
 
-from models.rotation import MAX_TILT_DEG, off_nadir_deg
+from models.rotation import tilt_problem
 from service.errors import (
     InvalidImageError,
     InvalidParameterError,
@@ -261,15 +261,9 @@ def check_prior_fields(prior: Mapping[str, float | None], where: str) -> None:
         v = prior.get(key)
         if v is not None and not math.isfinite(v):
             raise InvalidParameterError(f"{where}: {key} must be finite")
-    pitch, roll = prior.get("pitch_deg"), prior.get("roll_deg")
-    for key, v in (("pitch_deg", pitch), ("roll_deg", roll)):
-        if v is not None and not math.isfinite(v):
-            raise InvalidParameterError(f"{where}: {key} must be finite")
-    if pitch is not None or roll is not None:
-        off = off_nadir_deg(pitch or 0.0, roll or 0.0)
-        if off > MAX_TILT_DEG:
-            raise InvalidParameterError(f"{where}: pitch_deg/roll_deg put the camera {off:.0f}° "
-                                        f"off nadir; at most {MAX_TILT_DEG:g}° is supported")
+    tilt = tilt_problem(prior.get("pitch_deg"), prior.get("roll_deg"))
+    if tilt:
+        raise InvalidParameterError(f"{where}: {tilt}")
 
 
 def parse_telemetry(name: str, data: bytes,
