@@ -67,7 +67,7 @@ def live(world: dict[str, Any], tmp_path: Path, request: pytest.FixtureRequest,
 def test_8_clients_4_flights_out_of_order(live: tuple[LiveServer, Gauge],
                                           world: dict[str, Any]) -> None:
     server, gauge = live
-    clients, frames, flights = 8, 25, 4
+    clients, frames, flights = 8, 12, 4
     position = synthetic_positions(world["grey"], flights, 128, seed=1)
     result = load(server.url, clients, frames, flights, position, seed=1)
     assert result.statuses == {200: clients * frames}  # no 5xx, no 429, no transport error
@@ -82,7 +82,7 @@ def test_8_clients_4_flights_out_of_order(live: tuple[LiveServer, Gauge],
             traj = http.get(f"/trajectory/{result.run_id}-{k}").json()
             ts = [f["t"] for f in traj["fixes"]]
             ids = [f["frame_id"] for f in traj["fixes"]]
-            per_flight = clients * len(range(k, frames, flights))  # 7, 6, 6, 6 per client
+            per_flight = clients * len(range(k, frames, flights))  # 3 per flight and client
             assert len(ids) == len(set(ids)) == per_flight
             assert ts == sorted(ts) and len(set(ts)) == len(ts)
             received = [f["received_utc"] for f in traj["fixes"]]

@@ -274,8 +274,8 @@ def test_killed_driver_resumes_identical(cluster: str, reference: Path, serial: 
     assert 8 <= done < TILES and read_manifest(cache) is None
     rc = cli_main(["index", str(reference), "--cache", str(cache), *CLI_GRID,
                    "--ray", cluster, "--ray-workers", "2"])
-    out = capsys.readouterr().out
-    assert rc == 0, out
+    out, err = capsys.readouterr()
+    assert rc == 0, out + err
     assert f"resumed; {TILES} tiles ({TILES - done} computed, {done} reused)" in out
     assert "ray: 2 workers on 1 node(s)" in out
     assert_identical(cache, serial)

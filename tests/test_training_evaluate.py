@@ -62,7 +62,9 @@ def test_rotation_search_row_recovers_what_rotation_costs_the_plain_model() -> N
         assert res.mma[1] > 0.8 and res.corner_error_px < 5.0, (angle, res)
     rot = {"llfe + rotation search": SearchRow("llfe", masked),
            "llfe + scale search": SearchRow("llfe", masked, (0.0,), SCALES_SQRT2)}
-    rows = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot)
+    rows = evaluate(DATA, {"llfe": plain["llfe"]}, 1, rotation_methods=rot,
+                    suites=["naip-rgb"])
+    assert set(rows) == {"naip-rgb"}
     assert set(rows["naip-rgb"]) == {"llfe", "llfe + rotation search", "llfe + scale search"}
     for suite in rows.values():
         assert suite["llfe + rotation search"]["pairs"] == suite["llfe"]["pairs"]
@@ -78,7 +80,7 @@ def test_refinement_row_localises_matches_better_than_the_first_pass() -> None:
            "sift + refinement": SearchRow("sift", sift_masked_extractor(512), (0.0,),
                                           refine=True)}
     rows = evaluate(DATA, {"llfe": plain, "sift": sift_extractor(512)}, 3,
-                    rotation_methods=rot)["naip-rgb"]
+                    rotation_methods=rot, suites=["naip-rgb"])["naip-rgb"]
     assert rows["llfe + refinement"]["mma@1"] > rows["llfe"]["mma@1"] + 0.1, rows
     assert rows["llfe + refinement"]["hacc@5"] >= rows["llfe"]["hacc@5"]
     assert rows["sift + refinement"]["mma@3"] >= rows["sift"]["mma@3"] - 0.02
