@@ -169,11 +169,15 @@ def joint_stretch(a: NDArray[np.generic], b: NDArray[np.generic],
 
 @dataclass(frozen=True)
 class FrameFeatures:
-    """A frame's odometry features under ``stretch`` (kept for the next pair of a sequence)."""
+    """A frame's odometry features under ``stretch`` (kept for the next pair of a sequence).
+    ``source`` names what found them: ``"sift"`` (``frame_features``) or the name of the
+    extractor whose keypoints they are (e.g. the localization engine's model); only features
+    of one source are matched with each other."""
 
     features: Features
     stretch: Stretch
     shape: tuple[int, int]
+    source: str = "sift"
 
 
 def frame_features(frame: NDArray[np.generic], stretch: Stretch,
@@ -183,7 +187,8 @@ def frame_features(frame: NDArray[np.generic], stretch: Stretch,
     arr = np.asarray(frame)
     _check_frame(arr, "frame")
     return FrameFeatures(_features(stretch.apply(arr), config, model), stretch,
-                         (int(arr.shape[0]), int(arr.shape[1])))
+                         (int(arr.shape[0]), int(arr.shape[1])),
+                         "sift" if model is None else "llfe")
 
 
 def motion_between(fa: FrameFeatures, fb: FrameFeatures,

@@ -94,6 +94,8 @@ class Refinement:
         accepted: True when the refined estimate should replace the first.
         reason: why not (empty when accepted; a later pass' refusal is not reported).
         passes: how many passes were accepted.
+        features: every keypoint of the pass' warped image, mapped back to original image px
+            (None when the pass did not extract).
     """
 
     homography: HomographyResult
@@ -102,6 +104,7 @@ class Refinement:
     accepted: bool
     reason: str = ""
     passes: int = 0
+    features: Features | None = None
 
 
 def distortion(matrix: Matrix, size: tuple[int, int]) -> float:
@@ -220,16 +223,18 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
     ref = _within(reference, box)
     if len(feats) == 0 or len(ref) == 0:
         return refused("no keypoints to refine with")
+    back = np.asarray(np.linalg.inv(warped.to_canvas), np.float64)
+    back_xy = feats.transformed(back)
+    original = Features(back_xy.astype(np.float32), feats.scores, feats.descriptors, (w, h))
     m = match_features(feats, ref, match_config)
-    canvas = feats.xy[m.index0].astype(np.float64)
     p1 = ref.xy[m.index1].astype(np.float64)
-    back = np.linalg.inv(warped.to_canvas)
-    p0 = cv2.perspectiveTransform(canvas[None], back)[0] if len(m) else empty
+    p0 = back_xy[m.index0] if len(m) else empty
     res = estimate_homography(p0, p1, homography_config)
     if not res.ok:
-        return Refinement(res, p0, p1, False, res.reason)
+        return Refinement(res, p0, p1, False, res.reason, features=original)
     need = math.ceil(config.min_gain * first.n_inliers)
     if res.n_inliers < need:
         return Refinement(res, p0, p1, False,
-                          f"{res.n_inliers} inliers after refinement (< {need})")
-    return Refinement(res, p0, p1, True)
+                          f"{res.n_inliers} inliers after refinement (< {need})",
+                          features=original)
+    return Refinement(res, p0, p1, True, features=original)

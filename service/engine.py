@@ -253,6 +253,7 @@ class Estimate:
     frame_keypoints: int
     reason: str = ""
     verified: tuple[int, int] | None = None  # (inliers, matches) of the pass that verified it
+    features: Features | None = None  # every frame keypoint of the pass, prepared px
 
     @property
     def inliers(self) -> int:
@@ -294,6 +295,9 @@ class Fix:
     prior_distance_m: float | None = None
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
     timings_ms: Mapping[str, float] = field(default_factory=dict)
+    frame_features: Features | None = field(default=None, repr=False, compare=False)
+    """The frame's keypoints in its own (original) px, from the pass behind the homography:
+    what a flight's odometry matches the next frame against. Not part of the JSON."""
 
     @property
     def good(self) -> bool:
@@ -474,7 +478,7 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
                         len(feats), reason)
     return Estimate(ref.reference, frame.rotation_deg, matrix, src[res.inliers],
-                    dst[res.inliers], len(m), len(feats))
+                    dst[res.inliers], len(m), len(feats), features=feats)
 
 
 def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Estimate,
@@ -510,7 +514,9 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
     matrix = np.asarray(out.homography.matrix, np.float64)
     return Estimate(first.reference, first.rotation_deg, matrix, out.points0[inl],
                     out.points1[inl], len(out.points0), first.frame_keypoints,
-                    verified=(first.inliers, first.matches)), diag
+                    verified=(first.inliers, first.matches),
+                    features=first.features if out.refinement.features is None
+                    else out.refinement.features), diag
 
 
 # ---------------------------------------------------------------------------------------------
@@ -638,7 +644,17 @@ def make_fix(best: Estimate, frame: PreparedFrame, reference: Reference, prior: 
         rmse_m=round(rmse_px * f.gsd_m, 3),
         covariance_m=((float(cov_en[0, 0]), float(cov_en[0, 1])),
                       (float(cov_en[1, 0]), float(cov_en[1, 1]))),
-        sigma_m=round(sigma, 3), prior_distance_m=round(distance, 2), diagnostics=diagnostics)
+        sigma_m=round(sigma, 3), prior_distance_m=round(distance, 2), diagnostics=diagnostics,
+        frame_features=_in_original_px(best.features, frame))
+
+
+def _in_original_px(features: Features | None, frame: PreparedFrame) -> Features | None:
+    """Prepared-frame features mapped back to the original frame's pixels."""
+    if features is None:
+        return None
+    back = np.asarray(np.linalg.inv(frame.from_original), np.float64)
+    return Features(features.transformed(back).astype(np.float32), features.scores,
+                    features.descriptors, frame.original_size)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1071,4 +1087,4 @@ def fix_to_dict(fix: Fix) -> dict[str, Any]:
         if isinstance(v, np.generic):
             return v.item()
         return v
-    return {k: conv(v) for k, v in fix.__dict__.items()}
+    return {k: conv(v) for k, v in fix.__dict__.items() if k != "frame_features"}

@@ -31,12 +31,15 @@ from typing import Any
 
 from numpy.typing import NDArray
 
-from models.odometry import FrameFeatures, OdometryConfig
+from models.odometry import FrameFeatures, OdometryConfig, Stretch
 from service.engine import Prior
 from service.errors import InvalidImageError, StoreError
 from service.odometry import (
     DEFAULT_ODOMETRY,
+    FEATURES_KEY,
     SequenceFrame,
+    engine_step,
+    extrapolated_motion,
     odometry_step,
     predicted_heading,
     predicted_homography,
@@ -257,7 +260,9 @@ class JobRunner:
 
     def run_job(self, job_id: str) -> None:
         """Localize the job's pending frames in timestamp order, each with the odometry step
-        from the frame before it."""
+        from the frame before it: from both frames' engine keypoints when the engine found
+        some on the frame before (the frame's placement then predicted at constant velocity),
+        else by SIFT before the frame is localized (the step then predicts it)."""
         job = self.store.job(job_id)
         if job is None or job["state"] in ("done", "failed"):
             return
@@ -274,39 +279,63 @@ class JobRunner:
                             job_id, frame.frame_id)
                 return
             history = observations(self.store.recent_fixes(flight, frame.t))
-            image, record, features = self._step(frame, previous)
+            image = self._decode(frame)
+            guide = (extrapolated_motion(previous, frame.t) if image is not None
+                     and previous is not None and previous.features is not None
+                     and previous.features.source != "sift" else None)
+            after = guide is not None
+            record, features = (None, None) if after else self._step(image, previous)
+            guide = guide or record
             hint, predicted = None, None
+            if previous is not None and guide is not None and "matrix" in guide:
+                hint = predicted_heading(previous, guide)
+                predicted = predicted_homography(previous, guide)
             if previous is not None and record is not None and "d_east_m" in record:
                 history.append(Observation(frame.frame_id, frame.t, "pending",
                                            odometry=step_of(record)))
-                hint = predicted_heading(previous, record)
-                predicted = predicted_homography(previous, record)
             fix = self._one(frame, defaults, history, hint, predicted)
+            found = fix.pop(FEATURES_KEY, None)
+            if image is not None and found is not None:
+                features = FrameFeatures(found, Stretch(0.0, 1.0),
+                                         (int(image.shape[0]), int(image.shape[1])),
+                                         "engine:" + str(fix.get("diagnostics", {})
+                                                         .get("model", "")))
+            if after and previous is not None and image is not None:
+                record = (engine_step(previous, features, self.odometry or DEFAULT_ODOMETRY)
+                          if features is not None else None)
+                if record is None:  # no keypoints on this frame: SIFT registers the pair
+                    record, sift = self._step(image, dataclasses.replace(previous,
+                                                                         features=None))
+                    features = features or sift
             if record is not None:
                 fix["odometry"] = record
             if image is not None:
                 telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
-                previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features)
+                previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
+                                            t=frame.t, previous=previous)
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
         self.store.set_job_state(job_id, "done")
         log.info("job %s done (%d frames)", job_id, job["total"])
 
-    def _step(self, frame: PendingFrame, previous: SequenceFrame | None,
-              ) -> tuple[NDArray[Any] | None, dict[str, Any] | None, FrameFeatures | None]:
-        """(the frame's pixels, the odometry record from ``previous``, the frame's odometry
-        features); Nones when odometry is off or the frame does not decode."""
+    def _decode(self, frame: PendingFrame) -> NDArray[Any] | None:
+        """The frame's pixels for the odometry; None when it is off or the frame does not
+        decode."""
         if self.decode is None or self.odometry is None:
-            return None, None, None
+            return None
         try:
-            image = self.decode(frame.data, frame.frame_id)
+            return self.decode(frame.data, frame.frame_id)
         except InvalidImageError:
-            return None, None, None
-        if previous is None:
-            return image, None, None
-        record, features = odometry_step(previous, image, self.odometry)
-        return image, record, features
+            return None
+
+    def _step(self, image: NDArray[Any] | None, previous: SequenceFrame | None,
+              ) -> tuple[dict[str, Any] | None, FrameFeatures | None]:
+        """(the SIFT odometry record of ``image`` from ``previous``, the frame's SIFT
+        features); Nones without both."""
+        if image is None or previous is None or self.odometry is None:
+            return None, None
+        return odometry_step(previous, image, self.odometry)
 
     def _one(self, frame: PendingFrame, defaults: dict[str, Any], history: list[Observation],
              hint: float | None = None,

@@ -5,6 +5,14 @@ read by ``service.trajectory``).
 
 The earlier frame's geometry comes from its own fix when it has one (heading and GSD from the
 homography: tight) and from its telemetry otherwise (heading, altitude and field of view).
+
+Two ways to register a pair:
+- ``odometry_step`` (before the new frame is localized): SIFT on both frames under one
+  radiometric stretch; its step also predicts where the new frame lies (``predicted_homography``);
+- ``engine_step`` (after it): the keypoints the localization engine found on both frames
+  (``Fix.frame_features``) matched with each other, so a tracked frame costs no extraction
+  beyond its localization. The new frame's placement is then predicted from the previous
+  step at constant velocity (``extrapolated_motion``).
 """
 
 from __future__ import annotations
@@ -37,6 +45,9 @@ TELEMETRY_HEADING_SIGMA_DEG = 2.0
 FIX_GSD_REL_SIGMA = 0.02
 TELEMETRY_GSD_REL_SIGMA = 0.03
 DEFAULT_ODOMETRY = OdometryConfig()
+FEATURES_KEY = "_frame_features"
+"""Where a job frame's fix dictionary carries the engine's ``Features`` (never stored)."""
+MAX_EXTRAPOLATION = 2.0  # a step is extrapolated over at most this many times its own interval
 
 
 @dataclass(frozen=True)
@@ -60,15 +71,24 @@ class SequenceFrame:
     homography_px: NDArray[np.float64] | None = None
     reference: str | None = None
     features: FrameFeatures | None = None  # from the last pair, reused while its stretch fits
+    t: float | None = None  # its time stamp, s
+    step: dict[str, Any] | None = None  # the verified odometry record that reached it
+    step_dt_s: float | None = None  # the time that step spans, s
 
     @classmethod
     def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
-           telemetry: dict[str, Any], features: FrameFeatures | None = None) -> SequenceFrame:
-        """The frame with what its fix and telemetry say about it."""
+           telemetry: dict[str, Any], features: FrameFeatures | None = None, *,
+           t: float | None = None, previous: SequenceFrame | None = None) -> SequenceFrame:
+        """The frame with what its fix and telemetry say about it (``fix["odometry"]`` the
+        step from ``previous``, when there is one)."""
         h_px = fix.get("homography_px") if fix.get("status") == "ok" else None
+        record = fix.get("odometry")
+        verified = record is not None and "matrix" in record
+        dt = (t - previous.t if verified and previous is not None and previous.t is not None
+              and t is not None else None)
         return cls(frame_id, grey(image), frame_geometry(fix, telemetry, int(image.shape[1])),
                    None if h_px is None else np.array(h_px, np.float64), fix.get("reference"),
-                   features)
+                   features, t, record if dt is not None else None, dt)
 
 
 def grey(image: NDArray[Any]) -> NDArray[Any]:
@@ -120,7 +140,7 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
         b = grey(image)
         own = stretch_of(b, percentiles=config.percentiles)
         fa = previous.features
-        if fa is None or not fa.stretch.covers(own):
+        if fa is None or fa.source != "sift" or not fa.stretch.covers(own):
             joint = stretch_of(previous.image, b, percentiles=config.percentiles)
             fa = frame_features(previous.image, joint, config)
         new = frame_features(b, fa.stretch, config)
@@ -128,8 +148,29 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
     except ImageInputError as exc:
         motion = str(exc)
     record["ms"] = round((time.perf_counter() - t0) * 1000, 1)
+    return _record(previous, motion, record), new
+
+
+def engine_step(previous: SequenceFrame, features: FrameFeatures,
+                config: OdometryConfig = DEFAULT_ODOMETRY) -> dict[str, Any] | None:
+    """The odometry record of a frame relative to ``previous`` from both frames' engine
+    keypoints (``features.source`` names the extractor); None when ``previous`` has none of
+    that source (``odometry_step`` registers the pair instead)."""
+    fa = previous.features
+    if fa is None or fa.source != features.source:
+        return None
+    t0 = time.perf_counter()
+    motion = motion_between(fa, features, config)
+    record: dict[str, Any] = {"from_frame": previous.frame_id, "features": features.source,
+                              "ms": round((time.perf_counter() - t0) * 1000, 1)}
+    return _record(previous, motion, record)
+
+
+def _record(previous: SequenceFrame, motion: FrameMotion | str,
+            record: dict[str, Any]) -> dict[str, Any]:
+    """``record`` completed with the motion, its ground step and covariance (or a reason)."""
     if isinstance(motion, str):
-        return {**record, "reason": motion}, new
+        return {**record, "reason": motion}
     record.update(matrix=[[float(v) for v in row] for row in motion.matrix],
                   shift_px=[round(float(v), 3) for v in motion.shift_px],
                   rotation_deg=round(motion.rotation_deg, 3), scale=round(motion.scale, 5),
@@ -137,14 +178,37 @@ def odometry_step(previous: SequenceFrame, image: NDArray[Any],
     geo = previous.geometry
     if geo is None:
         return {**record, "reason": "no heading and scale for the previous frame (no fix, "
-                                    "no heading_deg/altitude_m/hfov_deg telemetry)"}, new
+                                    "no heading_deg/altitude_m/hfov_deg telemetry)"}
     step = ground_displacement(motion, geo.heading_deg, geo.gsd_m,
                                heading_sigma_deg=geo.heading_sigma_deg,
                                gsd_rel_sigma=geo.gsd_rel_sigma)
     cov = np.asarray(step.cov_m2, np.float64)
     return {**record, "d_east_m": round(step.d_east_m, 4), "d_north_m": round(step.d_north_m, 4),
             "cov_m2": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
-            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}, new
+            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}
+
+
+def extrapolated_motion(previous: SequenceFrame, t: float) -> dict[str, Any] | None:
+    """The motion of a frame taken at ``t`` relative to ``previous``, predicted at constant
+    velocity and turn rate from the step that reached ``previous`` (shift, rotation and scale
+    stretched to the new interval), as a record with ``matrix`` and ``rotation_deg`` for
+    ``predicted_homography`` and ``predicted_heading``; None without such a step or when the
+    new interval is over ``MAX_EXTRAPOLATION`` times the old one."""
+    step, dt = previous.step, previous.step_dt_s
+    if step is None or dt is None or dt <= 0 or previous.t is None or t <= previous.t:
+        return None
+    r = (t - previous.t) / dt
+    if r > MAX_EXTRAPOLATION:
+        return None
+    theta = math.radians(float(step["rotation_deg"]) * r)
+    s = float(step["scale"]) ** r
+    h, w = previous.image.shape[:2]
+    centre = np.array([w / 2, h / 2])
+    lin = s * np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    shift = centre + r * np.asarray(step["shift_px"], np.float64) - lin @ centre
+    matrix = np.eye(3)
+    matrix[:2, :2], matrix[:2, 2] = lin, shift
+    return {"matrix": matrix.tolist(), "rotation_deg": math.degrees(theta)}
 
 
 def predicted_homography(previous: SequenceFrame, record: dict[str, Any],

@@ -18,9 +18,11 @@ import pyproj
 import pytest
 
 from lab.bench.synthetic import texture
+from models.odometry import frame_features, stretch_of
 from service.engine import Prior
 from service.imageio import decode_image
 from service.jobs import JobRunner
+from service.odometry import FEATURES_KEY
 from service.store import NewFrame, Store
 from service.trajectory import flight_track
 from tiles.geodesy import haversine_m, lonlat_to_map, map_to_lonlat, utm_epsg
@@ -149,3 +151,92 @@ def test_the_track_narrows_the_search_and_fills_missing_telemetry(tmp_path: Path
     fixes, seen, _ = _run(tmp_path / "b", ground, 8, set(), telemetry=True)
     assert {f["prior_source"] for f in fixes[1:]} == {"track"}
     assert all(p.sigma_m is not None and p.sigma_m < 20.0 for p in seen[1:])
+
+
+def _keypoint_engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
+                     seen: list[Prior], ground_shape: tuple[int, int]) -> Any:
+    """Stand-in for the engine that also hands back what the real one does for a job frame:
+    the frame's keypoints (SIFT here) and its homography onto the ground's pixels."""
+    rng = np.random.default_rng(0)
+
+    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
+        seen.append(prior)
+        if name in gap:
+            return {**extra, "status": "no_match", "reason": "stand-in gap"}
+        e, n, heading = truth[name]
+        lat, lon = _latlon(e + rng.normal(0, 0.5), n + rng.normal(0, 0.5))
+        image = _decode(data, name)
+        keypoints = frame_features(image, stretch_of(image)).features
+        return {**extra, "status": "ok", "lat": lat, "lon": lon, "heading_deg": heading,
+                "frame_gsd_m": GSD_M, "covariance_m": [[0.25, 0.0], [0.0, 0.25]],
+                "reference": "ground", "diagnostics": {"model": "stand-in"},
+                "homography_px": _to_ground(ground_shape, e, n, heading).tolist(),
+                FEATURES_KEY: keypoints}
+    return localize
+
+
+def _to_ground(shape: tuple[int, int], e: float, n: float, heading_deg: float) -> np.ndarray:
+    """Frame px → ground px of ``_frame``'s view."""
+    h, w = shape
+    cx, cy = w / 2 + e / GSD_M, h / 2 - n / GSD_M
+    m = cv2.getRotationMatrix2D((cx, cy), heading_deg, 1.0)
+    m[:, 2] += (WIDTH / 2 - cx, HEIGHT / 2 - cy)
+    return np.linalg.inv(np.vstack([m, [0.0, 0.0, 1.0]]))
+
+
+def _run_keypoints(tmp_path: Path, ground: np.ndarray, n: int, gap: set[str],
+                   ) -> tuple[list[dict[str, Any]], list[Prior], list[tuple[float, float, float]]]:
+    path = _path(n)
+    truth = {f"f{i:02d}": p for i, p in enumerate(path)}
+    frames = []
+    for i, (e, nn, heading) in enumerate(path):
+        lat, lon = _latlon(e + 35.0, nn - 20.0)
+        prior = {"altitude_m": 100.0, "hfov_deg": HFOV_DEG, "heading_deg": heading,
+                 "lat": lat, "lon": lon, "prior_sigma_m": 50.0}
+        frames.append(NewFrame(f"f{i:02d}", T0 + i, prior, _frame(ground, e, nn, heading)))
+    seen: list[Prior] = []
+    with Store(tmp_path / "s.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        engine = _keypoint_engine(truth, gap, seen, ground.shape[:2])
+        JobRunner(store, engine, decode=_decode).run_job("j")
+        return store.fixes("fl"), seen, path
+
+
+def test_the_engines_keypoints_register_the_pair_and_the_next_frame_is_extrapolated(
+        tmp_path: Path, ground: np.ndarray) -> None:
+    """With the engine's keypoints of both frames, the pair is registered from them (no SIFT
+    extraction) and the next frame's placement is predicted at constant velocity and turn rate:
+    within 1.5 px on the straight legs, within 6 px where the turn starts or ends."""
+    fixes, seen, path = _run_keypoints(tmp_path, ground, 16, set())
+    assert all(FEATURES_KEY not in f for f in fixes)  # never stored
+    assert "features" not in fixes[1]["odometry"]  # no step before frame 1: SIFT predicts it
+    for k in range(2, 16):
+        odo = fixes[k]["odometry"]
+        assert odo["features"] == "engine:stand-in", (k, odo)
+        true_step = np.subtract(path[k][:2], path[k - 1][:2])
+        assert math.hypot(odo["d_east_m"] - true_step[0],
+                          odo["d_north_m"] - true_step[1]) < 0.6, (k, odo)
+    for k in range(1, 16):
+        prior = seen[k]
+        assert prior.predicted_reference == "ground" and prior.predicted_px is not None
+        e, n, heading = path[k]
+        truth = _to_ground(ground.shape[:2], e, n, heading) @ [WIDTH / 2, HEIGHT / 2, 1.0]
+        guess = np.array(prior.predicted_px) @ [WIDTH / 2, HEIGHT / 2, 1.0]
+        miss = float(np.hypot(*(guess[:2] / guess[2] - truth[:2] / truth[2])))
+        turning = path[k][2] != path[k - 1][2] or path[k - 1][2] != path[k - 2][2]
+        assert miss < (6.0 if turning else 1.5), (k, miss)
+
+
+def test_a_frame_without_keypoints_is_registered_by_sift(tmp_path: Path,
+                                                         ground: np.ndarray) -> None:
+    """Frames where the engine finds nothing (a gap) get their step by SIFT, and the chain
+    goes back to the engine's keypoints after them; the track has no hole."""
+    gap = {"f05", "f06", "f07"}
+    fixes, _, path = _run_keypoints(tmp_path, ground, 12, gap)
+    kinds = [fixes[k]["odometry"].get("features", "sift") for k in range(1, 12)]
+    assert kinds[4:8] == ["sift"] * 4  # frames 5-7 and the pair after them
+    assert kinds[9:] == ["engine:stand-in"] * 2
+    track = flight_track(fixes)
+    for p, (e, n, _) in zip(track.points, path, strict=True):
+        lat, lon = _latlon(e, n)
+        assert haversine_m(lat, lon, p.lat, p.lon) < 3.0, p.frame_id

@@ -25,6 +25,7 @@ from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict
 from service.errors import BusyError, NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
+from service.odometry import FEATURES_KEY
 from service.settings import Settings
 from service.store import ServiceStore
 from service.stream.publisher import Stream
@@ -38,7 +39,8 @@ SLOT_WAIT_BUDGETS = 2.0
 frames ahead of it (the admission queue bounds how many): each frame in flight ends within its
 budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
 _WAIT_ON: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_wait_on", default=False)
-"""Set by ``localize_queued``: this call waits for a slot without a bound."""
+"""Set by ``localize_queued``: this call (a job frame) waits for a slot without a bound, and
+its fix carries the frame's keypoints for the flight's odometry (``FEATURES_KEY``)."""
 
 
 @dataclass
@@ -168,4 +170,6 @@ class ServiceContext:
         out.update(extra)
         if "t" in out:
             out["time"] = iso(float(out["t"]))
+        if _WAIT_ON.get() and fix.frame_features is not None:  # a job frame: for its odometry
+            out[FEATURES_KEY] = fix.frame_features
         return out
