@@ -66,7 +66,7 @@ from service.errors import (
     problem_type,
 )
 from service.imageio import decode_image
-from service.jobs import observations, resolve_prior
+from service.sequence import resolve_prior
 from service.settings import Settings
 from service.store import NewFrame, ServiceStore, scoped, unscoped
 from service.trajectory import (
@@ -74,6 +74,7 @@ from service.trajectory import (
     LAYERS,
     Layer,
     flight_track,
+    observations,
     point_dict,
     to_csv,
     to_geojson,

@@ -1,0 +1,245 @@
+"""A flight as a sequence of frames: each frame's prior from the flight's track, its odometry
+step from the frame before it, and the track's prediction of where it lies on the reference.
+
+``FlightSequence`` keeps the latest frame of one flight; ``localize`` runs the next frame. The
+job runner uses one per batch job; ``POST /localize`` with a ``flight_id`` one per live flight
+(``LiveFlights``), so frames sent one by one are tracked as a batch is.
+
+A pair of consecutive frames is registered from the keypoints the engine found on both
+(``service.odometry.engine_step``: the new frame is localized first, its placement predicted at
+constant velocity from the previous step) or, when the engine found none on the frame before or
+there is no step to extrapolate, by SIFT before the new frame is localized
+(``service.odometry.odometry_step``: that step then predicts the new frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from numpy.typing import NDArray
+
+from models.odometry import FrameFeatures, OdometryConfig, Stretch
+from service.engine import Prior
+from service.errors import InvalidImageError
+from service.odometry import (
+    DEFAULT_ODOMETRY,
+    FEATURES_KEY,
+    SequenceFrame,
+    engine_step,
+    extrapolated_motion,
+    odometry_step,
+    predicted_heading,
+    predicted_homography,
+)
+from service.store import PendingFrame
+from service.trajectory import Observation, predict_prior, step_of
+from tiles.geodesy import haversine_m
+
+LocalizeFn = Callable[[bytes, str, Prior, dict[str, Any]], dict[str, Any]]
+"""(frame bytes, frame name, prior, extra fields for the fix) → fix dictionary."""
+DecodeFn = Callable[[bytes, str], NDArray[Any]]
+"""(frame bytes, frame name) → pixels (raises ``InvalidImageError``)."""
+
+PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg",
+                "pitch_deg", "roll_deg")
+MIN_CARRIED_SIGMA_M = 10.0
+MAX_CARRIED_SIGMA_M = 500.0
+DEFAULT_TELEMETRY_SIGMA_M = 60.0
+
+
+def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
+                  history: list[Observation], t: float, accel_sigma: float, *,
+                  heading_hint_deg: float | None = None) -> tuple[Prior | None, str]:
+    """The prior of one frame of a job and where its position came from:
+
+    - ``track``: the flight's smoothed track (fixes and odometry so far) predicts the frame
+      more tightly than its own telemetry and agrees with it — the search is narrowed;
+    - ``telemetry``: the frame's own position;
+    - ``motion_model``: no telemetry position; the track carried forward;
+    - ``upload_defaults``: the upload's default position.
+
+    (None, reason) when there is no position at all. Without a heading, ``heading_hint_deg``
+    (the previous frame's heading turned by the measured frame-to-frame rotation) or else the
+    heading of the flight's last fix is tried first.
+    """
+    merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
+    own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
+    predicted = predict_prior(history, t, accel_sigma)
+    source = "telemetry"
+    if "lat" in own and "lon" in own:
+        if predicted is not None and _narrower(own, predicted):
+            own = {**own, **_carried(predicted)}
+            source = "track"
+    elif predicted is not None:
+        own = {**own, **_carried(predicted)}
+        source = "motion_model"
+    elif "lat" in merged and "lon" in merged:
+        source = "upload_defaults"
+    else:
+        return None, "no prior position: no telemetry, no earlier fix, no flight default"
+    merged.update(own)
+    hint = None
+    if merged.get("heading_deg") is None:
+        hint = heading_hint_deg if heading_hint_deg is not None else next(
+            (o.heading_deg for o in reversed(history) if o.usable and o.heading_deg is not None),
+            None)
+    return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
+                 sigma_m=_opt(merged.get("prior_sigma_m")),
+                 altitude_m=_opt(merged.get("altitude_m")),
+                 heading_deg=_opt(merged.get("heading_deg")),
+                 hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint,
+                 pitch_deg=_opt(merged.get("pitch_deg")),
+                 roll_deg=_opt(merged.get("roll_deg"))), source
+
+
+def _carried(predicted: tuple[float, float, float]) -> dict[str, float]:
+    lat, lon, sigma = predicted
+    return {"lat": lat, "lon": lon,
+            "prior_sigma_m": min(max(3.0 * sigma, MIN_CARRIED_SIGMA_M), MAX_CARRIED_SIGMA_M)}
+
+
+def _narrower(own: dict[str, Any], predicted: tuple[float, float, float]) -> bool:
+    """The track's prediction is tighter than the telemetry and consistent with it (3σ)."""
+    lat, lon, sigma = predicted
+    own_sigma = float(own.get("prior_sigma_m") or DEFAULT_TELEMETRY_SIGMA_M)
+    carried = max(3.0 * sigma, MIN_CARRIED_SIGMA_M)
+    apart = haversine_m(lat, lon, float(own["lat"]), float(own["lon"]))
+    return carried < own_sigma and apart <= 3.0 * math.hypot(own_sigma, sigma)
+
+
+def _opt(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+class FlightSequence:
+    """The latest frame of one flight, and the next frame's localization as part of it.
+
+    Not thread-safe: one flight's frames run one after another (``LiveFlights.hold``)."""
+
+    def __init__(self, decode: DecodeFn | None, odometry: OdometryConfig | None,
+                 accel_sigma: float) -> None:
+        """``decode`` and ``odometry`` (both set): consecutive frames are registered to each
+        other; otherwise every frame only gets its prior from the track."""
+        self.decode = decode
+        self.odometry = odometry
+        self.accel_sigma = accel_sigma
+        self.previous: SequenceFrame | None = None
+
+    def localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
+                 history: list[Observation], name: str | None = None,
+                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The fix of ``frame`` (with its ``odometry`` record from the frame before it, when
+        the pair registers). ``history``: the flight's stored fixes before it
+        (``trajectory.observations``); ``name``: the file name its bytes decode by (default
+        its frame id). A frame not later than the latest one is localized on its own prior
+        and leaves the sequence as it was."""
+        previous = self.previous
+        if previous is not None and previous.t is not None and frame.t <= previous.t:
+            return self._localize(localize, frame, defaults, history, name, extra)
+        image = self._decode(frame, name)
+        guide = (extrapolated_motion(previous, frame.t) if image is not None
+                 and previous is not None and previous.features is not None
+                 and previous.features.source != "sift" else None)
+        after = guide is not None
+        record, features = (None, None) if after else self._sift(image, previous)
+        guide = guide or record
+        hint, predicted = None, None
+        if previous is not None and guide is not None and "matrix" in guide:
+            hint = predicted_heading(previous, guide)
+            predicted = predicted_homography(previous, guide)
+        if previous is not None and record is not None and "d_east_m" in record:
+            history = [*history, Observation(frame.frame_id, frame.t, "pending",
+                                             odometry=step_of(record))]
+        fix = self._localize(localize, frame, defaults, history, name, extra, hint, predicted)
+        found = fix.pop(FEATURES_KEY, None)
+        if image is not None and found is not None:
+            model = str((fix.get("diagnostics") or {}).get("model", ""))
+            features = FrameFeatures(found, Stretch(0.0, 1.0),
+                                     (int(image.shape[0]), int(image.shape[1])),
+                                     "engine:" + model)
+        if after and previous is not None and image is not None:
+            record = (engine_step(previous, features, self.odometry or DEFAULT_ODOMETRY)
+                      if features is not None else None)
+            if record is None:  # no keypoints on this frame: SIFT registers the pair
+                record, sift = self._sift(image, dataclasses.replace(previous, features=None))
+                features = features or sift
+        if record is not None:
+            fix["odometry"] = record
+        if image is not None:
+            telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
+            self.previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
+                                             t=frame.t, previous=previous)
+        return fix
+
+    def _decode(self, frame: PendingFrame, name: str | None) -> NDArray[Any] | None:
+        """The frame's pixels for the odometry; None when it is off or the frame does not
+        decode."""
+        if self.decode is None or self.odometry is None:
+            return None
+        try:
+            return self.decode(frame.data, name or frame.frame_id)
+        except InvalidImageError:
+            return None
+
+    def _sift(self, image: NDArray[Any] | None, previous: SequenceFrame | None,
+              ) -> tuple[dict[str, Any] | None, FrameFeatures | None]:
+        """(the SIFT odometry record of ``image`` from ``previous``, the frame's SIFT
+        features); Nones without both."""
+        if image is None or previous is None or self.odometry is None:
+            return None, None
+        return odometry_step(previous, image, self.odometry)
+
+    def _localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
+                  history: list[Observation], name: str | None, extra: dict[str, Any] | None,
+                  hint: float | None = None,
+                  predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
+                  ) -> dict[str, Any]:
+        prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
+                                      heading_hint_deg=hint)
+        if prior is not None and predicted is not None:
+            prior = dataclasses.replace(prior, predicted_reference=predicted[0],
+                                        predicted_px=predicted[1])
+        out: dict[str, Any] = {"frame_id": frame.frame_id, "t": frame.t, **(extra or {}),
+                               "prior_source": source}
+        own = frame.prior or {}
+        if own.get("lat") is not None and own.get("lon") is not None:
+            out["telemetry"] = {"lat": own["lat"], "lon": own["lon"],
+                                "sigma_m": own.get("prior_sigma_m")}
+        if prior is None:
+            return {**out, "status": "no_match", "reason": source}
+        out["prior"] = {k: v for k, v in prior.__dict__.items()
+                        if v is not None and not (isinstance(v, float) and math.isnan(v))}
+        try:
+            return localize(frame.data, name or frame.frame_id, prior, out)
+        except InvalidImageError as exc:  # validated at upload; a decoder change could still
+            return {**out, "status": "no_match", "reason": str(exc)}
+
+
+class LiveFlights:
+    """The sequences of the flights whose frames arrive one by one (``POST /localize`` with a
+    ``flight_id``), at most ``capacity`` of them (the least recently used is dropped), each
+    held by one request at a time."""
+
+    def __init__(self, decode: DecodeFn | None, odometry: OdometryConfig | None,
+                 accel_sigma: float, capacity: int = 256) -> None:
+        self._make = lambda: FlightSequence(decode, odometry, accel_sigma)
+        self._capacity = capacity
+        self._lock = threading.Lock()
+        self._flights: OrderedDict[str, tuple[threading.Lock, FlightSequence]] = OrderedDict()
+
+    @contextmanager
+    def hold(self, flight: str) -> Iterator[FlightSequence]:
+        """The flight's sequence, for this caller alone until the block ends."""
+        with self._lock:
+            entry = self._flights.pop(flight, None) or (threading.Lock(), self._make())
+            self._flights[flight] = entry
+            while len(self._flights) > self._capacity:
+                self._flights.popitem(last=False)
+        with entry[0]:
+            yield entry[1]
