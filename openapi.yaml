@@ -704,7 +704,7 @@ components:
             - type: "null"
           pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
           title: "Flight Id"
-          description: "record the fix in this flight"
+          description: "record the fix in this flight; the flight's frames run as a sequence (odometry from the frame before, the track narrowing the search)"
         timestamp:
           anyOf:
             - type: "string"

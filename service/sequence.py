@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from models.odometry import FrameFeatures, OdometryConfig, Stretch
 from service.engine import Prior
-from service.errors import InvalidImageError
+from service.errors import BusyError, InvalidImageError
 from service.odometry import (
     DEFAULT_ODOMETRY,
     FEATURES_KEY,
@@ -141,7 +141,9 @@ class FlightSequence:
         and leaves the sequence as it was."""
         previous = self.previous
         if previous is not None and previous.t is not None and frame.t <= previous.t:
-            return self._localize(localize, frame, defaults, history, name, extra)
+            fix = self._localize(localize, frame, defaults, history, name, extra)
+            fix.pop(FEATURES_KEY, None)
+            return fix
         image = self._decode(frame, name)
         guide = (extrapolated_motion(previous, frame.t) if image is not None
                  and previous is not None and previous.features is not None
@@ -227,19 +229,27 @@ class LiveFlights:
     held by one request at a time."""
 
     def __init__(self, decode: DecodeFn | None, odometry: OdometryConfig | None,
-                 accel_sigma: float, capacity: int = 256) -> None:
+                 accel_sigma: float, capacity: int = 64) -> None:
         self._make = lambda: FlightSequence(decode, odometry, accel_sigma)
         self._capacity = capacity
         self._lock = threading.Lock()
         self._flights: OrderedDict[str, tuple[threading.Lock, FlightSequence]] = OrderedDict()
 
     @contextmanager
-    def hold(self, flight: str) -> Iterator[FlightSequence]:
-        """The flight's sequence, for this caller alone until the block ends."""
+    def hold(self, flight: str, timeout_s: float | None = None) -> Iterator[FlightSequence]:
+        """The flight's sequence, for this caller alone until the block ends; ``BusyError``
+        when the flight's previous frame still holds it after ``timeout_s``."""
         with self._lock:
             entry = self._flights.pop(flight, None) or (threading.Lock(), self._make())
             self._flights[flight] = entry
             while len(self._flights) > self._capacity:
                 self._flights.popitem(last=False)
-        with entry[0]:
-            yield entry[1]
+        lock, sequence = entry
+        if not lock.acquire(timeout=-1 if timeout_s is None else timeout_s):
+            retry = max(math.ceil(timeout_s or 1.0), 1)
+            raise BusyError(f"flight {flight!r}: its previous frame is still being localized "
+                            f"after {timeout_s:g} s; retry in {retry} s", retry)
+        try:
+            yield sequence
+        finally:
+            lock.release()

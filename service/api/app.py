@@ -68,7 +68,7 @@ from service.errors import (
 from service.imageio import decode_image
 from service.sequence import resolve_prior
 from service.settings import Settings
-from service.store import NewFrame, ServiceStore, scoped, unscoped
+from service.store import NewFrame, PendingFrame, ServiceStore, scoped, unscoped
 from service.trajectory import (
     FORMATS,
     LAYERS,
@@ -82,6 +82,8 @@ from service.trajectory import (
 )
 from tiles.errors import TilesError
 
+FLIGHT_HELP = ("record the fix in this flight; the flight's frames run as a sequence "
+               "(odometry from the frame before, the track narrowing the search)")
 PITCH_HELP = ("camera tilt off nadir toward the frame's top edge (deg; 0 = straight down); with "
               "hfov_deg the frame is rectified to a nadir view")
 ROLL_HELP = "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
@@ -267,7 +269,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         hfov_deg: Annotated[float | None, Form(description="horizontal field of view")] = None,
         pitch_deg: Annotated[float | None, Form(description=PITCH_HELP)] = None,
         roll_deg: Annotated[float | None, Form(description=ROLL_HELP)] = None,
-        flight_id: Annotated[str | None, Form(description="record the fix in this flight",
+        flight_id: Annotated[str | None, Form(description=FLIGHT_HELP,
                                               json_schema_extra=FLIGHT_ID_SCHEMA)]
         = None,
         timestamp: Annotated[str | None, Form(description="ISO 8601 or epoch seconds")] = None,
@@ -302,10 +304,15 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
                                      "reference (see GET /references)")
         fid = frame_id or f"{name}-{uuid.uuid4().hex[:8]}"
-        out = ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
-                                                     "flight_id": flight_id})
-        if flight_id is not None:
-            store.put_fix(scoped(flight_id, owner), fid, t, out, owner=owner)
+        if flight_id is None or ctx.live is None:
+            return ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
+                                                          "flight_id": flight_id})
+        stored = scoped(flight_id, owner)
+        with ctx.live.hold(stored, ctx.slot_wait_s) as sequence:  # the flight's frames in turn
+            history = observations(store.recent_fixes(stored, t))
+            out = sequence.localize(ctx.localize_sequenced, PendingFrame(0, fid, t, fields, data),
+                                    {}, history, name=name, extra={"flight_id": flight_id})
+            store.put_fix(stored, fid, t, out, owner=owner)
         return out
 
     # --- flights -------------------------------------------------------------------------

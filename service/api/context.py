@@ -25,7 +25,8 @@ from service.engine import EngineConfig, Prior, Reference, covering, fix_to_dict
 from service.errors import BusyError, NotReadyError
 from service.imageio import decode_image
 from service.jobs import JobRunner
-from service.odometry import FEATURES_KEY
+from service.odometry import DEFAULT_ODOMETRY, FEATURES_KEY
+from service.sequence import LiveFlights
 from service.settings import Settings
 from service.store import ServiceStore
 from service.stream.publisher import Stream
@@ -39,8 +40,11 @@ SLOT_WAIT_BUDGETS = 2.0
 frames ahead of it (the admission queue bounds how many): each frame in flight ends within its
 budget plus one hypothesis (docs/SERVICE.md, "Time budget")."""
 _WAIT_ON: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_wait_on", default=False)
-"""Set by ``localize_queued``: this call (a job frame) waits for a slot without a bound, and
-its fix carries the frame's keypoints for the flight's odometry (``FEATURES_KEY``)."""
+"""Set by ``localize_queued``: this call (a job frame) waits for a slot without a bound."""
+_IN_SEQUENCE: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_in_sequence",
+                                                                   default=False)
+"""Set for a frame of a flight sequence (a job's or a live flight's): its fix carries the
+frame's keypoints for the odometry (``FEATURES_KEY``), which the sequence takes out."""
 
 
 @dataclass
@@ -59,6 +63,7 @@ class ServiceContext:
     _slots: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(1))
     _waiting: int = 0
     _waiting_lock: threading.Lock = field(default_factory=threading.Lock)
+    live: LiveFlights | None = None  # the sequences of flights sent frame by frame
 
     def open(self, extractor: FeatureExtractor | None = None, *, start_jobs: bool = True) -> None:
         """Load the model, open every cache (checked against the model) and the database,
@@ -71,6 +76,7 @@ class ServiceContext:
         self.extractor = query_extractor(s, indexed)
         self.references = open_references(self._stack, s.caches, indexed)
         self.store = self._stack.enter_context(service_store(s))
+        self.live = LiveFlights(self.decode, DEFAULT_ODOMETRY, s.accel_sigma_mps2)
         if not start_jobs:
             return
         stream = Stream(s, self.store) if Stream.wanted(s) else None  # its port, before jobs
@@ -130,9 +136,19 @@ class ServiceContext:
         ``self.localize_bytes``, so an instance override (the metrics) sees job frames too."""
         token = _WAIT_ON.set(True)
         try:
-            return self.localize_bytes(data, name, prior, extra)
+            return self.localize_sequenced(data, name, prior, extra)
         finally:
             _WAIT_ON.reset(token)
+
+    def localize_sequenced(self, data: bytes, name: str, prior: Prior,
+                           extra: dict[str, Any]) -> dict[str, Any]:
+        """``localize_bytes`` for a frame of a flight sequence (``service.sequence``): the
+        fix also carries the frame's keypoints under ``FEATURES_KEY``."""
+        token = _IN_SEQUENCE.set(True)
+        try:
+            return self.localize_bytes(data, name, prior, extra)
+        finally:
+            _IN_SEQUENCE.reset(token)
 
     def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
                   wait_s: float | None) -> dict[str, Any]:
@@ -170,6 +186,6 @@ class ServiceContext:
         out.update(extra)
         if "t" in out:
             out["time"] = iso(float(out["t"]))
-        if _WAIT_ON.get() and fix.frame_features is not None:  # a job frame: for its odometry
+        if _IN_SEQUENCE.get() and fix.frame_features is not None:  # for the flight's odometry
             out[FEATURES_KEY] = fix.frame_features
         return out
