@@ -233,8 +233,8 @@ def test_budget_read_from_the_fix_diagnostics() -> None:
 
 
 def test_tiny_flight_through_the_job_path(reference: RefImage, tmp_path: Path) -> None:
-    """Six frames (one without telemetry), SIFT: tracking and cold both place the frames
-    within a metre, the silent frame gets its prior from the track."""
+    """Six frames (one without telemetry), SIFT: tracking, cold and frame-by-frame (live) all
+    place the frames within a metre, the silent frame gets its prior from the track."""
     p = plan("tiny", legs=(Leg(5.0),), speed=8.0, start=(-20.0, 10.0), course=60.0, seed=11)
     flight = fb.prepare(p, reference, tmp_path / "work", None)
     silent = [f.index for f in flight.frames if f.telemetry is None]
@@ -242,9 +242,11 @@ def test_tiny_flight_through_the_job_path(reference: RefImage, tmp_path: Path) -
     rows = fb.run_flight("sift", load_extractor("sift"), flight, tmp_path / "work", tmp_path)
     tracking = [r for r in rows if r.mode == "tracking"]
     cold = [r for r in rows if r.mode == "cold"]
-    assert len(tracking) == len(cold) == 6
+    live = [r for r in rows if r.mode == "live"]
+    assert len(tracking) == len(cold) == len(live) == 6
     assert tracking[silent[0]].prior_source == "motion_model"
-    for run in (tracking, cold):
+    assert {r.prior_source for r in live[1:]} <= {"track", "telemetry"}
+    for run in (tracking, cold, live):
         assert all(r.status in fb.PLACED for r in run), [r.status for r in run]
         assert max(r.fix_error_m or 99.0 for r in run) < 1.0
         assert max(r.track_error_m or 99.0 for r in run) < 1.0

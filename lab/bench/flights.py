@@ -63,8 +63,9 @@ from lab.bench.flightsim import (
 )
 from models.registry import DEFAULT_MODEL
 from service.engine import Prior
+from service.sequence import PRIOR_FIELDS
 from service.settings import Settings
-from service.store import NewFrame
+from service.store import NewFrame, PendingFrame
 from service.trajectory import Track, flight_track
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import haversine_m, lonlat_to_map, map_to_lonlat, parse_crs
@@ -324,6 +325,27 @@ def run_cold(ctx: ServiceContext, plan: FlightPlan, frames: Sequence[SimFrame],
     return fixes, ms
 
 
+def run_live(ctx: ServiceContext, plan: FlightPlan, frames: Sequence[SimFrame],
+             blobs: Sequence[bytes], local_crs: str,
+             ) -> tuple[list[dict[str, Any]], dict[str, float]]:
+    """The frames sent one by one as ``POST /localize`` with a ``flight_id`` runs them
+    (``ServiceContext.localize_in_flight``), each with the cold run's prior: the fixes and ms
+    per frame."""
+    rng = np.random.default_rng(plan.seed + 1000)
+    fixes, ms = [], {}
+    for k, (f, b) in enumerate(zip(frames, blobs, strict=True)):
+        name = frame_id(plan, f)
+        prior = cold_prior(plan, frames, k, rng, local_crs)
+        fields = {k: v for k, v in prior.__dict__.items() if k in PRIOR_FIELDS}
+        fields["prior_sigma_m"] = prior.sigma_m
+        t = time.perf_counter()
+        fixes.append(ctx.localize_in_flight(f"live-{plan.name}",
+                                            PendingFrame(0, name, T0 + f.t_s, fields, b), name,
+                                            {}))
+        ms[name] = (time.perf_counter() - t) * 1000
+    return fixes, ms
+
+
 # ---------------------------------------------------------------------------------------------
 # scoring
 
@@ -440,6 +462,10 @@ def run_flight(method: str, extractor: FeatureExtractor, flight: PreparedFlight,
                              flight.ref.local_crs)
         track = flight_track(fixes, settings.accel_sigma_mps2)
         rows += score(method, flight.plan, "cold", flight.frames, fixes, track, ms, flight.gap)
+        fixes, ms = run_live(ctx, flight.plan, flight.frames, flight.blobs,
+                             flight.ref.local_crs)
+        track = flight_track(fixes, settings.accel_sigma_mps2)
+        rows += score(method, flight.plan, "live", flight.frames, fixes, track, ms, flight.gap)
     finally:
         ctx.close()
     return rows

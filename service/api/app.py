@@ -304,16 +304,12 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
             raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
                                      "reference (see GET /references)")
         fid = frame_id or f"{name}-{uuid.uuid4().hex[:8]}"
-        if flight_id is None or ctx.live is None:
+        if flight_id is None:
             return ctx.localize_bytes(data, name, prior, {"frame_id": fid, "t": t,
                                                           "flight_id": flight_id})
-        stored = scoped(flight_id, owner)
-        with ctx.live.hold(stored, ctx.slot_wait_s) as sequence:  # the flight's frames in turn
-            history = observations(store.recent_fixes(stored, t))
-            out = sequence.localize(ctx.localize_sequenced, PendingFrame(0, fid, t, fields, data),
-                                    {}, history, name=name, extra={"flight_id": flight_id})
-            store.put_fix(stored, fid, t, out, owner=owner)
-        return out
+        frame_in = PendingFrame(0, fid, t, fields, data)
+        return ctx.localize_in_flight(scoped(flight_id, owner), frame_in, name,
+                                      {"flight_id": flight_id}, owner)
 
     # --- flights -------------------------------------------------------------------------
 

@@ -28,9 +28,9 @@ from service.jobs import JobRunner
 from service.odometry import DEFAULT_ODOMETRY, FEATURES_KEY
 from service.sequence import LiveFlights
 from service.settings import Settings
-from service.store import ServiceStore
+from service.store import PendingFrame, ServiceStore
 from service.stream.publisher import Stream
-from service.trajectory import iso
+from service.trajectory import iso, observations
 from tiles.extract import FeatureExtractor
 
 log = logging.getLogger(__name__)
@@ -149,6 +149,21 @@ class ServiceContext:
             return self.localize_bytes(data, name, prior, extra)
         finally:
             _IN_SEQUENCE.reset(token)
+
+    def localize_in_flight(self, flight: str, frame: PendingFrame, name: str,
+                           extra: dict[str, Any], owner: str | None = None) -> dict[str, Any]:
+        """One frame sent on its own as the next of its live flight's sequence (``flight``:
+        the stored flight id; ``frame.prior``: the request's prior fields), its fix stored
+        while the flight is held so that the next frame's track includes it."""
+        _, store = self.require_ready()
+        if self.live is None:
+            raise NotReadyError("the service context is not open")
+        with self.live.hold(flight, self.slot_wait_s) as sequence:
+            history = observations(store.recent_fixes(flight, frame.t))
+            out = sequence.localize(self.localize_sequenced, frame, {}, history, name=name,
+                                    extra=extra)
+            store.put_fix(flight, frame.frame_id, frame.t, out, owner=owner)
+        return out
 
     def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
                   wait_s: float | None) -> dict[str, Any]:
