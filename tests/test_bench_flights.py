@@ -12,11 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
-from affine import Affine
 
 from lab.bench import flights as fb
 from lab.bench.flightsim import (
-    Camera,
     FlightPlan,
     Leg,
     RefImage,
@@ -27,27 +25,19 @@ from lab.bench.flightsim import (
     frame_to_reference,
     hole_px,
     in_hole,
-    load_reference,
     render,
     sample_path,
     write_with_hole,
 )
-from lab.bench.synthetic import texture
-from tests.conftest_tiles import real_file, write_geotiff
+from tests.conftest_flights import CAMERA, synthetic_reference
+from tests.conftest_tiles import real_file
 from tiles.extract import load_extractor
 from tiles.geodesy import haversine_m, lonlat_to_map, map_to_lonlat, parse_crs
-
-CAMERA = Camera(size_px=(320, 256), hfov_deg=50.0, altitude_m=100.0)
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> RefImage:
-    """A textured RGB GeoTIFF, UTM 33N at 0.5 m/px, 450 × 350 m (values ≥ 1, ≤ 230)."""
-    tif = tmp_path_factory.mktemp("ref") / "synthetic.tif"
-    data = (texture(700, 900, 3, "uint8", seed=3, floor=1).astype(np.float32) * 0.9)
-    write_geotiff(tif, data.astype(np.uint8), crs="EPSG:32633",
-                  transform=Affine(0.5, 0, 600_000.0, 0, -0.5, 5_340_000.0))
-    return load_reference("synthetic", tif)
+    return synthetic_reference(tmp_path_factory.mktemp("ref"))
 
 
 def plan(name: str = "t", legs: tuple[Leg, ...] = (Leg(4.0),), speed: float = 10.0,
@@ -218,7 +208,10 @@ def test_summary_of_rows() -> None:
                                ms_mean=2.5 * (s.ms_mean or 0.0))
     goals = fb.goals_markdown([s, cold]).splitlines()
     assert len(goals) == 3  # one line per (method, flight)
-    assert goals[2].startswith("| sift | f | 7.0 m (≤ 10 in gap) ✓ | ✗ | 2.50× ✓ | ✗ |")
+    assert goals[2].startswith("| sift | f | 7.0 m (≤ 10 in gap) ✓ | ✗ | 2.50× ✓ | — | ✗ |")
+    live = dataclasses.replace(s, mode="live", ms_mean=1.25 * (s.ms_mean or 0.0))
+    goals = fb.goals_markdown([s, cold, live]).splitlines()
+    assert goals[2].startswith("| sift | f | 7.0 m (≤ 10 in gap) ✓ | ✗ | 2.50× ✓ | 2.00× |")
 
 
 def test_budget_read_from_the_fix_diagnostics() -> None:

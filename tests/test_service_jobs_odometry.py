@@ -66,8 +66,10 @@ def _frame(ground: np.ndarray, e: float, n: float, heading_deg: float) -> bytes:
 
 
 def _engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
-            seen: list[Prior]) -> Any:
-    """Stand-in for the engine: the truth ±0.5 m as an ok fix, no_match inside the gap."""
+            seen: list[Prior], ground_shape: tuple[int, int] | None = None) -> Any:
+    """Stand-in for the engine: the truth ±0.5 m as an ok fix, no_match inside the gap. With
+    ``ground_shape`` it also hands back what the real one does for a job frame: the frame's
+    keypoints (SIFT here) and its homography onto the ground's pixels."""
     rng = np.random.default_rng(0)
 
     def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
@@ -76,8 +78,14 @@ def _engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
             return {**extra, "status": "no_match", "reason": "stand-in gap"}
         e, n, heading = truth[name]
         lat, lon = _latlon(e + rng.normal(0, 0.5), n + rng.normal(0, 0.5))
-        return {**extra, "status": "ok", "lat": lat, "lon": lon, "heading_deg": heading,
-                "frame_gsd_m": GSD_M, "covariance_m": [[0.25, 0.0], [0.0, 0.25]]}
+        fix = {**extra, "status": "ok", "lat": lat, "lon": lon, "heading_deg": heading,
+               "frame_gsd_m": GSD_M, "covariance_m": [[0.25, 0.0], [0.0, 0.25]]}
+        if ground_shape is None:
+            return fix
+        image = _decode(data, name)
+        return {**fix, "reference": "ground", "diagnostics": {"model": "stand-in"},
+                "homography_px": _to_ground(ground_shape, e, n, heading).tolist(),
+                FEATURES_KEY: frame_features(image, stretch_of(image)).features}
     return localize
 
 
@@ -153,28 +161,6 @@ def test_the_track_narrows_the_search_and_fills_missing_telemetry(tmp_path: Path
     assert all(p.sigma_m is not None and p.sigma_m < 20.0 for p in seen[1:])
 
 
-def _keypoint_engine(truth: dict[str, tuple[float, float, float]], gap: set[str],
-                     seen: list[Prior], ground_shape: tuple[int, int]) -> Any:
-    """Stand-in for the engine that also hands back what the real one does for a job frame:
-    the frame's keypoints (SIFT here) and its homography onto the ground's pixels."""
-    rng = np.random.default_rng(0)
-
-    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
-        seen.append(prior)
-        if name in gap:
-            return {**extra, "status": "no_match", "reason": "stand-in gap"}
-        e, n, heading = truth[name]
-        lat, lon = _latlon(e + rng.normal(0, 0.5), n + rng.normal(0, 0.5))
-        image = _decode(data, name)
-        keypoints = frame_features(image, stretch_of(image)).features
-        return {**extra, "status": "ok", "lat": lat, "lon": lon, "heading_deg": heading,
-                "frame_gsd_m": GSD_M, "covariance_m": [[0.25, 0.0], [0.0, 0.25]],
-                "reference": "ground", "diagnostics": {"model": "stand-in"},
-                "homography_px": _to_ground(ground_shape, e, n, heading).tolist(),
-                FEATURES_KEY: keypoints}
-    return localize
-
-
 def _to_ground(shape: tuple[int, int], e: float, n: float, heading_deg: float) -> np.ndarray:
     """Frame px → ground px of ``_frame``'s view."""
     h, w = shape
@@ -197,7 +183,7 @@ def _run_keypoints(tmp_path: Path, ground: np.ndarray, n: int, gap: set[str],
     seen: list[Prior] = []
     with Store(tmp_path / "s.sqlite") as store:
         store.create_job("j", "fl", frames, {})
-        engine = _keypoint_engine(truth, gap, seen, ground.shape[:2])
+        engine = _engine(truth, gap, seen, ground.shape[:2])
         JobRunner(store, engine, decode=_decode).run_job("j")
         return store.fixes("fl"), seen, path
 

@@ -11,29 +11,20 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from affine import Affine
 
 from lab.bench import flights as fb
-from lab.bench.flightsim import Camera, FlightPlan, Leg, RefImage, load_reference
-from lab.bench.synthetic import texture
+from lab.bench.flightsim import FlightPlan, Leg, RefImage
 from service.api.app import create_app
 from service.api.live import LiveServer
 from service.settings import Settings
 from service.trajectory import flight_track
-from tests.conftest_tiles import write_geotiff
+from tests.conftest_flights import CAMERA, synthetic_reference
 from tiles.extract import load_extractor
-
-CAMERA = Camera(size_px=(320, 256), hfov_deg=50.0, altitude_m=100.0)
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> RefImage:
-    """A textured RGB GeoTIFF, UTM 33N at 0.5 m/px, 450 × 350 m."""
-    tif = tmp_path_factory.mktemp("ref") / "synthetic.tif"
-    data = (texture(700, 900, 3, "uint8", seed=3, floor=1).astype(np.float32) * 0.9)
-    write_geotiff(tif, data.astype(np.uint8), crs="EPSG:32633",
-                  transform=Affine(0.5, 0, 600_000.0, 0, -0.5, 5_340_000.0))
-    return load_reference("synthetic", tif)
+    return synthetic_reference(tmp_path_factory.mktemp("ref"))
 
 
 def _form(prior: Any, name: str, t: float, flight: str) -> dict[str, str]:

@@ -529,12 +529,14 @@ def markdown(summary: Sequence[RunSummary]) -> str:
 
 
 def goals_markdown(summary: Sequence[RunSummary]) -> str:
-    """The issue's goals per (method, flight), from the tracking run (speed: cold / tracking):
+    """The issue's goals per (method, flight), from the tracking run (speed: cold / tracking,
+    and cold / live):
     smoothed max ≤ 3 m (≤ 10 m inside a gap), NEES in its band, ≥ 2× faster, no frame over
     its budget."""
     runs = {(s.method, s.flight, s.mode): s for s in summary}
     lines = ["| method | flight | smoothed max (goal) | NEES in band | speed-up cold/tracking, "
-             "mean ms per frame (goal 2×) | no frame over budget |", "|---|---|---|---|---|---|"]
+             "mean ms per frame (goal 2×) | cold/live | no frame over budget |",
+             "|---|---|---|---|---|---|---|"]
     for (method, flight, mode), s in runs.items():
         if mode != "tracking":
             continue
@@ -546,12 +548,16 @@ def goals_markdown(summary: Sequence[RunSummary]) -> str:
                    and band[0] <= s.nees_mean <= band[1])
         speedup = (None if cold is None or not cold.ms_mean or not s.ms_mean
                    else cold.ms_mean / s.ms_mean)  # a flight's time per frame
+        live = runs.get((method, flight, "live"))
+        live_x = (None if cold is None or live is None or not cold.ms_mean or not live.ms_mean
+                  else cold.ms_mean / live.ms_mean)
         budget = "n/a" if s.over_budget is None else _mark(s.over_budget == 0)
         lines.append(
             f"| {method} | {flight} | {_num(None if err is None else err.max)} m "
             f"(≤ {goal:g}{' in gap' if gap else ''}) {_mark(err is not None and err.max <= goal)}"
             f" | {_mark(nees_ok)} | {_num(speedup, '.2f')}× "
-            f"{_mark(speedup is not None and speedup >= GOAL_SPEEDUP)} | {budget} |")
+            f"{_mark(speedup is not None and speedup >= GOAL_SPEEDUP)} | "
+            f"{'—' if live_x is None else f'{live_x:.2f}×'} | {budget} |")
     return "\n".join(lines)
 
 

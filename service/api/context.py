@@ -9,6 +9,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,6 +46,16 @@ _IN_SEQUENCE: contextvars.ContextVar[bool] = contextvars.ContextVar("irfix_in_se
                                                                    default=False)
 """Set for a frame of a flight sequence (a job's or a live flight's): its fix carries the
 frame's keypoints for the odometry (``FEATURES_KEY``), which the sequence takes out."""
+
+
+@contextlib.contextmanager
+def _set(flag: contextvars.ContextVar[bool]) -> Iterator[None]:
+    """``flag`` is True within the block (for this thread or task)."""
+    token = flag.set(True)
+    try:
+        yield
+    finally:
+        flag.reset(token)
 
 
 @dataclass
@@ -134,21 +145,15 @@ class ServiceContext:
         """``localize_bytes`` for the background job runner, waiting for a slot as long as it
         takes (a queued flight has no client waiting on the socket). It goes through
         ``self.localize_bytes``, so an instance override (the metrics) sees job frames too."""
-        token = _WAIT_ON.set(True)
-        try:
+        with _set(_WAIT_ON):
             return self.localize_sequenced(data, name, prior, extra)
-        finally:
-            _WAIT_ON.reset(token)
 
     def localize_sequenced(self, data: bytes, name: str, prior: Prior,
                            extra: dict[str, Any]) -> dict[str, Any]:
         """``localize_bytes`` for a frame of a flight sequence (``service.sequence``): the
         fix also carries the frame's keypoints under ``FEATURES_KEY``."""
-        token = _IN_SEQUENCE.set(True)
-        try:
+        with _set(_IN_SEQUENCE):
             return self.localize_bytes(data, name, prior, extra)
-        finally:
-            _IN_SEQUENCE.reset(token)
 
     def localize_in_flight(self, flight: str, frame: PendingFrame, name: str,
                            extra: dict[str, Any], owner: str | None = None) -> dict[str, Any]:
