@@ -1,22 +1,28 @@
-"""Night-thermal localization through the engine: sparse SIFT, sparse LLFE and the dense stage.
+"""Thermal localization through the engine: sparse SIFT, sparse LLFE and the dense stage.
 
-    irfix-lab bench dense [--data ../shared/data] [--offsets 25 50 100] [--out DIR]
+    irfix-lab bench dense [--scene stgl|landsat8] [--data ../shared/data] [--offsets …] [--out DIR]
 
-Flights are cut from the real STGL FLIR Boson night-thermal map (``GT.json``: thermal ==
-satellite[512:1024, 512:1024], ±8 px) and localized in the Bing satellite image, written as a
-GeoTIFF (UTM 40N, 1 m/px) and indexed like any reference. Each of ``PATHS`` is 8 frames along a
-line with its own heading; every frame gets its own heading error (uniform ±10°), scale error
-(the altitude off by up to ±10 %), tilt (up to 20° about a random axis) and sensor noise. The
-prior is off by the given offset in a random direction with ``prior_sigma_m`` = the offset.
+Scenes (``SCENES``):
+- ``stgl``: flights cut from the real STGL FLIR Boson night-thermal map (``GT.json``: thermal ==
+  satellite[512:1024, 512:1024], ±8 px), localized in the Bing satellite image, written as a
+  GeoTIFF (UTM 40N, 1 m/px) and indexed like any reference. Tilts up to 20°.
+- ``landsat8``: frames cut from Landsat-8 TIRS B10 (thermal infrared, 100 m resampled to 30 m),
+  localized in the B4/B3/B2 composite of the same scene (one pixel grid, EPSG:32616, 30 m).
+  Nadir; 128–160 px frames (3.8–4.8 km).
+
+Each path is 8 frames along a line with its own heading; every frame gets its own heading error
+(uniform ±10°), scale error (the altitude off by up to ±10 %), tilt (about a random axis) and
+sensor noise. The prior is off by the given offset in a random direction with
+``prior_sigma_m`` = the offset.
 
 Negatives: the same frames and priors against a reference where the frame is nowhere: the
-satellite image transposed (the same ground statistics, mirrored, so no rotation of the frame
-matches it; the searched windows are "elsewhere"). A wrong ``ok`` is ``status: ok`` more than
-20 m from the truth; any ``ok`` or placement on a negative is wrong.
+reference image transposed (the same ground statistics, mirrored, so no rotation of the frame
+matches it; the searched windows are "elsewhere"). A wrong ``ok`` is ``status: ok`` farther
+than the scene's ``wrong_ok_m`` from the truth; any ``ok`` or placement on a negative is wrong.
 
-Per method and prior offset: share of frames within 10 m and 20 m of the truth (any placed
-status), median error, wrong-``ok`` rate on positives and negatives, NEES of the placed fixes
-(mean of eᵀΣ⁻¹e; 2 when σ is honest), p50 latency.
+Per method and prior offset: share of frames within the scene's two distances of the truth
+(any placed status), median error, wrong-``ok`` rate on positives and negatives, NEES of the
+placed fixes (mean of eᵀΣ⁻¹e; 2 when σ is honest), p50 latency.
 """
 
 from __future__ import annotations
@@ -52,21 +58,64 @@ from tiles.index import IndexSettings, build_index
 
 log = logging.getLogger(__name__)
 
-CRS = "EPSG:32640"
-WEST, NORTH = 300_000.0, 2_700_000.0
-THERMAL_OFFSET = 512  # thermal px + 512 = satellite px (GT.json)
 HFOV_DEG = 50.0
-# (name, heading of the frames' top edge, frame w×h, first centre and step in thermal px)
-PATHS: tuple[tuple[str, float, tuple[int, int], tuple[float, float], tuple[float, float]], ...] = (
-    ("north", 0.0, (384, 288), (215.0, 170.0), (12.0, 24.0)),
-    ("east", 90.0, (320, 256), (160.0, 190.0), (28.0, 20.0)),
-    ("south-west", 225.0, (256, 256), (205.0, 305.0), (14.0, -14.0)),
-    ("north-west", 320.0, (256, 256), (305.0, 305.0), (-14.0, -13.0)),
-)
 FRAMES_PER_PATH = 8
-WRONG_OK_M = 20.0
-GT_SHIFT_PX = (6.0, 1.0)  # the data README: best gradient alignment is this far from GT.json
 ATTITUDE_ERROR_DEG = 2.0  # the pitch and roll the prior gives are off by up to this
+Path_ = tuple[str, float, tuple[int, int], tuple[float, float], tuple[float, float]]
+"""(name, heading of the frames' top edge, frame w×h, first centre and step in thermal px)."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A thermal image and the RGB reference it lies in, with the reference's georeference.
+
+    Attributes:
+        offset_px: thermal px + this = reference px (both on one pixel grid otherwise).
+        near_m: the two distances a placement is counted within.
+        wrong_ok_m: an ``ok`` farther than this from the truth is wrong.
+        gt_shift_px: where the data's README puts the best alignment relative to its ground
+            truth (east, south px), or None.
+        offsets_m: the default prior offsets.
+        max_search_radius_m: the engine's cap on the searched radius (``EngineConfig``,
+            ``IRFIX_MAX_SEARCH_RADIUS_M``): kilometre-wide satellite frames need more than
+            the default.
+    """
+
+    name: str
+    crs: str
+    west: float
+    north: float
+    gsd_m: float
+    offset_px: float
+    paths: tuple[Path_, ...]
+    max_tilt_deg: float
+    near_m: tuple[float, float]
+    wrong_ok_m: float
+    gt_shift_px: tuple[float, float] | None
+    offsets_m: tuple[float, ...]
+    max_search_radius_m: float = EngineConfig().max_search_radius_m
+
+
+STGL = Scene(  # thermal == satellite[512:1024, 512:1024] (GT.json, ±8 px); synthetic UTM 40N
+    "stgl", "EPSG:32640", 300_000.0, 2_700_000.0, 1.0, 512.0, (
+        ("north", 0.0, (384, 288), (215.0, 170.0), (12.0, 24.0)),
+        ("east", 90.0, (320, 256), (160.0, 190.0), (28.0, 20.0)),
+        ("south-west", 225.0, (256, 256), (205.0, 305.0), (14.0, -14.0)),
+        ("north-west", 320.0, (256, 256), (305.0, 305.0), (-14.0, -13.0)),
+    ), 20.0, (10.0, 20.0), 20.0, (6.0, 1.0), (25.0, 50.0, 100.0))
+# B10 and B4/B3/B2 on one grid (identity, the data's README), the GeoTIFFs' own georeference.
+# Whole-scene phase correlation of the gradient magnitudes (σ 2 px) puts B10's structure at
+# (-4.81, +10.94) px from B4's (response 0.62; B11 at (-2.7, +6.1), B2 at (0.3, -1.4), 0.90):
+# the thermal band is misregistered by ~350 m in this clip, reported as the GT shift.
+LANDSAT8_SHIFT_PX = (-4.81, 10.94)
+LANDSAT8 = Scene(
+    "landsat8", "EPSG:32616", 452_475.0, 3_408_645.0, 30.0, 0.0, (
+        ("north", 0.0, (160, 128), (140.0, 150.0), (0.0, 6.0)),
+        ("east", 90.0, (160, 128), (150.0, 470.0), (6.0, 0.0)),
+        ("south-west", 225.0, (128, 128), (500.0, 150.0), (-4.0, 4.0)),
+        ("north-west", 320.0, (128, 128), (480.0, 480.0), (-4.0, -4.0)),
+    ), 0.0, (30.0, 60.0), 60.0, LANDSAT8_SHIFT_PX, (300.0, 600.0, 1200.0), 12_000.0)
+SCENES = {s.name: s for s in (STGL, LANDSAT8)}
 
 
 @dataclass(frozen=True)
@@ -96,13 +145,33 @@ class Row:
     reason: str
 
 
-def stgl_images(data: Path) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+def scene_images(scene: Scene, data: Path) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """(the RGB reference, the thermal image), 8-bit."""
+    if scene.name == "landsat8":
+        return landsat8_images(data)
     base = data / "cross_modal" / "stgl_boson"
     sat = cv2.imread(str(base / "satellite_1536.png"))
     thermal = cv2.imread(str(base / "thermal_512.png"), cv2.IMREAD_GRAYSCALE)
     if sat is None or thermal is None:
         raise FileNotFoundError(f"STGL pair not found under {base}")
     return np.asarray(cv2.cvtColor(sat, cv2.COLOR_BGR2RGB), np.uint8), np.asarray(thermal)
+
+
+def landsat8_images(data: Path) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """B4/B3/B2 and B10, each stretched between its 1st and 99th percentile."""
+    import rasterio
+
+    base = data / "cross_modal" / "landsat8_tir"
+    bands = []
+    for b in ("B4", "B3", "B2", "B10"):
+        path = base / f"l8_{b}.tif"
+        if not path.is_file():
+            raise FileNotFoundError(f"Landsat-8 band not found: {path}")
+        with rasterio.open(path) as ds:
+            x = ds.read(1).astype(np.float32)
+        lo, hi = np.percentile(x, (1, 99))
+        bands.append(np.clip((x - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8))
+    return np.dstack(bands[:3]), bands[3]
 
 
 def frame_warp(centre: tuple[float, float], size: tuple[int, int], heading_deg: float,
@@ -137,39 +206,43 @@ def attitude(tilt_deg: float, axis_deg: float) -> tuple[float, float]:
     return math.degrees(math.atan2(d[1], d[2])), -math.degrees(math.asin(float(d[0])))
 
 
-def cut_flights(thermal: NDArray[np.uint8], seed: int = 0) -> list[Frame]:
-    """The frames of ``PATHS`` with their truth (see the module docstring)."""
+def cut_flights(scene: Scene, thermal: NDArray[np.uint8], seed: int = 0) -> list[Frame]:
+    """The frames of the scene's paths with their truth (see the module docstring)."""
     rng = np.random.default_rng(seed)
     out = []
-    for name, heading, size, start, step in PATHS:
+    for name, heading, size, start, step in scene.paths:
         for i in range(FRAMES_PER_PATH):
             centre = (start[0] + i * step[0], start[1] + i * step[1])
             gsd = float(rng.uniform(0.9, 1.1))
-            tilt, axis = float(rng.uniform(0, 20)), float(rng.uniform(0, 360))
+            tilt = float(rng.uniform(0, scene.max_tilt_deg))
+            axis = float(rng.uniform(0, 360))
             m = frame_warp(centre, size, heading, gsd, tilt, axis)
             img = cv2.warpPerspective(thermal, m, size, flags=cv2.WARP_INVERSE_MAP |
                                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             noisy = img.astype(np.float32) + rng.normal(0, 2.0, img.shape)
             image = np.clip(cv2.GaussianBlur(noisy, (0, 0), 0.7), 0, 255).astype(np.uint8)
-            out.append(Frame(name, i, image, (centre[0] + THERMAL_OFFSET,
-                                              centre[1] + THERMAL_OFFSET), heading, gsd,
-                             *attitude(tilt, axis)))
+            out.append(Frame(name, i, image, (centre[0] + scene.offset_px,
+                                              centre[1] + scene.offset_px), heading,
+                             gsd * scene.gsd_m, *attitude(tilt, axis)))
     return out
 
 
-def to_lonlat(col: float, row: float) -> tuple[float, float]:
-    lon, lat = map_to_lonlat(parse_crs(CRS), WEST + col, NORTH - row)
+def to_lonlat(scene: Scene, col: float, row: float) -> tuple[float, float]:
+    """(lon, lat) of a reference pixel position."""
+    lon, lat = map_to_lonlat(parse_crs(scene.crs), scene.west + col * scene.gsd_m,
+                             scene.north - row * scene.gsd_m)
     return float(lon), float(lat)
 
 
-def prior_for(frame: Frame, offset_m: float, rng: np.random.Generator,
+def prior_for(scene: Scene, frame: Frame, offset_m: float, rng: np.random.Generator,
               with_attitude: bool = True) -> Prior:
     """The prior of a frame: heading and altitude with their errors, the camera's pitch and
     roll within ±``ATTITUDE_ERROR_DEG`` (unless not ``with_attitude``), position off by
     ``offset_m`` in a random direction."""
     a = rng.uniform(0, 2 * math.pi)
-    lon, lat = to_lonlat(frame.centre_px[0] + offset_m * math.cos(a),
-                         frame.centre_px[1] + offset_m * math.sin(a))
+    offset_px = offset_m / scene.gsd_m
+    lon, lat = to_lonlat(scene, frame.centre_px[0] + offset_px * math.cos(a),
+                         frame.centre_px[1] + offset_px * math.sin(a))
     scale_error = float(rng.uniform(0.9, 1.1))
     width = frame.image.shape[1]
     altitude = frame.gsd_m * scale_error * width / (2 * math.tan(math.radians(HFOV_DEG) / 2))
@@ -181,12 +254,12 @@ def prior_for(frame: Frame, offset_m: float, rng: np.random.Generator,
                  roll_deg=roll if with_attitude else None)
 
 
-def error_and_nees(fix: Fix, frame: Frame,
+def error_and_nees(scene: Scene, fix: Fix, frame: Frame,
                    ) -> tuple[float | None, tuple[float, float] | None, float | None]:
     """Error to the truth (m), its east/north parts, NEES (None where not placed)."""
     if fix.lat is None or fix.lon is None:
         return None, None, None
-    lon, lat = to_lonlat(*frame.centre_px)
+    lon, lat = to_lonlat(scene, *frame.centre_px)
     err = haversine_m(lat, lon, fix.lat, fix.lon)
     k = math.pi / 180 * 6_371_008.8
     e = np.array([(fix.lon - lon) * k * math.cos(math.radians(lat)), (fix.lat - lat) * k])
@@ -196,18 +269,19 @@ def error_and_nees(fix: Fix, frame: Frame,
     return err, en, float(e @ np.linalg.solve(np.array(fix.covariance_m), e))
 
 
-def index_reference(tmp: Path, name: str, satellite: NDArray[np.uint8],
+def index_reference(scene: Scene, tmp: Path, name: str, satellite: NDArray[np.uint8],
                     extractor: FeatureExtractor) -> Path:
     import rasterio
 
-    tif = tmp / f"{name}.tif"
+    tif = tmp / f"{scene.name}-{name}.tif"
+    g = scene.gsd_m
     if not tif.exists():
         with rasterio.open(tif, "w", driver="GTiff", width=satellite.shape[1],
-                           height=satellite.shape[0], count=3, dtype="uint8", crs=CRS,
-                           transform=Affine(1.0, 0, WEST, 0, -1.0, NORTH), tiled=True,
+                           height=satellite.shape[0], count=3, dtype="uint8", crs=scene.crs,
+                           transform=Affine(g, 0, scene.west, 0, -g, scene.north), tiled=True,
                            blockxsize=256, blockysize=256) as dst:
             dst.write(np.moveaxis(satellite, -1, 0))
-    cache = tmp / f"cache-{name}-{extractor.name}"
+    cache = tmp / f"cache-{scene.name}-{name}-{extractor.name}"
     build_index(tif, cache, extractor, IndexSettings(tile_px=512, overlap_px=64))
     return cache
 
@@ -220,10 +294,10 @@ METHODS: dict[str, tuple[str, str, bool]] = {  # name → (extractor, dense mode
 }
 
 
-def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
+def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
         seed: int = 0) -> list[Row]:
-    satellite, thermal = stgl_images(data)
-    frames = cut_flights(thermal, seed)
+    satellite, thermal = scene_images(scene, data)
+    frames = cut_flights(scene, thermal, seed)
     rows: list[Row] = []
     extractors: dict[str, FeatureExtractor] = {}
     for method in methods:
@@ -231,21 +305,28 @@ def run(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
         if ext_name not in extractors:
             extractors[ext_name] = load_extractor(ext_name, threads=0)
         extractor = extractors[ext_name]
-        caches = [index_reference(tmp, "stgl", satellite, extractor),
-                  index_reference(tmp, "elsewhere", np.ascontiguousarray(
-                      satellite.transpose(1, 0, 2)), extractor)]
-        config = dataclasses.replace(EngineConfig(), dense=dense)  # type: ignore[arg-type]
+        caches = reference_caches(scene, tmp, satellite, extractor)
+        config = dataclasses.replace(EngineConfig(), dense=dense,  # type: ignore[arg-type]
+                                     max_search_radius_m=scene.max_search_radius_m)
         with contextlib.ExitStack() as stack:
             true_ref, elsewhere = open_references(stack, caches, extractor)
             for offset in offsets:
                 rng = np.random.default_rng(seed + int(offset))
                 for frame in frames:
-                    prior = prior_for(frame, offset, rng, with_attitude)
+                    prior = prior_for(scene, frame, offset, rng, with_attitude)
                     for negative, ref in ((False, true_ref), (True, elsewhere)):
-                        rows.append(_one(method, frame, prior, [ref], extractor, config,
-                                         offset, negative))
+                        rows.append(_one(scene, method, frame, prior, [ref], extractor,
+                                         config, offset, negative))
                 log.info("%s, prior %g m: done", method, offset)
     return rows
+
+
+def reference_caches(scene: Scene, tmp: Path, satellite: NDArray[np.uint8],
+                     extractor: FeatureExtractor) -> list[Path]:
+    """The indexed reference and its negative: the same image transposed (elsewhere)."""
+    return [index_reference(scene, tmp, "true", satellite, extractor),
+            index_reference(scene, tmp, "elsewhere", np.ascontiguousarray(
+                satellite.transpose(1, 0, 2)), extractor)]
 
 
 FLIGHT_METHODS = ("flight: dense-cfog",)
@@ -270,37 +351,37 @@ class _FlightEngine:
         return {**fix_to_dict(fix), **extra}
 
 
-def run_flights(data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
-                seed: int = 0) -> list[Row]:
+def run_flights(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[str],
+                tmp: Path, seed: int = 0) -> list[Row]:
     """Each path as one batch job through ``service.jobs.JobRunner`` (the service's path:
     frame-to-frame odometry, the track narrowing each frame's search), every frame with its
     own prior as telemetry; negatives against the elsewhere reference."""
-    satellite, thermal = stgl_images(data)
-    frames = cut_flights(thermal, seed)
+    satellite, thermal = scene_images(scene, data)
+    frames = cut_flights(scene, thermal, seed)
     extractor = load_extractor("llfe-fast-fr", threads=0)
-    caches = [index_reference(tmp, "stgl", satellite, extractor),
-              index_reference(tmp, "elsewhere", np.ascontiguousarray(
-                  satellite.transpose(1, 0, 2)), extractor)]
+    caches = reference_caches(scene, tmp, satellite, extractor)
     rows: list[Row] = []
     with contextlib.ExitStack() as stack:
         refs = open_references(stack, caches, extractor)
         for method in methods:
-            config = dataclasses.replace(EngineConfig(), dense="only")
+            config = dataclasses.replace(EngineConfig(), dense="only",
+                                         max_search_radius_m=scene.max_search_radius_m)
             for offset in offsets:
                 rng = np.random.default_rng(seed + int(offset))
-                priors = [prior_for(f, offset, rng) for f in frames]
+                priors = [prior_for(scene, f, offset, rng) for f in frames]
                 for negative, ref in ((False, refs[0]), (True, refs[1])):
                     engine = _FlightEngine(ref, extractor, config, {})
                     for path in dict.fromkeys(f.path for f in frames):
                         picked = [(f, p) for f, p in zip(frames, priors, strict=True)
                                   if f.path == path]
-                        rows += _flight(method, picked, engine, offset, negative, tmp)
+                        rows += _flight(scene, method, picked, engine, offset, negative,
+                                        tmp)
                 log.info("%s, prior %g m: done", method, offset)
     return rows
 
 
-def _flight(method: str, picked: Sequence[tuple[Frame, Prior]], engine: _FlightEngine,
-            offset: float, negative: bool, tmp: Path) -> list[Row]:
+def _flight(scene: Scene, method: str, picked: Sequence[tuple[Frame, Prior]],
+            engine: _FlightEngine, offset: float, negative: bool, tmp: Path) -> list[Row]:
     """One path uploaded as one job: its rows."""
     upload = []
     for f, p in picked:
@@ -321,40 +402,45 @@ def _flight(method: str, picked: Sequence[tuple[Frame, Prior]], engine: _FlightE
         fx = fixes[name]
         fix = Fix(fx["status"], fx.get("reason", ""), lat=fx.get("lat"), lon=fx.get("lon"),
                   covariance_m=fx.get("covariance_m"))
-        err, en, nees = error_and_nees(fix, f)
+        err, en, nees = error_and_nees(scene, fix, f)
         out.append(Row(method, offset, negative, f.path, f.index, fx["status"], err, en, nees,
                        engine.latency_ms.get(name, float("nan")), fx.get("reason", "")))
     return out
 
 
-def _one(method: str, frame: Frame, prior: Prior, refs: list[Reference],
+def _one(scene: Scene, method: str, frame: Frame, prior: Prior, refs: list[Reference],
          extractor: FeatureExtractor, config: EngineConfig, offset: float,
          negative: bool) -> Row:
     t = time.perf_counter()
     fix = localize(frame.image, prior, refs, extractor, config)
     ms = (time.perf_counter() - t) * 1000
-    err, en, nees = error_and_nees(fix, frame)
+    err, en, nees = error_and_nees(scene, fix, frame)
     return Row(method, offset, negative, frame.path, frame.index, fix.status, err, en, nees, ms,
                fix.reason)
 
 
-def summarize(rows: Sequence[Row]) -> list[dict[str, Any]]:
+def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
+    near, far = scene.near_m
+    shift = scene.gt_shift_px
     out = []
     keys = sorted({(r.method, r.offset_m) for r in rows}, key=lambda k: (k[1], k[0]))
     for method, offset in keys:
         pos = [r for r in rows if (r.method, r.offset_m) == (method, offset) and not r.negative]
         neg = [r for r in rows if (r.method, r.offset_m) == (method, offset) and r.negative]
         errs = [r.error_m for r in pos if r.error_m is not None]
-        shifted = [math.hypot(r.error_en_m[0] - GT_SHIFT_PX[0], r.error_en_m[1] + GT_SHIFT_PX[1])
-                   for r in pos if r.error_en_m is not None]  # 1 m/px; image y is south
+        shifted = [] if shift is None else [  # image y is south
+            math.hypot(r.error_en_m[0] - shift[0] * scene.gsd_m,
+                       r.error_en_m[1] + shift[1] * scene.gsd_m)
+            for r in pos if r.error_en_m is not None]
         nees = [r.nees for r in pos if r.nees is not None]
-        wrong_pos = sum(r.status == "ok" and (r.error_m or 0) > WRONG_OK_M for r in pos)
+        wrong_pos = sum(r.status == "ok" and (r.error_m or 0) > scene.wrong_ok_m for r in pos)
         wrong_neg = sum(r.status == "ok" for r in neg)
         out.append({
             "method": method, "prior_offset_m": offset, "frames": len(pos),
-            "within_10m": sum(e <= 10 for e in errs) / max(len(pos), 1),
-            "within_20m": sum(e <= 20 for e in errs) / max(len(pos), 1),
-            "within_10m_shifted_gt": sum(e <= 10 for e in shifted) / max(len(pos), 1),
+            "within_near": sum(e <= near for e in errs) / max(len(pos), 1),
+            "within_far": sum(e <= far for e in errs) / max(len(pos), 1),
+            "within_near_shifted_gt": (sum(e <= near for e in shifted) / max(len(pos), 1)
+                                       if shift is not None else None),
             "median_error_m": statistics.median(errs) if errs else None,
             "ok": sum(r.status == "ok" for r in pos),
             "low_confidence": sum(r.status == "low_confidence" for r in pos),
@@ -366,20 +452,23 @@ def summarize(rows: Sequence[Row]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(summary: Sequence[dict[str, Any]]) -> str:
-    def pct(v: float) -> str:
-        return f"{100 * v:.0f} %"
+def markdown(scene: Scene, summary: Sequence[dict[str, Any]]) -> str:
+    def pct(v: float | None) -> str:
+        return "—" if v is None else f"{100 * v:.0f} %"
 
     def num(v: float | None, fmt: str = ".1f") -> str:
         return "—" if v is None else format(v, fmt)
 
-    lines = ["| prior off | method | within 10 m | within 20 m | within 10 m of GT + (6, 1) px "
+    near, far = scene.near_m
+    shift = ("" if scene.gt_shift_px is None else
+             f"within {near:g} m of GT + ({scene.gt_shift_px[0]:g}, {scene.gt_shift_px[1]:g}) px")
+    lines = [f"| prior off | method | within {near:g} m | within {far:g} m | {shift} "
              "| median error | ok / low_conf | wrong ok (pos; neg) | NEES | p50 |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(
-            f"| {s['prior_offset_m']:g} m | {s['method']} | {pct(s['within_10m'])} | "
-            f"{pct(s['within_20m'])} | {pct(s['within_10m_shifted_gt'])} | "
+            f"| {s['prior_offset_m']:g} m | {s['method']} | {pct(s['within_near'])} | "
+            f"{pct(s['within_far'])} | {pct(s['within_near_shifted_gt'])} | "
             f"{num(s['median_error_m'])} m | {s['ok']} / "
             f"{s['low_confidence']} of {s['frames']} | {s['wrong_ok']}; "
             f"{s['wrong_ok_negatives']} of {s['negatives']} | {num(s['nees'])} | "
@@ -390,9 +479,13 @@ def markdown(summary: Sequence[dict[str, Any]]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """This benchmark's options (shared with ``irfix-lab bench dense``)."""
     parser.add_argument("--data", type=Path, default=Path("../shared/data"),
-                        help="data root holding cross_modal/stgl_boson")
-    parser.add_argument("--offsets", type=float, nargs="+", default=[25.0, 50.0, 100.0],
-                        help="prior offsets in metres (also the prior's σ)")
+                        help="data root holding cross_modal/stgl_boson and landsat8_tir")
+    parser.add_argument("--scene", choices=list(SCENES), default="stgl",
+                        help="stgl: FLIR Boson night thermal in a Bing satellite image (1 m); "
+                             "landsat8: Landsat-8 TIRS B10 in its B4/B3/B2 composite (30 m)")
+    parser.add_argument("--offsets", type=float, nargs="+", default=None,
+                        help="prior offsets in metres, also the prior's σ (default: stgl 25 "
+                             "50 100, landsat8 300 600 1200)")
     parser.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS),
                         help="methods to run frame by frame")
     parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),
@@ -400,24 +493,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="methods to run with each path uploaded as one batch")
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame and prior errors")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/dense"),
-                        help="write dense.md and dense.json here")
+                        help="write dense-SCENE.md and dense-SCENE.json here")
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Run with parsed options: the table to stdout, markdown and JSON to ``--out``."""
+    scene = SCENES[args.scene]
+    offsets = args.offsets or list(scene.offsets_m)
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            rows = run(args.data, args.offsets, args.methods, Path(tmp), args.seed)
-            rows += run_flights(args.data, args.offsets, args.flight_methods, Path(tmp),
+            rows = run(scene, args.data, offsets, args.methods, Path(tmp), args.seed)
+            rows += run_flights(scene, args.data, offsets, args.flight_methods, Path(tmp),
                                 args.seed)
     except FileNotFoundError as exc:
         print(f"irfix-lab bench dense: error: {exc}", file=sys.stderr)
         return 2
-    summary = summarize(rows)
-    table = markdown(summary)
+    summary = summarize(scene, rows)
+    table = markdown(scene, summary)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "dense.md").write_text(table + "\n", encoding="utf-8")
-    (args.out / "dense.json").write_text(json.dumps(
+    (args.out / f"dense-{scene.name}.md").write_text(table + "\n", encoding="utf-8")
+    (args.out / f"dense-{scene.name}.json").write_text(json.dumps(
         {"summary": summary, "rows": [dataclasses.asdict(r) for r in rows]}, indent=1),
         encoding="utf-8")
     sys.stdout.write(table + "\n")
