@@ -145,32 +145,16 @@ class FlightSequence:
             fix.pop(FEATURES_KEY, None)
             return fix
         image = self._decode(frame, name)
-        guide = (extrapolated_motion(previous, frame.t) if image is not None
-                 and previous is not None and previous.features is not None
-                 and previous.features.source != "sift" else None)
-        after = guide is not None
-        record, features = (None, None) if after else self._sift(image, previous)
-        guide = guide or record
-        hint, predicted = None, None
-        if previous is not None and guide is not None and "matrix" in guide:
-            hint = predicted_heading(previous, guide)
-            predicted = predicted_homography(previous, guide)
+        guide = self._extrapolated(previous, image, frame.t)  # then registered after
+        record, features = (None, None) if guide else self._sift(image, previous)
         if previous is not None and record is not None and "d_east_m" in record:
             history = [*history, Observation(frame.frame_id, frame.t, "pending",
                                              odometry=step_of(record))]
+        hint, predicted = _prediction(previous, guide or record)
         fix = self._localize(localize, frame, defaults, history, name, extra, hint, predicted)
-        found = fix.pop(FEATURES_KEY, None)
-        if image is not None and found is not None:
-            model = str((fix.get("diagnostics") or {}).get("model", ""))
-            features = FrameFeatures(found, Stretch(0.0, 1.0),
-                                     (int(image.shape[0]), int(image.shape[1])),
-                                     "engine:" + model)
-        if after and previous is not None and image is not None:
-            record = (engine_step(previous, features, self.odometry or DEFAULT_ODOMETRY)
-                      if features is not None else None)
-            if record is None:  # no keypoints on this frame: SIFT registers the pair
-                record, sift = self._sift(image, dataclasses.replace(previous, features=None))
-                features = features or sift
+        features = _engine_features(fix, image) or features
+        if guide is not None and previous is not None and image is not None:
+            record, features = self._after(previous, image, features)
         if record is not None:
             fix["odometry"] = record
         if image is not None:
@@ -178,6 +162,27 @@ class FlightSequence:
             self.previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
                                              t=frame.t, previous=previous)
         return fix
+
+    def _extrapolated(self, previous: SequenceFrame | None, image: NDArray[Any] | None,
+                      t: float) -> dict[str, Any] | None:
+        """The constant-velocity motion from ``previous`` when the pair will be registered
+        from the engine's keypoints (``previous`` has them and a step to extrapolate)."""
+        if (image is None or previous is None or previous.features is None
+                or previous.features.source == "sift"):
+            return None
+        return extrapolated_motion(previous, t)
+
+    def _after(self, previous: SequenceFrame, image: NDArray[Any],
+               features: FrameFeatures | None,
+               ) -> tuple[dict[str, Any] | None, FrameFeatures | None]:
+        """The pair registered once the frame is localized: from both frames' engine
+        keypoints, or by SIFT when the engine found none on this frame."""
+        record = (engine_step(previous, features, self.odometry or DEFAULT_ODOMETRY)
+                  if features is not None else None)
+        if record is not None:
+            return record, features
+        record, sift = self._sift(image, dataclasses.replace(previous, features=None))
+        return record, features or sift
 
     def _decode(self, frame: PendingFrame, name: str | None) -> NDArray[Any] | None:
         """The frame's pixels for the odometry; None when it is off or the frame does not
@@ -221,6 +226,25 @@ class FlightSequence:
             return localize(frame.data, name or frame.frame_id, prior, out)
         except InvalidImageError as exc:  # validated at upload; a decoder change could still
             return {**out, "status": "no_match", "reason": str(exc)}
+
+
+def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
+                ) -> tuple[float | None, tuple[str, tuple[tuple[float, ...], ...]] | None]:
+    """(heading hint, predicted homography) of the new frame from ``previous`` and the
+    motion to it (measured or extrapolated); Nones without them."""
+    if previous is None or motion is None or "matrix" not in motion:
+        return None, None
+    return predicted_heading(previous, motion), predicted_homography(previous, motion)
+
+
+def _engine_features(fix: dict[str, Any], image: NDArray[Any] | None) -> FrameFeatures | None:
+    """The engine's keypoints of the frame, taken out of ``fix`` (never stored)."""
+    found = fix.pop(FEATURES_KEY, None)
+    if image is None or found is None:
+        return None
+    model = str((fix.get("diagnostics") or {}).get("model", ""))
+    return FrameFeatures(found, Stretch(0.0, 1.0), (int(image.shape[0]), int(image.shape[1])),
+                         "engine:" + model)
 
 
 class LiveFlights:
