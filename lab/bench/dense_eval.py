@@ -9,6 +9,9 @@ Scenes (``SCENES``):
 - ``landsat8``: frames cut from Landsat-8 TIRS B10 (thermal infrared, 100 m resampled to 30 m),
   localized in the B4/B3/B2 composite of the same scene (one pixel grid, EPSG:32616, 30 m).
   Nadir; 128–160 px frames (3.8–4.8 km).
+- ``srif``: the SRIF optical–infrared test pairs (61–100): the central 128² of each infrared
+  image is a frame, its optical image (256², a synthetic 1 m/px georeference) the reference;
+  ``gt_N.txt`` gives the truth. One frame per pair, so no batch-flight rows.
 
 Each path is 8 frames along a line with its own heading; every frame gets its own heading error
 (uniform ±10°), scale error (the altitude off by up to ±10 %), tilt (about a random axis) and
@@ -115,7 +118,10 @@ LANDSAT8 = Scene(
         ("south-west", 225.0, (128, 128), (500.0, 150.0), (-4.0, 4.0)),
         ("north-west", 320.0, (128, 128), (480.0, 480.0), (-4.0, -4.0)),
     ), 0.0, (30.0, 60.0), 60.0, LANDSAT8_SHIFT_PX, (300.0, 600.0, 1200.0), 12_000.0)
-SCENES = {s.name: s for s in (STGL, LANDSAT8)}
+SRIF = Scene(  # each test pair its own reference, one synthetic georeference for all (1 m/px)
+    "srif", "EPSG:32640", 300_000.0, 2_700_000.0, 1.0, 0.0, (), 0.0, (3.0, 6.0), 6.0, None,
+    (5.0, 10.0, 20.0))
+SCENES = {s.name: s for s in (STGL, LANDSAT8, SRIF)}
 
 
 @dataclass(frozen=True)
@@ -294,10 +300,22 @@ METHODS: dict[str, tuple[str, str, bool]] = {  # name → (extractor, dense mode
 }
 
 
+Group = tuple[str, NDArray[np.uint8], list[Frame]]
+"""(name, the RGB reference, the frames that lie in it)."""
+
+
+def scene_groups(scene: Scene, data: Path, seed: int = 0) -> list[Group]:
+    """The scene's references, each with its frames: one for a map cut into flights, one per
+    pair for SRIF."""
+    if scene.name == "srif":
+        return srif_groups(data)
+    satellite, thermal = scene_images(scene, data)
+    return [("map", satellite, cut_flights(scene, thermal, seed))]
+
+
 def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
         seed: int = 0) -> list[Row]:
-    satellite, thermal = scene_images(scene, data)
-    frames = cut_flights(scene, thermal, seed)
+    groups = scene_groups(scene, data, seed)
     rows: list[Row] = []
     extractors: dict[str, FeatureExtractor] = {}
     for method in methods:
@@ -305,28 +323,62 @@ def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[st
         if ext_name not in extractors:
             extractors[ext_name] = load_extractor(ext_name, threads=0)
         extractor = extractors[ext_name]
-        caches = reference_caches(scene, tmp, satellite, extractor)
         config = dataclasses.replace(EngineConfig(), dense=dense,  # type: ignore[arg-type]
                                      max_search_radius_m=scene.max_search_radius_m)
-        with contextlib.ExitStack() as stack:
-            true_ref, elsewhere = open_references(stack, caches, extractor)
-            for offset in offsets:
-                rng = np.random.default_rng(seed + int(offset))
-                for frame in frames:
-                    prior = prior_for(scene, frame, offset, rng, with_attitude)
-                    for negative, ref in ((False, true_ref), (True, elsewhere)):
-                        rows.append(_one(scene, method, frame, prior, [ref], extractor,
-                                         config, offset, negative))
-                log.info("%s, prior %g m: done", method, offset)
+        for name, reference, frames in groups:
+            caches = reference_caches(scene, tmp, name, reference, extractor)
+            with contextlib.ExitStack() as stack:
+                true_ref, elsewhere = open_references(stack, caches, extractor)
+                for offset in offsets:
+                    rng = np.random.default_rng(seed + int(offset))
+                    for frame in frames:
+                        prior = prior_for(scene, frame, offset, rng, with_attitude)
+                        for negative, ref in ((False, true_ref), (True, elsewhere)):
+                            rows.append(_one(scene, method, frame, prior, [ref], extractor,
+                                             config, offset, negative))
+        log.info("%s: done", method)
     return rows
 
 
-def reference_caches(scene: Scene, tmp: Path, satellite: NDArray[np.uint8],
+def reference_caches(scene: Scene, tmp: Path, name: str, satellite: NDArray[np.uint8],
                      extractor: FeatureExtractor) -> list[Path]:
     """The indexed reference and its negative: the same image transposed (elsewhere)."""
-    return [index_reference(scene, tmp, "true", satellite, extractor),
-            index_reference(scene, tmp, "elsewhere", np.ascontiguousarray(
+    return [index_reference(scene, tmp, f"{name}-true", satellite, extractor),
+            index_reference(scene, tmp, f"{name}-elsewhere", np.ascontiguousarray(
                 satellite.transpose(1, 0, 2)), extractor)]
+
+
+SRIF_TEST_PAIRS = range(61, 101)  # lab/bench/splits.json: 1-60 may train, 61-100 test
+SRIF_FRAME_PX = 128
+
+
+def srif_groups(data: Path) -> list[Group]:
+    """SRIF test pairs: the central 128² of each infrared image is a frame, its optical image
+    the reference. ``gt_N.txt`` (2×3 affine, optical px → infrared px, pixel-centre indices)
+    gives the frame's centre, heading and scale in the optical image."""
+    base = data / "cross_modal" / "srif_optical_infrared"
+    out: list[Group] = []
+    for n in SRIF_TEST_PAIRS:
+        optical = cv2.imread(str(base / f"pair{n}_1.jpg"))
+        infrared = cv2.imread(str(base / f"pair{n}_2.jpg"), cv2.IMREAD_GRAYSCALE)
+        gt = base / f"gt_{n}.txt"
+        if optical is None or infrared is None or not gt.is_file():
+            raise FileNotFoundError(f"SRIF pair {n} not found under {base}")
+        to_optical = np.linalg.inv(np.vstack([np.loadtxt(gt), [0.0, 0.0, 1.0]]))
+        h, w = infrared.shape
+        half = SRIF_FRAME_PX // 2
+        cx, cy = w // 2, h // 2
+        frame = np.ascontiguousarray(infrared[cy - half:cy + half, cx - half:cx + half],
+                                     dtype=np.uint8)
+        centre = to_optical @ np.array([cx - 0.5, cy - 0.5, 1.0])  # corner → index coords
+        up = to_optical[:2, :2] @ np.array([0.0, -1.0])
+        heading = math.degrees(math.atan2(up[0], -up[1])) % 360
+        ratio = math.sqrt(abs(float(np.linalg.det(to_optical[:2, :2]))))
+        out.append((f"pair{n}", np.asarray(cv2.cvtColor(optical, cv2.COLOR_BGR2RGB), np.uint8),
+                    [Frame(f"pair{n}", 0, frame, (float(centre[0] + 0.5),
+                                                  float(centre[1] + 0.5)), heading,
+                           ratio * SRIF.gsd_m)]))
+    return out
 
 
 FLIGHT_METHODS = ("flight: dense-cfog",)
@@ -355,11 +407,14 @@ def run_flights(scene: Scene, data: Path, offsets: Sequence[float], methods: Seq
                 tmp: Path, seed: int = 0) -> list[Row]:
     """Each path as one batch job through ``service.jobs.JobRunner`` (the service's path:
     frame-to-frame odometry, the track narrowing each frame's search), every frame with its
-    own prior as telemetry; negatives against the elsewhere reference."""
+    own prior as telemetry; negatives against the elsewhere reference. None for a scene
+    without paths (SRIF)."""
+    if not scene.paths:
+        return []
     satellite, thermal = scene_images(scene, data)
     frames = cut_flights(scene, thermal, seed)
     extractor = load_extractor("llfe-fast-fr", threads=0)
-    caches = reference_caches(scene, tmp, satellite, extractor)
+    caches = reference_caches(scene, tmp, "map", satellite, extractor)
     rows: list[Row] = []
     with contextlib.ExitStack() as stack:
         refs = open_references(stack, caches, extractor)
@@ -482,10 +537,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="data root holding cross_modal/stgl_boson and landsat8_tir")
     parser.add_argument("--scene", choices=list(SCENES), default="stgl",
                         help="stgl: FLIR Boson night thermal in a Bing satellite image (1 m); "
-                             "landsat8: Landsat-8 TIRS B10 in its B4/B3/B2 composite (30 m)")
+                             "landsat8: Landsat-8 TIRS B10 in its B4/B3/B2 composite (30 m); "
+                             "srif: SRIF optical-infrared test pairs 61-100")
     parser.add_argument("--offsets", type=float, nargs="+", default=None,
                         help="prior offsets in metres, also the prior's σ (default: stgl 25 "
-                             "50 100, landsat8 300 600 1200)")
+                             "50 100, landsat8 300 600 1200, srif 5 10 20)")
     parser.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS),
                         help="methods to run frame by frame")
     parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),

@@ -4,7 +4,7 @@
     irfix-lab bench localization  [--flights stgl landsat8]            # flights from thermal maps
     irfix-lab bench custom --pairs DIR                                  # your own pairs.json
     irfix-lab bench all                                                 # matching + localization
-    irfix-lab bench dense         [--scene stgl|landsat8]               # thermal, engine
+    irfix-lab bench dense         [--scene stgl|landsat8|srif]          # thermal, engine
     irfix-lab bench odometry      [--features sift llfe]                # H20T frame-to-frame
     irfix-lab bench flights       [--methods llfe sift] [--flights ...] # tracking vs cold
     irfix-lab bench speed         [--requests 20] [--flight-frames 16]  # latency, fps, index
