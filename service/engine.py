@@ -669,6 +669,9 @@ class DenseEstimate:
     prepared: PreparedFrame
     result: DenseResult
     window_px: tuple[int, int]
+    rival: tuple[float, tuple[float, float]] | None = None
+    """(peak, frame centre in the window's px) of the best placement under another rotation
+    hypothesis (searched when the prior has no heading), or None."""
 
 
 def dense_rotations(prior: Prior, config: EngineConfig) -> tuple[tuple[float, DenseConfig], ...]:
@@ -726,6 +729,7 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
     if not patch.valid.any():
         return "dense stage: no reference pixels around the prior"
     best: tuple[DenseResult, PreparedFrame] | None = None
+    rival: tuple[DenseResult, PreparedFrame] | None = None
     started = 0
     for rotation, dc in dense_rotations(prior, config):
         if progress is not None:
@@ -743,7 +747,10 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         except ImageInputError as exc:
             return f"dense stage: {exc}"
         if res is not None and (best is None or res.peak > best[0].peak):
+            rival = best if best is not None else rival
             best = (res, prepared)
+        elif res is not None and (rival is None or res.peak > rival[0].peak):
+            rival = (res, prepared)
     if best is None and started < len(dense_rotations(prior, config)):
         return f"dense stage: time budget spent after {started} rotation hypotheses"
     if best is None:
@@ -768,14 +775,41 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         dst = _project(matrix, src)[0]
     est = Estimate(reference.name, prepared.rotation_deg + res.rotation_deg, matrix, src, dst,
                    res.subwindows, 0)
-    return DenseEstimate(est, prepared, res, (patch.width, patch.height))
+    return DenseEstimate(est, prepared, res, (patch.width, patch.height),
+                         None if rival is None else (rival[0].peak, _centre(
+                             rival[0].matrix, rival[1].image.shape[1::-1])))
+
+
+def placement_covariance(sigma_m: float, gsd_m: float, best: tuple[float, tuple[float, float]],
+                         rival: tuple[float, tuple[float, float]] | None,
+                         ) -> NDArray[np.float64]:
+    """(2, 2) east/north covariance (m²) of a dense placement with isotropic ``sigma_m``;
+    with a ``rival`` (peak, centre px) under another rotation, the covariance of the two as a
+    mixture weighted by their peaks: σ²I + w(1 − w)·ddᵀ, d the rival's offset in metres
+    (image y is south). ``best``: (peak, centre px) of the placement itself."""
+    cov = np.eye(2) * sigma_m ** 2
+    if rival is None or rival[0] <= 0 or best[0] <= 0:
+        return cov
+    (bx, by), (rx, ry) = best[1], rival[1]
+    d = np.array([rx - bx, -(ry - by)]) * gsd_m
+    w = rival[0] / (rival[0] + best[0])
+    out: NDArray[np.float64] = cov + w * (1 - w) * np.outer(d, d)
+    return out
+
+
+def _centre(matrix: Matrix, size: tuple[int, int]) -> tuple[float, float]:
+    """Where ``matrix`` puts the centre of a frame of ``size`` (w, h)."""
+    p = np.asarray(matrix, np.float64) @ np.array([size[0] / 2, size[1] / 2, 1.0])
+    return float(p[0] / p[2]), float(p[1] / p[2])
 
 
 def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: EngineConfig,
               diagnostics: dict[str, Any]) -> Fix:
     """The fix of a dense placement: always ``low_confidence`` (no single-frame test separates
     a right placement from a wrong one on real night thermal, docs/BENCHMARKS.md), with an
-    isotropic σ from the sub-windows' residuals and a registration floor."""
+    isotropic σ from the sub-windows' residuals and a registration floor. When another
+    rotation hypothesis placed the frame elsewhere, the covariance is that of the two
+    placements as a mixture weighted by their correlation peaks (w₁Σ + w₂Σ + w₁w₂·ddᵀ)."""
     res = found.result
     diagnostics["dense"] = {
         "peak": round(res.peak, 4), "second": round(res.second, 4), "psr": round(res.psr, 2),
@@ -785,7 +819,14 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
     fix = make_fix(found.estimate, found.prepared, reference, prior, config, diagnostics)
     rmse = res.rmse_px if math.isfinite(res.rmse_px) else 0.0
     sigma_m = max(rmse, config.dense_sigma_floor_px) * reference.gsd_m
-    cov = ((sigma_m ** 2, 0.0), (0.0, sigma_m ** 2))
+    best = (res.peak, _centre(res.matrix, found.prepared.image.shape[1::-1]))
+    cov_en = placement_covariance(sigma_m, reference.gsd_m, best, found.rival)
+    if found.rival is not None:
+        sigma_m = math.sqrt(float(np.linalg.eigvalsh(cov_en).max()))
+        diagnostics["dense"]["rival"] = {
+            "peak": round(found.rival[0], 4),
+            "distance_m": round(math.dist(best[1], found.rival[1]) * reference.gsd_m, 1)}
+    cov = ((float(cov_en[0, 0]), float(cov_en[0, 1])), (float(cov_en[1, 0]), float(cov_en[1, 1])))
     return dataclasses.replace(
         fix, status="low_confidence",
         reason="dense registration, not verified by keypoints "

@@ -23,6 +23,7 @@ from service.engine import (
     gather_reference,
     homography_covariance,
     localize,
+    placement_covariance,
     prepare_frame,
     rotation_order,
     validate_prior,
@@ -137,6 +138,22 @@ def test_gather_reference_keeps_each_overlap_point_once(world: dict[str, Any]) -
     assert 0 < len(union.features) < total
     xy = np.round(union.features.xy.astype(np.float64), 1)
     assert len(np.unique(xy, axis=0)) >= 0.97 * len(xy)  # no duplicated overlap points
+
+
+def test_a_rival_rotation_widens_the_dense_covariance_along_the_two_placements() -> None:
+    """A placement alone keeps its σ; a rival 40 px east under another rotation with the same
+    peak makes it a half/half mixture: σ² + ¼·(40 px · 0.5 m)² east, nothing north; a weak
+    rival widens it less, a rival 30 px south (image y down) along north."""
+    best = (0.4, (100.0, 100.0))
+    alone = placement_covariance(2.0, 0.5, best, None)
+    np.testing.assert_allclose(alone, np.eye(2) * 4.0)
+    even = placement_covariance(2.0, 0.5, best, (0.4, (140.0, 100.0)))
+    np.testing.assert_allclose(even, [[4.0 + 0.25 * 20.0 ** 2, 0.0], [0.0, 4.0]])
+    weak = placement_covariance(2.0, 0.5, best, (0.1, (140.0, 100.0)))
+    assert 4.0 < weak[0, 0] < even[0, 0] and weak[1, 1] == pytest.approx(4.0)
+    south = placement_covariance(2.0, 1.0, best, (0.4, (100.0, 130.0)))
+    np.testing.assert_allclose(south, [[4.0, 0.0], [0.0, 4.0 + 0.25 * 30.0 ** 2]])
+    assert np.allclose(placement_covariance(2.0, 0.5, best, (0.0, (140.0, 100.0))), alone)
 
 
 def test_covariance_is_calibrated_on_noisy_correspondences() -> None:

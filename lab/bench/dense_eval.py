@@ -241,10 +241,11 @@ def to_lonlat(scene: Scene, col: float, row: float) -> tuple[float, float]:
 
 
 def prior_for(scene: Scene, frame: Frame, offset_m: float, rng: np.random.Generator,
-              with_attitude: bool = True) -> Prior:
+              omit: frozenset[str] = frozenset()) -> Prior:
     """The prior of a frame: heading and altitude with their errors, the camera's pitch and
-    roll within ±``ATTITUDE_ERROR_DEG`` (unless not ``with_attitude``), position off by
-    ``offset_m`` in a random direction."""
+    roll within ±``ATTITUDE_ERROR_DEG``, position off by ``offset_m`` in a random direction.
+    ``omit`` may hold "attitude" and "heading": the prior leaves them out (the same random
+    draws are made, so the other fields do not change)."""
     a = rng.uniform(0, 2 * math.pi)
     offset_px = offset_m / scene.gsd_m
     lon, lat = to_lonlat(scene, frame.centre_px[0] + offset_px * math.cos(a),
@@ -255,9 +256,10 @@ def prior_for(scene: Scene, frame: Frame, offset_m: float, rng: np.random.Genera
     heading = (frame.heading_deg + float(rng.uniform(-10, 10))) % 360
     pitch, roll = (frame.pitch_deg + float(rng.uniform(-1, 1)) * ATTITUDE_ERROR_DEG,
                    frame.roll_deg + float(rng.uniform(-1, 1)) * ATTITUDE_ERROR_DEG)
+    tilted = "attitude" not in omit
     return Prior(lat=lat, lon=lon, sigma_m=offset_m, altitude_m=altitude, hfov_deg=HFOV_DEG,
-                 heading_deg=heading, pitch_deg=pitch if with_attitude else None,
-                 roll_deg=roll if with_attitude else None)
+                 heading_deg=None if "heading" in omit else heading,
+                 pitch_deg=pitch if tilted else None, roll_deg=roll if tilted else None)
 
 
 def error_and_nees(scene: Scene, fix: Fix, frame: Frame,
@@ -292,12 +294,15 @@ def index_reference(scene: Scene, tmp: Path, name: str, satellite: NDArray[np.ui
     return cache
 
 
-METHODS: dict[str, tuple[str, str, bool]] = {  # name → (extractor, dense mode, attitude)
-    "sift": ("sift", "off", True),
-    "llfe-sparse": ("llfe-fast-fr", "off", True),
-    "dense-cfog": ("llfe-fast-fr", "only", True),
-    "dense-cfog-no-attitude": ("llfe-fast-fr", "only", False),
+NO_ATTITUDE, NO_HEADING = frozenset({"attitude"}), frozenset({"heading"})
+METHODS: dict[str, tuple[str, str, frozenset[str]]] = {  # → (extractor, dense, omitted)
+    "sift": ("sift", "off", frozenset()),
+    "llfe-sparse": ("llfe-fast-fr", "off", frozenset()),
+    "dense-cfog": ("llfe-fast-fr", "only", frozenset()),
+    "dense-cfog-no-attitude": ("llfe-fast-fr", "only", NO_ATTITUDE),
+    "dense-cfog-no-heading": ("llfe-fast-fr", "only", NO_HEADING),
 }
+DEFAULT_METHODS = tuple(m for m in METHODS if m != "dense-cfog-no-heading")  # 8× the work
 
 
 Group = tuple[str, NDArray[np.uint8], list[Frame]]
@@ -319,7 +324,7 @@ def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[st
     rows: list[Row] = []
     extractors: dict[str, FeatureExtractor] = {}
     for method in methods:
-        ext_name, dense, with_attitude = METHODS[method]
+        ext_name, dense, omit = METHODS[method]
         if ext_name not in extractors:
             extractors[ext_name] = load_extractor(ext_name, threads=0)
         extractor = extractors[ext_name]
@@ -332,7 +337,7 @@ def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[st
                 for offset in offsets:
                     rng = np.random.default_rng(seed + int(offset))
                     for frame in frames:
-                        prior = prior_for(scene, frame, offset, rng, with_attitude)
+                        prior = prior_for(scene, frame, offset, rng, omit)
                         for negative, ref in ((False, true_ref), (True, elsewhere)):
                             rows.append(_one(scene, method, frame, prior, [ref], extractor,
                                              config, offset, negative))
@@ -542,8 +547,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offsets", type=float, nargs="+", default=None,
                         help="prior offsets in metres, also the prior's σ (default: stgl 25 "
                              "50 100, landsat8 300 600 1200, srif 5 10 20)")
-    parser.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS),
-                        help="methods to run frame by frame")
+    parser.add_argument("--methods", nargs="*", default=list(DEFAULT_METHODS),
+                        choices=list(METHODS),
+                        help="methods to run frame by frame (default: all but "
+                             "dense-cfog-no-heading, the rotation search without a heading)")
     parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),
                         choices=list(FLIGHT_METHODS),
                         help="methods to run with each path uploaded as one batch")
