@@ -740,7 +740,10 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         prepared = prepare_frame(image, prior, reference.gsd_m, rotation,
                                  config.max_prepared_side_px)
         if prepared.image.shape[0] > patch.height or prepared.image.shape[1] > patch.width:
-            return "dense stage: the frame is larger than the searched window"
+            capped = (f" (the search radius is capped at {config.max_search_radius_m:g} m: "
+                      "IRFIX_MAX_SEARCH_RADIUS_M)" if radius_m >= config.max_search_radius_m
+                      else "")
+            return f"dense stage: the frame is larger than the searched window{capped}"
         try:
             res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
                                  window_valid=patch.valid, config=dc)

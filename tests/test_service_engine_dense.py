@@ -111,6 +111,11 @@ def test_dense_stage_says_why_it_could_not_run(world: dict[str, Any]) -> None:
     fix = localize(frame, prior_near(store, 450.0, 400.0, size), [world["blind"]],
                    world["extractor"], DENSE_ONLY)
     assert fix.status == "no_match" and "no reference pixels" in fix.reason
+    capped = dataclasses.replace(DENSE_ONLY, max_search_radius_m=20.0)  # under the frame
+    fix = localize(frame, prior_near(store, 450.0, 400.0, size), [world["ref"]],
+                   world["extractor"], capped)
+    assert fix.status == "no_match" and "larger than the searched window" in fix.reason
+    assert "capped at 20 m: IRFIX_MAX_SEARCH_RADIUS_M" in fix.reason
 
 
 @pytest.mark.parametrize("kind", ["uniform", "noise-free flat gradient"])
