@@ -46,7 +46,8 @@ FIX_GSD_REL_SIGMA = 0.02
 TELEMETRY_GSD_REL_SIGMA = 0.03
 DEFAULT_ODOMETRY = OdometryConfig()
 FEATURES_KEY = "_frame_features"
-"""Where a job frame's fix dictionary carries the engine's ``Features`` (never stored)."""
+"""Where the fix dictionary of a flight's frame (batch or live) carries the engine's
+``Features`` until ``service.sequence`` takes them out (never stored or served)."""
 MAX_EXTRAPOLATION = 2.0  # a step is extrapolated over at most this many times its own interval
 
 
