@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import contextlib
 import hmac
 import inspect
 import json
@@ -325,7 +326,7 @@ INSERT INTO jobs VALUES ('old-job', 'old', 'done', 0, 0, 't', 't', NULL, '{}');
 
 def test_owner_columns_migrate_an_existing_database(tmp_path: Path) -> None:
     db = tmp_path / "old.sqlite"
-    with sqlite3.connect(db) as con:
+    with contextlib.closing(sqlite3.connect(db)) as con, con:
         con.executescript(OLD_SCHEMA)
     for _ in range(2):  # the migration is idempotent
         with Store(db) as store:
@@ -352,7 +353,8 @@ def test_owned_flights_of_an_older_database_get_key_scoped_ids(tmp_path: Path) -
         store.create_job("j", "f", [NewFrame("a.png", 1.0, None, b"x")], {})
         store.put_fix("f", "a.png", 1.0, {"status": "no_match"}, job_id="j")
         store.put_fix("open", "b.png", 2.0, {"status": "no_match"})
-    with sqlite3.connect(db) as con:  # what an older server wrote: bare ids, with an owner
+    # what an older server wrote: bare ids, with an owner
+    with contextlib.closing(sqlite3.connect(db)) as con, con:
         con.execute("UPDATE flights SET owner='alice' WHERE id='f'")
         con.execute("UPDATE jobs SET owner='alice'")
     for _ in range(2):  # idempotent

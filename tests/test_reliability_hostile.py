@@ -7,6 +7,7 @@ A small synthetic GeoTIFF reference indexed with SIFT, FastAPI's TestClient (no 
 
 from __future__ import annotations
 
+import contextlib
 import io
 import sqlite3
 import struct
@@ -102,7 +103,7 @@ def localize(client: TestClient, world: dict[str, Any], data: bytes, name: str =
 def written(client: TestClient) -> tuple[int, int, int]:
     """(flights, jobs, fixes) rows in the service database."""
     db = client.app.state.ctx.settings.db  # type: ignore[attr-defined]
-    with sqlite3.connect(db) as con:
+    with contextlib.closing(sqlite3.connect(db)) as con:
         return tuple(con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]  # type: ignore[return-value]
                      for t in ("flights", "jobs", "fixes"))
 

@@ -120,7 +120,7 @@ def tile_rows(cache: Path) -> dict[tuple[int, int], tuple[object, ...]]:
     """Every stored row by tile key: bounds, counts, keypoint and descriptor bytes."""
     m = read_manifest(cache)
     name = m.tiles_file if m is not None else next(cache.glob("tiles-*.sqlite")).name
-    with sqlite3.connect(cache / name) as db:
+    with contextlib.closing(sqlite3.connect(cache / name)) as db:
         rows = db.execute("SELECT * FROM tiles").fetchall()
     return {(r[0], r[1]): tuple(r[2:]) for r in rows}
 
@@ -130,7 +130,8 @@ def stored_tiles(cache: Path) -> int:
     if path is None:
         return 0
     try:
-        with sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=1) as db:
+        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
+                                                timeout=1)) as db:
             return int(db.execute("SELECT COUNT(*) FROM tiles").fetchone()[0])
     except sqlite3.Error:  # the schema is not created yet
         return 0

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sqlite3
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +27,7 @@ from tiles.geodesy import map_to_lonlat, parse_crs
 from tiles.grid import TileKey, pixel_to_map
 from tiles.index import IndexProgress, IndexSettings, build_index
 from tiles.raster import open_reference
-from tiles.store import describe_cache, locked, open_store, read_manifest
+from tiles.store import TileWriter, describe_cache, locked, open_store, read_manifest
 
 SETTINGS = IndexSettings(tile_px=256, overlap_px=32)
 
@@ -317,3 +320,23 @@ def test_deleted_tile_file_is_rebuilt(reference: Path, tmp_path: Path) -> None:
     assert build_index(reference, cache, SiftExtractor(), SETTINGS).status == "rebuilt"
     with open_store(cache) as store:
         assert len(store.tile_keys()) == 9
+
+
+def test_finalize_waits_for_a_reader_of_the_partial_file(built: Path, tmp_path: Path) -> None:
+    """A reader of a partial tile file (``irfix info``, a monitor) only delays finalizing;
+    one that never closes makes it fail with a message, the file still a valid WAL database."""
+    manifest = read_manifest(built)
+    assert manifest is not None
+    path = tmp_path / "tiles.sqlite"
+    with TileWriter(path, manifest) as writer:
+        reader = sqlite3.connect(path, check_same_thread=False)
+        assert reader.execute("SELECT COUNT(*) FROM tiles").fetchone() == (0,)
+        with pytest.raises(CacheError, match="another connection holds the tile file open"):
+            writer.finalize(wait_s=0.2)
+        closer = threading.Timer(0.3, reader.close)
+        closer.start()
+        writer.finalize(wait_s=10.0)
+        closer.join()
+    with contextlib.closing(sqlite3.connect(path)) as db:
+        assert db.execute("PRAGMA journal_mode").fetchone() == ("delete",)
+    assert not path.with_name(path.name + "-wal").exists()

@@ -24,6 +24,7 @@ import logging
 import os
 import sqlite3
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -57,6 +58,10 @@ FOOTPRINT_SLACK_M = 1000.0
 box test is approximate near the poles; the tiles' own bounds decide."""
 
 DEFAULT_CACHE_BYTES = 128 << 20
+
+FINALIZE_WAIT_S = 10.0
+"""How long ``TileWriter.finalize`` waits for other connections to the tile file (a reader of
+a partial cache) to close before it gives up: leaving WAL mode needs the file to itself."""
 
 
 @dataclass(frozen=True)
@@ -224,13 +229,23 @@ class TileWriter:
             "COALESCE(SUM(n), 0) FROM tiles").fetchone()
         return int(row[0]), int(row[1]), int(row[2]), int(row[3])
 
-    def finalize(self) -> None:
-        """Checkpoint and leave WAL mode: the file becomes one self-contained, immutable file."""
-        try:
-            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-            self._db.execute("PRAGMA journal_mode=DELETE")
-        except sqlite3.Error as exc:
-            raise CacheError(f"{self.path}: cannot finalize: {exc}") from exc
+    def finalize(self, wait_s: float = FINALIZE_WAIT_S) -> None:
+        """Checkpoint and leave WAL mode: the file becomes one self-contained, immutable file.
+
+        Another open connection to the file blocks this; it is retried for ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+                self._db.execute("PRAGMA journal_mode=DELETE")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() >= deadline:
+                    raise CacheError(f"{self.path}: cannot finalize: {exc} (another connection "
+                                     "holds the tile file open)") from exc
+                time.sleep(0.05)
+            except sqlite3.Error as exc:
+                raise CacheError(f"{self.path}: cannot finalize: {exc}") from exc
 
     def close(self) -> None:
         self._db.close()

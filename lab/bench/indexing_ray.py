@@ -14,6 +14,7 @@ whether every stored tile is byte-identical to the serial build's.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
@@ -87,7 +88,7 @@ def tile_digests(cache: Path) -> dict[tuple[int, int], str]:
     """sha256 of every stored tile row (bounds, counts, keypoints, scores, descriptors)."""
     m = read_manifest(cache)
     assert m is not None
-    with sqlite3.connect(cache / m.tiles_file) as db:
+    with contextlib.closing(sqlite3.connect(cache / m.tiles_file)) as db:
         rows = db.execute("SELECT * FROM tiles").fetchall()
     return {(r[0], r[1]): hashlib.sha256(repr(r[2:]).encode()).hexdigest() for r in rows}
 
