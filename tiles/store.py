@@ -239,13 +239,13 @@ class TileWriter:
                 self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
                 self._db.execute("PRAGMA journal_mode=DELETE")
                 return
-            except sqlite3.OperationalError as exc:
-                if "locked" not in str(exc) or time.monotonic() >= deadline:
+            except sqlite3.Error as exc:
+                if "locked" not in str(exc):
+                    raise CacheError(f"{self.path}: cannot finalize: {exc}") from exc
+                if time.monotonic() >= deadline:
                     raise CacheError(f"{self.path}: cannot finalize: {exc} (another connection "
                                      "holds the tile file open)") from exc
                 time.sleep(0.05)
-            except sqlite3.Error as exc:
-                raise CacheError(f"{self.path}: cannot finalize: {exc}") from exc
 
     def close(self) -> None:
         self._db.close()
