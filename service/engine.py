@@ -714,6 +714,21 @@ def valid_fraction(valid: NDArray[np.bool_], matrix: Matrix, size: tuple[int, in
     return float((valid & (under > 0)).sum()) / total if total else 0.0
 
 
+def coverable(valid: NDArray[np.bool_], frame: PreparedFrame, slack: float = 1.1) -> bool:
+    """Whether some placement of ``frame`` in a window with data mask ``valid`` could have
+    ``DENSE_MIN_VALID_FRACTION`` of its footprint over data: a square round the footprint (any
+    rotation, up to ``slack`` times its scale) must hold that many valid pixels somewhere.
+    A necessary condition, so it only rules out windows that are (nearly) all nodata."""
+    h, w = frame.image.shape[:2]
+    area = float(frame.valid.sum()) if frame.valid is not None else float(h * w)
+    side = math.ceil(slack * math.hypot(h, w))
+    if side >= min(valid.shape):
+        return bool(valid.sum() >= DENSE_MIN_VALID_FRACTION * area / slack ** 2)
+    counts = cv2.boxFilter(valid.astype(np.float32), -1, (side, side), normalize=False,
+                           borderType=cv2.BORDER_CONSTANT)
+    return bool(counts.max() >= DENSE_MIN_VALID_FRACTION * area / slack ** 2)
+
+
 def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radius_m: float,
                    config: EngineConfig, progress: Progress | None = None,
                    ) -> DenseEstimate | str:
@@ -744,6 +759,9 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
                       "IRFIX_MAX_SEARCH_RADIUS_M)" if radius_m >= config.max_search_radius_m
                       else "")
             return f"dense stage: the frame is larger than the searched window{capped}"
+        if started == 1 and not coverable(patch.valid, prepared):
+            return ("dense stage: no placement in the searched window lies over reference data "
+                    f"({patch.valid.mean():.0%} of the window has data)")
         try:
             res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
                                  window_valid=patch.valid, config=dc)
@@ -962,6 +980,9 @@ def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: Fea
     t = time.perf_counter()
     ref_feats = _reference_union(ref, prior, radius, keys, diag)
     t = _lap(timings, "load_tiles", t)
+    if len(ref_feats.features) < config.min_inliers:  # over nodata: nothing to match
+        diag["tracked"] = {"accepted": False, "reason": _too_few(ref_feats, config)}
+        return None
     unscaled = dataclasses.replace(prior, altitude_m=None, hfov_deg=None)
     prepared = prepare_frame(image, unscaled, ref.gsd_m, heading, config.max_prepared_side_px,
                              scale)
@@ -976,6 +997,11 @@ def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: Fea
     if not refined["accepted"] or est.inliers < config.min_inliers:
         return None
     return est, prepared, ref, ref_feats
+
+
+def _too_few(ref_feats: ReferenceFeatures, config: EngineConfig) -> str:
+    return (f"{len(ref_feats.features)} reference keypoints within the search radius of "
+            f"{ref_feats.reference} (fewer than the {config.min_inliers} inliers a fix needs)")
 
 
 def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: FeatureExtractor,
@@ -995,6 +1021,10 @@ def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: Fe
         t = time.perf_counter()
         ref_feats = _reference_union(ref, prior, radius, keys, diag)
         _lap(timings, "load_tiles", t)
+        if len(ref_feats.features) < config.min_inliers:  # no hypothesis could verify
+            progress.total -= len(hypotheses)
+            last_reason = _too_few(ref_feats, config)
+            continue
         for scale, rotation in hypotheses:
             if not progress.allows("hypotheses"):
                 break

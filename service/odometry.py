@@ -75,6 +75,7 @@ class SequenceFrame:
     t: float | None = None  # its time stamp, s
     step: dict[str, Any] | None = None  # the verified odometry record that reached it
     step_dt_s: float | None = None  # the time that step spans, s
+    hfov_deg: float | None = None  # the camera's horizontal field of view (its telemetry)
 
     @classmethod
     def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
@@ -89,7 +90,12 @@ class SequenceFrame:
               and t is not None else None)
         return cls(frame_id, grey(image), frame_geometry(fix, telemetry, int(image.shape[1])),
                    None if h_px is None else np.array(h_px, np.float64), fix.get("reference"),
-                   features, t, record if dt is not None else None, dt)
+                   features, t, record if dt is not None else None, dt,
+                   _positive(telemetry.get("hfov_deg")))
+
+
+def _positive(v: Any) -> float | None:
+    return float(v) if v is not None and math.isfinite(float(v)) and float(v) > 0 else None
 
 
 def grey(image: NDArray[Any]) -> NDArray[Any]:
@@ -228,3 +234,20 @@ def predicted_heading(previous: SequenceFrame, record: dict[str, Any]) -> float 
     if previous.geometry is None or record.get("rotation_deg") is None:
         return None
     return (previous.geometry.heading_deg + float(record["rotation_deg"])) % 360.0
+
+
+def carried_camera(previous: SequenceFrame, record: dict[str, Any], width_px: int,
+                   ) -> dict[str, float]:
+    """``altitude_m`` and ``hfov_deg`` of the new frame (``width_px`` wide) from the previous
+    frame's GSD moved by the motion's scale and its camera's field of view, for a frame that
+    has no such telemetry; empty without a previous geometry, field of view or motion."""
+    geo, hfov = previous.geometry, previous.hfov_deg
+    if geo is None or hfov is None or "matrix" not in record:
+        return {}
+    m = np.asarray(record["matrix"], np.float64)
+    scale = float(record.get("scale") or math.sqrt(abs(np.linalg.det(m[:2, :2] / m[2, 2]))))
+    if not (math.isfinite(scale) and scale > 0):
+        return {}
+    gsd = geo.gsd_m * scale  # one new pixel covers `scale` previous pixels
+    return {"altitude_m": gsd * width_px / (2.0 * math.tan(math.radians(hfov) / 2.0)),
+            "hfov_deg": hfov}

@@ -7,9 +7,13 @@ job runner uses one per batch job; ``POST /localize`` with a ``flight_id`` one p
 
 A pair of consecutive frames is registered from the keypoints the engine found on both
 (``service.odometry.engine_step``: the new frame is localized first, its placement predicted at
-constant velocity from the previous step) or, when the engine found none on the frame before or
-there is no step to extrapolate, by SIFT before the new frame is localized
-(``service.odometry.odometry_step``: that step then predicts the new frame).
+constant velocity from the previous step) or, when the engine found none on the frame before,
+there is no step to extrapolate or the frame has no heading of its own, by SIFT before the new
+frame is localized (``service.odometry.odometry_step``: that step then predicts the new frame).
+
+A frame without heading, altitude or field of view takes them from the frame before it: the
+heading turned by the measured rotation, the altitude scaled by the measured scale change, the
+camera's field of view; so it is searched as a frame with telemetry is.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from service.odometry import (
     DEFAULT_ODOMETRY,
     FEATURES_KEY,
     SequenceFrame,
+    carried_camera,
     engine_step,
     extrapolated_motion,
     odometry_step,
@@ -55,7 +60,8 @@ DEFAULT_TELEMETRY_SIGMA_M = 60.0
 
 def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                   history: list[Observation], t: float, accel_sigma: float, *,
-                  heading_hint_deg: float | None = None) -> tuple[Prior | None, str]:
+                  heading_hint_deg: float | None = None,
+                  carried: dict[str, float] | None = None) -> tuple[Prior | None, str]:
     """The prior of one frame of a job and where its position came from:
 
     - ``track``: the flight's smoothed track (fixes and odometry so far) predicts the frame
@@ -64,9 +70,11 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
     - ``motion_model``: no telemetry position; the track carried forward;
     - ``upload_defaults``: the upload's default position.
 
-    (None, reason) when there is no position at all. Without a heading, ``heading_hint_deg``
-    (the previous frame's heading turned by the measured frame-to-frame rotation) or else the
-    heading of the flight's last fix is tried first.
+    (None, reason) when there is no position at all. ``carried``: heading, altitude and field
+    of view the flight's previous frame gives this one (``FlightSequence``), used where
+    neither the frame nor the upload gives them. Without a heading, ``heading_hint_deg`` (the
+    previous frame's heading turned by an extrapolated rotation) or else the heading of the
+    flight's last fix is tried first.
     """
     merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
@@ -84,6 +92,9 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
     else:
         return None, "no prior position: no telemetry, no earlier fix, no flight default"
     merged.update(own)
+    for k, v in (carried or {}).items():
+        if merged.get(k) is None:
+            merged[k] = v
     hint = None
     if merged.get("heading_deg") is None:
         hint = heading_hint_deg if heading_hint_deg is not None else next(
@@ -145,13 +156,17 @@ class FlightSequence:
             fix.pop(FEATURES_KEY, None)
             return fix
         image = self._decode(frame, name)
-        guide = self._extrapolated(previous, image, frame.t)  # then registered after
+        guide = None  # a frame without a heading is registered first: its rotation measured
+        if _has_heading(frame.prior, defaults):
+            guide = self._extrapolated(previous, image, frame.t)  # then registered after
         record, features = (None, None) if guide else self._sift(image, previous)
         if previous is not None and record is not None and "d_east_m" in record:
             history = [*history, Observation(frame.frame_id, frame.t, "pending",
                                              odometry=step_of(record))]
         hint, predicted = _prediction(previous, guide or record)
-        fix = self._localize(localize, frame, defaults, history, name, extra, hint, predicted)
+        carried = _carried_telemetry(previous, guide, record, image)
+        fix = self._localize(localize, frame, defaults, history, name, extra, hint, predicted,
+                             carried)
         features = _engine_features(fix, image) or features
         if guide is not None and previous is not None and image is not None:
             record, features = self._after(previous, image, features)
@@ -206,9 +221,9 @@ class FlightSequence:
                   history: list[Observation], name: str | None, extra: dict[str, Any] | None,
                   hint: float | None = None,
                   predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
-                  ) -> dict[str, Any]:
+                  carried: dict[str, float] | None = None) -> dict[str, Any]:
         prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
-                                      heading_hint_deg=hint)
+                                      heading_hint_deg=hint, carried=carried)
         if prior is not None and predicted is not None:
             prior = dataclasses.replace(prior, predicted_reference=predicted[0],
                                         predicted_px=predicted[1])
@@ -235,6 +250,27 @@ def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
     if previous is None or motion is None or "matrix" not in motion:
         return None, None
     return predicted_heading(previous, motion), predicted_homography(previous, motion)
+
+
+def _has_heading(own: dict[str, Any] | None, defaults: dict[str, Any]) -> bool:
+    return (own or {}).get("heading_deg") is not None or defaults.get("heading_deg") is not None
+
+
+def _carried_telemetry(previous: SequenceFrame | None, guide: dict[str, Any] | None,
+                       record: dict[str, Any] | None, image: NDArray[Any] | None,
+                       ) -> dict[str, float]:
+    """What a frame without heading, altitude or field of view of its own takes from the
+    frame before it: the camera (``carried_camera``) moved by the extrapolated or measured
+    motion, and the heading only when the motion was measured (an extrapolated turn is a
+    guess: it stays a hint)."""
+    motion = guide or record
+    if previous is None or image is None or motion is None:
+        return {}
+    out = carried_camera(previous, motion, int(image.shape[1]))
+    heading = predicted_heading(previous, record) if guide is None and record else None
+    if heading is not None and "matrix" in (record or {}):
+        out["heading_deg"] = heading
+    return out
 
 
 def _engine_features(fix: dict[str, Any], image: NDArray[Any] | None) -> FrameFeatures | None:

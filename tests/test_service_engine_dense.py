@@ -149,3 +149,19 @@ def test_a_dense_placement_over_nodata_is_measured_as_such() -> None:
     assert valid_fraction(valid, half, (60, 40)) < DENSE_MIN_VALID_FRACTION
     inside = np.array([[1.0, 0, 120], [0, 1.0, 50], [0, 0, 1.0]])
     assert valid_fraction(valid, inside, (60, 40)) == 0.0
+
+
+def test_a_window_without_room_for_the_frame_over_data_is_ruled_out() -> None:
+    """coverable: a necessary condition checked before any correlation — some placement must
+    be able to have DENSE_MIN_VALID_FRACTION of its footprint over data."""
+    from service.engine import PreparedFrame, coverable
+
+    frame = PreparedFrame(np.zeros((40, 60), np.float32), None, np.eye(3), (60, 40), 0.0, 1.0)
+    window = np.zeros((400, 400), bool)
+    assert not coverable(window, frame)  # all nodata
+    window[100:140, 100:160] = True  # exactly the frame's size
+    assert coverable(window, frame)
+    speckle = np.zeros((400, 400), bool)
+    speckle[::4, ::4] = True  # data on 1 pixel in 16: no footprint can be 80 % covered
+    assert not coverable(speckle, frame)
+    assert coverable(np.ones((50, 70), bool), frame)  # a window barely larger than the frame

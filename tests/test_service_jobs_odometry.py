@@ -226,3 +226,43 @@ def test_a_frame_without_keypoints_is_registered_by_sift(tmp_path: Path,
     for p, (e, n, _) in zip(track.points, path, strict=True):
         lat, lon = _latlon(e, n)
         assert haversine_m(lat, lon, p.lat, p.lon) < 3.0, p.frame_id
+
+
+def test_a_frame_without_telemetry_takes_heading_and_camera_from_the_one_before(
+        tmp_path: Path, ground: np.ndarray) -> None:
+    """Every third frame has no telemetry at all: its prior's heading is the frame before it
+    turned by the measured rotation, its altitude that frame's scaled by the measured scale
+    change, its field of view the camera's, so it is searched like a frame with telemetry."""
+    path = _path(12)
+    truth = {f"f{i:02d}": p for i, p in enumerate(path)}
+    frames = []
+    for i, (e, nn, heading) in enumerate(path):
+        lat, lon = _latlon(e + 20.0, nn - 10.0)
+        prior = None if i % 3 == 2 else {"altitude_m": 100.0, "hfov_deg": HFOV_DEG,
+                                         "heading_deg": heading, "lat": lat, "lon": lon,
+                                         "prior_sigma_m": 50.0}
+        frames.append(NewFrame(f"f{i:02d}", T0 + i, prior, _frame(ground, e, nn, heading)))
+    seen: list[Prior] = []
+    with Store(tmp_path / "s.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        JobRunner(store, _engine(truth, set(), seen), decode=_decode).run_job("j")
+    for i in range(2, 12, 3):
+        prior = seen[i]
+        assert prior.heading_deg == pytest.approx(path[i][2], abs=1.5), i
+        assert prior.altitude_m == pytest.approx(100.0, rel=0.03), i
+        assert prior.hfov_deg == pytest.approx(HFOV_DEG)
+        assert prior.heading_hint_deg is None
+
+
+def test_nothing_is_carried_without_the_frame_before(tmp_path: Path, ground: np.ndarray) -> None:
+    """The first frame of a flight has only what it brings (no heading, no camera)."""
+    e, n, heading = _path(1)[0]
+    lat, lon = _latlon(e, n)
+    frames = [NewFrame("f00", T0, {"lat": lat, "lon": lon, "prior_sigma_m": 30.0},
+                       _frame(ground, e, n, heading))]
+    seen: list[Prior] = []
+    with Store(tmp_path / "s.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        JobRunner(store, _engine({"f00": (e, n, heading)}, set(), seen),
+                  decode=_decode).run_job("j")
+    assert (seen[0].heading_deg, seen[0].altitude_m, seen[0].hfov_deg) == (None, None, None)
