@@ -7,13 +7,13 @@ job runner uses one per batch job; ``POST /localize`` with a ``flight_id`` one p
 
 A pair of consecutive frames is registered from the keypoints the engine found on both
 (``service.odometry.engine_step``: the new frame is localized first, its placement predicted at
-constant velocity from the previous step) or, when the engine found none on the frame before,
-there is no step to extrapolate or the frame has no heading of its own, by SIFT before the new
-frame is localized (``service.odometry.odometry_step``: that step then predicts the new frame).
+constant velocity from the previous step) or, when the engine found none on the frame before or
+there is no step to extrapolate, by SIFT before the new frame is localized
+(``service.odometry.odometry_step``: that step then predicts the new frame).
 
 A frame without heading, altitude or field of view takes them from the frame before it: the
-heading turned by the measured rotation, the altitude scaled by the measured scale change, the
-camera's field of view; so it is searched as a frame with telemetry is.
+heading turned by the (measured or extrapolated) rotation, the altitude scaled by the scale
+change, the camera's field of view; so it is searched as a frame with telemetry is.
 """
 
 from __future__ import annotations
@@ -156,9 +156,7 @@ class FlightSequence:
             fix.pop(FEATURES_KEY, None)
             return fix
         image = self._decode(frame, name)
-        guide = None  # a frame without a heading is registered first: its rotation measured
-        if _has_heading(frame.prior, defaults):
-            guide = self._extrapolated(previous, image, frame.t)  # then registered after
+        guide = self._extrapolated(previous, image, frame.t)  # then registered after
         record, features = (None, None) if guide else self._sift(image, previous)
         if previous is not None and record is not None and "d_east_m" in record:
             history = [*history, Observation(frame.frame_id, frame.t, "pending",
@@ -252,23 +250,20 @@ def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
     return predicted_heading(previous, motion), predicted_homography(previous, motion)
 
 
-def _has_heading(own: dict[str, Any] | None, defaults: dict[str, Any]) -> bool:
-    return (own or {}).get("heading_deg") is not None or defaults.get("heading_deg") is not None
-
-
 def _carried_telemetry(previous: SequenceFrame | None, guide: dict[str, Any] | None,
                        record: dict[str, Any] | None, image: NDArray[Any] | None,
                        ) -> dict[str, float]:
     """What a frame without heading, altitude or field of view of its own takes from the
-    frame before it: the camera (``carried_camera``) moved by the extrapolated or measured
-    motion, and the heading only when the motion was measured (an extrapolated turn is a
-    guess: it stays a hint)."""
+    frame before it, moved by the measured or extrapolated motion (``guide``: constant turn
+    rate, off by the change of turn rate over one interval, well inside the ±30° the
+    features tolerate): the heading turned by the rotation and the camera
+    (``carried_camera``)."""
     motion = guide or record
-    if previous is None or image is None or motion is None:
+    if previous is None or image is None or motion is None or "matrix" not in motion:
         return {}
     out = carried_camera(previous, motion, int(image.shape[1]))
-    heading = predicted_heading(previous, record) if guide is None and record else None
-    if heading is not None and "matrix" in (record or {}):
+    heading = predicted_heading(previous, motion)
+    if heading is not None:
         out["heading_deg"] = heading
     return out
 

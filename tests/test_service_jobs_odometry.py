@@ -228,11 +228,14 @@ def test_a_frame_without_keypoints_is_registered_by_sift(tmp_path: Path,
         assert haversine_m(lat, lon, p.lat, p.lon) < 3.0, p.frame_id
 
 
+@pytest.mark.parametrize("keypoints", [False, True], ids=["sift-measured", "extrapolated"])
 def test_a_frame_without_telemetry_takes_heading_and_camera_from_the_one_before(
-        tmp_path: Path, ground: np.ndarray) -> None:
+        tmp_path: Path, ground: np.ndarray, keypoints: bool) -> None:
     """Every third frame has no telemetry at all: its prior's heading is the frame before it
-    turned by the measured rotation, its altitude that frame's scaled by the measured scale
-    change, its field of view the camera's, so it is searched like a frame with telemetry."""
+    turned by the rotation (measured by SIFT, or extrapolated at constant turn rate when the
+    engine's keypoints register the pair afterwards: off by the change of turn rate where a
+    turn starts or ends), its altitude that frame's scaled by the scale change, its field of
+    view the camera's, so it is searched like a frame with telemetry."""
     path = _path(12)
     truth = {f"f{i:02d}": p for i, p in enumerate(path)}
     frames = []
@@ -245,10 +248,15 @@ def test_a_frame_without_telemetry_takes_heading_and_camera_from_the_one_before(
     seen: list[Prior] = []
     with Store(tmp_path / "s.sqlite") as store:
         store.create_job("j", "fl", frames, {})
-        JobRunner(store, _engine(truth, set(), seen), decode=_decode).run_job("j")
+        engine = _engine(truth, set(), seen, ground.shape[:2] if keypoints else None)
+        JobRunner(store, engine, decode=_decode).run_job("j")
     for i in range(2, 12, 3):
         prior = seen[i]
-        assert prior.heading_deg == pytest.approx(path[i][2], abs=1.5), i
+        turn_rate_changed = path[i][2] - path[i - 1][2] != path[i - 1][2] - path[i - 2][2]
+        tolerance = 16.0 if keypoints and turn_rate_changed else 1.5
+        assert prior.heading_deg is not None
+        off = (prior.heading_deg - path[i][2] + 180.0) % 360.0 - 180.0
+        assert abs(off) <= tolerance, (i, prior.heading_deg, path[i][2])
         assert prior.altitude_m == pytest.approx(100.0, rel=0.03), i
         assert prior.hfov_deg == pytest.approx(HFOV_DEG)
         assert prior.heading_hint_deg is None

@@ -50,10 +50,9 @@ def test_frames_sent_one_by_one_are_tracked_as_a_sequence(reference: RefImage,
     times = [fb.T0 + f.t_s for f in flight.frames]
     with LiveServer(create_app(settings)) as server, \
             httpx.Client(base_url=server.url, timeout=60) as http:
-        fixes, headed = [], []
+        fixes = []
         for k in range(n):
             prior = fb.cold_prior(plan, flight.frames, k, rng, flight.ref.local_crs)
-            headed.append(prior.heading_deg is not None)
             r = http.post("/localize", data=_form(prior, names[k], times[k], "live"),
                           files={"frame": (names[k], flight.blobs[k], "image/png")})
             assert r.status_code == 200, r.text
@@ -68,11 +67,7 @@ def test_frames_sent_one_by_one_are_tracked_as_a_sequence(reference: RefImage,
     for k in range(1, n):
         odo = fixes[k]["odometry"]
         assert odo["from_frame"] == names[k - 1] and "d_east_m" in odo, (k, odo)
-    # the engine's keypoints register a pair; a frame without a heading is registered by SIFT
-    # first, so its rotation is measured before it is searched
-    assert [fixes[k]["odometry"].get("features") for k in range(2, n)] == [
-        "engine:sift" if headed[k] else None for k in range(2, n)]
-    assert not all(headed) and any(headed[2:])
+    assert all(fixes[k]["odometry"].get("features") == "engine:sift" for k in range(2, n))
     tracked = [k for k in range(1, n) if (fixes[k]["diagnostics"].get("tracked") or {})
                .get("accepted")]
     assert tracked == list(range(1, n)), [f["diagnostics"].get("tracked") for f in fixes]
