@@ -275,30 +275,54 @@ def _map_centre(matrix: NDArray[np.float64], centre: NDArray[np.float64]) -> NDA
     return out
 
 
-def _jackknife_cov(pb: NDArray[np.float64], pa: NDArray[np.float64],
-                   centre: NDArray[np.float64], size: tuple[int, int],
-                   cells: int) -> NDArray[np.float64] | None:
+def _normaliser(pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Similarity taking ``pts`` to zero mean and unit RMS distance (conditioning)."""
+    centre = pts.mean(axis=0)
+    s = 1.0 / max(float(np.sqrt(((pts - centre) ** 2).sum(axis=1).mean())), 1e-9)
+    return np.array([[s, 0, -s * centre[0]], [0, s, -s * centre[1]], [0, 0, 1]], np.float64)
+
+
+def _apply(t: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    out: NDArray[np.float64] = pts @ t[:2, :2].T + t[:2, 2]
+    return out
+
+
+def _jackknife_cov(matrix: NDArray[np.float64], pb: NDArray[np.float64],
+                   pa: NDArray[np.float64], centre: NDArray[np.float64],
+                   size: tuple[int, int], cells: int) -> NDArray[np.float64] | None:
     """Delete-one-cell jackknife covariance of the mapped centre (spatially correlated
-    residuals, e.g. parallax of a 3-D scene); None with fewer than 4 occupied cells."""
+    residuals, e.g. parallax of a 3-D scene); None with fewer than 4 usable cells.
+
+    Each delete-one-cell homography is the Gauss-Newton step from ``matrix`` without that
+    cell's points (the least-squares refit to first order), in normalised coordinates."""
     w, h = size
     cx = np.clip((pb[:, 0] / w * cells).astype(int), 0, cells - 1)
     cy = np.clip((pb[:, 1] / h * cells).astype(int), 0, cells - 1)
-    cell = cy * cells + cx
-    occupied = np.unique(cell)
-    if occupied.size < 4:
+    occupied, cell = np.unique(cy * cells + cx, return_inverse=True)
+    counts = np.bincount(cell, minlength=len(occupied))
+    usable = np.flatnonzero(len(pb) - counts >= 8)
+    if occupied.size < 4 or usable.size < 4:
         return None
-    centres = []
-    for c in occupied:
-        keep = cell != c
-        if keep.sum() < 8:
-            continue
-        found, _ = cv2.findHomography(pb[keep], pa[keep], 0)
-        if found is not None and np.all(np.isfinite(found)):
-            centres.append(_map_centre(np.asarray(found, np.float64), centre))
-    g = len(centres)
-    if g < 4:
+    tb, ta = _normaliser(pb), _normaliser(pa)
+    m = ta @ (matrix / matrix[2, 2]) @ np.linalg.inv(tb)
+    m = m / m[2, 2]
+    xb, xa = _apply(tb, pb), _apply(ta, pa)
+    jac = _point_jacobian(m, xb[:, 0], xb[:, 1])  # (N, 2, 8)
+    p = xb @ m[:2, :2].T + m[:2, 2]
+    res = xa - p / (xb @ m[2, :2] + m[2, 2])[:, None]
+    onehot = (cell[None, :] == np.arange(len(occupied))[:, None]).astype(np.float64)
+    info = (onehot @ np.einsum("nki,nkj->nij", jac, jac).reshape(len(pb), 64)).reshape(-1, 8, 8)
+    grad = onehot @ np.einsum("nki,nk->ni", jac, res)
+    c = _apply(tb, centre[None])[0]
+    jc = _point_jacobian(m, c[:1], c[1:])[0]  # (2, 8)
+    try:
+        steps = np.linalg.solve(info.sum(0)[None] - info[usable],
+                                (grad.sum(0)[None] - grad[usable])[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # a cell holds the only points fixing some parameter
         return None
-    d = np.array(centres) - np.mean(centres, axis=0)
+    g = len(steps)
+    shifts = steps @ jc.T / ta[0, 0]  # back to frame a's pixels
+    d = shifts - shifts.mean(axis=0)
     out: NDArray[np.float64] = (g - 1) / g * d.T @ d
     return out
 
@@ -309,7 +333,7 @@ def _shift_cov(matrix: NDArray[np.float64], pb: NDArray[np.float64], pa: NDArray
     centre = np.array([size_b[0] / 2, size_b[1] / 2], np.float64)
     res = residuals_px(matrix, pb, pa)
     lsq = _lsq_cov(matrix, pb, float(np.sum(res ** 2)), centre)
-    jack = _jackknife_cov(pb, pa, centre, size_b, cells)
+    jack = _jackknife_cov(matrix, pb, pa, centre, size_b, cells)
     cov = lsq if jack is None or np.trace(jack) < np.trace(lsq) else jack
     return 0.5 * (cov + cov.T), float(np.sqrt(np.mean(res ** 2)))
 

@@ -219,3 +219,28 @@ def test_a_sequence_reuses_features_under_one_stretch(texture: NDArray[np.float3
         step = ok(motion_between(fa, fb))
         np.testing.assert_allclose(step.shift_px, [10.0, -30.0], atol=0.3)
         np.testing.assert_allclose(step.shift_px, ok(frame_motion(a, b)).shift_px, atol=0.3)
+
+
+def test_the_jackknife_is_the_delete_one_cell_refit() -> None:
+    """_jackknife_cov's Gauss-Newton steps give the covariance of refitting the homography
+    without each cell (the brute-force jackknife), on spatially correlated residuals."""
+    from models.odometry import _jackknife_cov
+
+    rng = np.random.default_rng(3)
+    truth = np.array([[0.99, -0.05, 12.0], [0.05, 1.01, -7.0], [1e-5, -2e-5, 1.0]])
+    pb = rng.uniform(0, [640, 512], size=(300, 2))
+    mapped = np.c_[pb, np.ones(len(pb))] @ truth.T
+    pa = mapped[:, :2] / mapped[:, 2:] + rng.normal(0, 0.7, pb.shape) + 0.8 * np.sin(pb / 90)
+    fit, _ = cv2.findHomography(pb, pa, 0)
+    centre = np.array([320.0, 256.0])
+    cell = np.clip((pb / [640, 512] * 4).astype(int), 0, 3) @ [1, 4]
+    centres = []
+    for c in np.unique(cell):
+        h, _ = cv2.findHomography(pb[cell != c], pa[cell != c], 0)
+        p = h @ [*centre, 1.0]
+        centres.append(p[:2] / p[2])
+    d = np.array(centres) - np.mean(centres, axis=0)
+    brute = (len(d) - 1) / len(d) * d.T @ d
+    fast = _jackknife_cov(np.asarray(fit, np.float64), pb, pa, centre, (640, 512), 4)
+    assert fast is not None
+    np.testing.assert_allclose(fast, brute, rtol=0.05, atol=1e-4)
