@@ -398,18 +398,20 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     origins = np.array([[t.key.col * step, t.key.row * step] for t in tiles], np.float64)
     xy = np.concatenate([t.xy.astype(np.float64) + origins[i] for i, t in enumerate(tiles)])
     owner = np.concatenate([np.full(len(t), i) for i, t in enumerate(tiles)])
-    centres = origins + size / 2.0
-    rel = xy[:, None, :] - origins[None, :, :]
-    inside = ((rel >= 0) & (rel < size)).all(axis=2)
-    dist = np.abs(xy[:, None, :] - centres[None, :, :]).max(axis=2)
-    dist[~inside] = np.inf
-    keep = np.argmin(dist, axis=1) == owner
-    if within is not None:
+    keep = np.ones(len(xy), bool)
+    if within is not None:  # first: the ownership test below is per point and tile
         u, v, r = within
-        keep &= np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
-    scores = np.concatenate([t.scores for t in tiles])[keep]
-    desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[keep])
-    feats = Features(xy[keep].astype(np.float32), scores.astype(np.float32), desc, frame_size)
+        keep = np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
+    idx = np.flatnonzero(keep)
+    centres = origins + size / 2.0
+    rel = xy[idx, None, :] - origins[None, :, :]
+    inside = ((rel >= 0) & (rel < size)).all(axis=2)
+    dist = np.abs(xy[idx, None, :] - centres[None, :, :]).max(axis=2)
+    dist[~inside] = np.inf
+    idx = idx[np.argmin(dist, axis=1) == owner[idx]]
+    scores = np.concatenate([t.scores for t in tiles])[idx]
+    desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[idx])
+    feats = Features(xy[idx].astype(np.float32), scores.astype(np.float32), desc, frame_size)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
 
 
