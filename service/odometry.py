@@ -44,6 +44,7 @@ FIX_HEADING_SIGMA_DEG = 1.0
 TELEMETRY_HEADING_SIGMA_DEG = 2.0
 FIX_GSD_REL_SIGMA = 0.02
 TELEMETRY_GSD_REL_SIGMA = 0.03
+GSD_STEP_REL_SIGMA = 0.01  # what one measured scale change adds to a carried GSD's σ
 DEFAULT_ODOMETRY = OdometryConfig()
 FEATURES_KEY = "_frame_features"
 """Where the fix dictionary of a flight's frame (batch or live) carries the engine's
@@ -76,22 +77,30 @@ class SequenceFrame:
     step: dict[str, Any] | None = None  # the verified odometry record that reached it
     step_dt_s: float | None = None  # the time that step spans, s
     hfov_deg: float | None = None  # the camera's horizontal field of view (its telemetry)
+    telemetry_gsd_m: float | None = None  # the GSD its own range telemetry gives
 
     @classmethod
     def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
            telemetry: dict[str, Any], features: FrameFeatures | None = None, *,
-           t: float | None = None, previous: SequenceFrame | None = None) -> SequenceFrame:
+           t: float | None = None, previous: SequenceFrame | None = None,
+           range_measured: bool = True) -> SequenceFrame:
         """The frame with what its fix and telemetry say about it (``fix["odometry"]`` the
-        step from ``previous``, when there is one)."""
+        step from ``previous``, when there is one). ``range_measured`` False: the telemetry's
+        ``altitude_m`` was carried from ``previous``, not measured on this frame."""
         h_px = fix.get("homography_px") if fix.get("status") == "ok" else None
         record = fix.get("odometry")
         verified = record is not None and "matrix" in record
         dt = (t - previous.t if verified and previous is not None and previous.t is not None
               and t is not None else None)
-        return cls(frame_id, grey(image), frame_geometry(fix, telemetry, int(image.shape[1])),
+        carried = carried_gsd(previous, record) if dt is not None and previous else None
+        if carried is not None and not range_measured:
+            telemetry = {k: v for k, v in telemetry.items() if k != "altitude_m"}
+        geometry = frame_geometry(fix, telemetry, int(image.shape[1]), carried)
+        return cls(frame_id, grey(image), geometry,
                    None if h_px is None else np.array(h_px, np.float64), fix.get("reference"),
                    features, t, record if dt is not None else None, dt,
-                   _positive(telemetry.get("hfov_deg")))
+                   _positive(telemetry.get("hfov_deg")),
+                   telemetry_gsd(telemetry, int(image.shape[1])) if range_measured else None)
 
 
 def _positive(v: Any) -> float | None:
@@ -106,12 +115,58 @@ def grey(image: NDArray[Any]) -> NDArray[Any]:
                                                else np.float32)
 
 
-def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None,
-                   width_px: int) -> Geometry | None:
+def carried_gsd(previous: SequenceFrame, record: dict[str, Any] | None,
+                ) -> tuple[tuple[float, float], float | None] | None:
+    """((GSD m, relative σ), the previous telemetry GSD m) of a frame from the previous
+    frame's and the verified step's scale change (one new pixel covers ``scale`` previous
+    pixels), with ``GSD_STEP_REL_SIGMA`` added per step; None without both."""
+    geo = previous.geometry
+    if geo is None or record is None or not record.get("scale"):
+        return None
+    scale = float(record["scale"])
+    own = None if previous.telemetry_gsd_m is None else previous.telemetry_gsd_m * scale
+    return (geo.gsd_m * scale, math.hypot(geo.gsd_rel_sigma, GSD_STEP_REL_SIGMA)), own
+
+
+def fused_gsd(telemetry: tuple[float, float] | None, carried: tuple[float, float] | None,
+              previous_telemetry_m: float | None = None) -> tuple[float, float] | None:
+    """The GSD (m, relative σ) from the telemetry's range and the one carried through the
+    image's scale change, averaged in log space by inverse variance.
+
+    A telemetry GSD more than 3σ from the carried one is left out: a laser range that hit
+    another surface than the one the image shows (a gap in a canopy), not a change of height,
+    which the image's scale would show. Unless it agrees with the previous frame's telemetry
+    GSD carried the same way (``previous_telemetry_m``, already scaled): two ranges in a row
+    that agree with each other say the carried value is the wrong one, and replace it."""
+    if telemetry is None or carried is None:
+        return telemetry or carried
+    (g_t, s_t), (g_c, s_c) = telemetry, carried
+    if abs(math.log(g_t / g_c)) > 3.0 * math.hypot(s_t, s_c):
+        gate = 3.0 * math.hypot(s_t, s_t, GSD_STEP_REL_SIGMA)
+        if previous_telemetry_m is not None and abs(math.log(g_t / previous_telemetry_m)) <= gate:
+            return telemetry
+        return carried
+    w_t, w_c = 1.0 / s_t ** 2, 1.0 / s_c ** 2
+    log_g = (w_t * math.log(g_t) + w_c * math.log(g_c)) / (w_t + w_c)
+    return math.exp(log_g), 1.0 / math.sqrt(w_t + w_c)
+
+
+def telemetry_gsd(prior: dict[str, Any] | None, width_px: int) -> float | None:
+    """The GSD (m) the telemetry's range and field of view give; None without both."""
+    p = prior or {}
+    if not (p.get("altitude_m") and p.get("hfov_deg")):
+        return None
+    return gsd_from_range(width_px, float(p["altitude_m"]), float(p["hfov_deg"]))
+
+
+def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None, width_px: int,
+                   carried: tuple[tuple[float, float], float | None] | None = None,
+                   ) -> Geometry | None:
     """The frame's geometry from its verified fix (``ok``: the homography's heading and scale),
-    else from its telemetry (``prior`` fields); None when neither gives both a heading and a
-    scale. A ``low_confidence`` fix's heading and scale are those of a coarse search
-    (±10°, ±10 %) and are not used."""
+    else from its telemetry (``prior`` fields), its GSD fused with ``carried`` (the previous
+    frame's through the measured scale change, ``fused_gsd``); None when neither gives both
+    a heading and a scale. A ``low_confidence`` fix's heading and scale are those of a coarse
+    search (±10°, ±10 %) and are not used."""
     heading = gsd = None
     h_sigma = g_sigma = 0.0
     if fix.get("status") == "ok":
@@ -122,9 +177,13 @@ def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None,
     p = prior or {}
     if heading is None and p.get("heading_deg") is not None:
         heading, h_sigma = float(p["heading_deg"]), TELEMETRY_HEADING_SIGMA_DEG
-    if gsd is None and p.get("altitude_m") and p.get("hfov_deg"):
-        gsd = gsd_from_range(width_px, float(p["altitude_m"]), float(p["hfov_deg"]))
-        g_sigma = TELEMETRY_GSD_REL_SIGMA
+    if gsd is None:
+        g_t = telemetry_gsd(p, width_px)
+        own = None if g_t is None else (g_t, TELEMETRY_GSD_REL_SIGMA)
+        fused = (fused_gsd(own, carried[0], carried[1]) if carried is not None
+                 else own)
+        if fused is not None:
+            gsd, g_sigma = fused
     if heading is None or gsd is None or not (math.isfinite(heading) and math.isfinite(gsd)):
         return None
     return Geometry(heading % 360.0, h_sigma, gsd, g_sigma)

@@ -173,7 +173,8 @@ class FlightSequence:
         if image is not None:
             telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
             self.previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
-                                             t=frame.t, previous=previous)
+                                             t=frame.t, previous=previous,
+                                             range_measured=_has_range(frame, defaults))
         return fix
 
     def _extrapolated(self, previous: SequenceFrame | None, image: NDArray[Any] | None,
@@ -248,6 +249,12 @@ def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
     if previous is None or motion is None or "matrix" not in motion:
         return None, None
     return predicted_heading(previous, motion), predicted_homography(previous, motion)
+
+
+def _has_range(frame: PendingFrame, defaults: dict[str, Any]) -> bool:
+    """The frame's altitude is its own (or the upload's), not carried from the one before."""
+    return ((frame.prior or {}).get("altitude_m") is not None
+            or defaults.get("altitude_m") is not None)
 
 
 def _carried_telemetry(previous: SequenceFrame | None, guide: dict[str, Any] | None,

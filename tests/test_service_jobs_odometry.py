@@ -274,3 +274,42 @@ def test_nothing_is_carried_without_the_frame_before(tmp_path: Path, ground: np.
         JobRunner(store, _engine({"f00": (e, n, heading)}, set(), seen),
                   decode=_decode).run_job("j")
     assert (seen[0].heading_deg, seen[0].altitude_m, seen[0].hfov_deg) == (None, None, None)
+
+
+def test_fused_gsd_leaves_out_a_range_off_the_surface_the_image_shows() -> None:
+    from service.odometry import fused_gsd
+
+    carried = (0.50, 0.02)
+    g, s = fused_gsd((0.51, 0.03), carried)  # agrees: averaged by inverse variance
+    assert 0.50 < g < 0.51 and s < 0.02
+    assert fused_gsd((0.68, 0.03), carried) == carried  # a 35 % jump the image did not see
+    # ... unless the previous frame's range (carried the same way) agrees with it: the
+    # carried value is the wrong one
+    assert fused_gsd((0.68, 0.03), carried, previous_telemetry_m=0.69) == (0.68, 0.03)
+    assert fused_gsd(None, carried) == carried and fused_gsd((0.5, 0.03), None) == (0.5, 0.03)
+
+
+def test_a_laser_range_through_a_canopy_gap_does_not_lengthen_the_step(
+        tmp_path: Path, ground: np.ndarray) -> None:
+    """Frame 3's range is 35 % long (the laser hit the floor through a gap): the image's
+    scale did not change, so the step from frame 3 keeps the carried GSD."""
+    path = _path(8)
+    truth = {f"f{i:02d}": p for i, p in enumerate(path)}
+    frames = []
+    for i, (e, nn, heading) in enumerate(path):
+        frames.append(NewFrame(f"f{i:02d}", T0 + i, {
+            "altitude_m": 135.0 if i == 3 else 100.0, "hfov_deg": HFOV_DEG,
+            "heading_deg": heading, **({} if i else dict(zip(("lat", "lon"), _latlon(e, nn),
+                                                           strict=True)))},
+            _frame(ground, e, nn, heading)))
+    seen: list[Prior] = []
+    with Store(tmp_path / "s.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        JobRunner(store, _engine(truth, set(f"f{i:02d}" for i in range(1, 8)), seen),
+                  decode=_decode).run_job("j")
+        fixes = store.fixes("fl")
+    for k in range(1, 8):
+        odo = fixes[k]["odometry"]
+        true_step = np.subtract(path[k][:2], path[k - 1][:2])
+        assert math.hypot(odo["d_east_m"] - true_step[0],
+                          odo["d_north_m"] - true_step[1]) < 0.6, (k, odo)
