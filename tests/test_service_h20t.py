@@ -33,10 +33,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.realdata]
 SEQUENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "uav_thermal" / \
     "h20t_leipzig"
 HFOV_DEG = math.degrees(2 * math.atan(640 * 12e-3 / 2 / 13.5))  # 13.5 mm lens, 12 µm pitch
-DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 13.6 % at most "
-               "(frame 8, after the laser range hit a gap in the canopy twice), 5.6 % at the "
-               "end (7.6 m after 135.6 m); the image's top edge faces ~9.4° while "
-               "GimbalYawDegree says 6.0° (see docs/BENCHMARKS.md, frame-to-frame odometry)")
+DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 8.4 % at most "
+               "(frame 3, 1.5 m after 17.7 m), 5.5 % at the end (7.5 m after 135.6 m); the "
+               "image's top edge faces ~9.4° while GimbalYawDegree says 6.0°, a 3.4° offset "
+               "that alone is 6 % of every step (see docs/BENCHMARKS.md, frame-to-frame "
+               "odometry)")
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +93,10 @@ def test_every_frame_gets_a_position_by_odometry(denied_flight: dict[str, Any]) 
     assert all(b > a for a, b in itertools.pairwise(sigmas))  # it grows
     # a plain SIFT odometry drifts 31.6 % here (42.8 m, docs/BENCHMARKS.md); ours:
     assert errors[-1] < 0.10 * denied_flight["flown"][-1], errors
+    # the laser ranges through canopy gaps (frames 5 and 7) are left out of the GSD: without
+    # that the drift reaches 13.6 % at frame 8
+    flown = denied_flight["flown"]
+    assert max(e / f for e, f in zip(errors[1:], flown[1:], strict=True)) < 0.10, errors
 
 
 @pytest.mark.xfail(strict=True, reason=DRIFT_XFAIL)

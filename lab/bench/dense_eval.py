@@ -151,8 +151,19 @@ class Row:
     reason: str
 
 
-def scene_images(scene: Scene, data: Path) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-    """(the RGB reference, the thermal image), 8-bit."""
+def scene_images(scene: Scene, data: Path, control: bool = False,
+                 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """(the RGB reference, the thermal image), 8-bit. ``control``: the "thermal" image is the
+    reference's own grey over the same ground (no change of modality, an exact truth)."""
+    satellite, thermal = _scene_images(scene, data)
+    if control:
+        grey = cv2.cvtColor(satellite, cv2.COLOR_RGB2GRAY)
+        o = int(scene.offset_px)
+        thermal = np.ascontiguousarray(grey[o:o + thermal.shape[0], o:o + thermal.shape[1]])
+    return satellite, thermal
+
+
+def _scene_images(scene: Scene, data: Path) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     if scene.name == "landsat8":
         return landsat8_images(data)
     base = data / "cross_modal" / "stgl_boson"
@@ -309,18 +320,19 @@ Group = tuple[str, NDArray[np.uint8], list[Frame]]
 """(name, the RGB reference, the frames that lie in it)."""
 
 
-def scene_groups(scene: Scene, data: Path, seed: int = 0) -> list[Group]:
+def scene_groups(scene: Scene, data: Path, seed: int = 0, control: bool = False,
+                 ) -> list[Group]:
     """The scene's references, each with its frames: one for a map cut into flights, one per
     pair for SRIF."""
     if scene.name == "srif":
         return srif_groups(data)
-    satellite, thermal = scene_images(scene, data)
+    satellite, thermal = scene_images(scene, data, control)
     return [("map", satellite, cut_flights(scene, thermal, seed))]
 
 
 def run(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[str], tmp: Path,
-        seed: int = 0) -> list[Row]:
-    groups = scene_groups(scene, data, seed)
+        seed: int = 0, control: bool = False) -> list[Row]:
+    groups = scene_groups(scene, data, seed, control)
     rows: list[Row] = []
     extractors: dict[str, FeatureExtractor] = {}
     for method in methods:
@@ -409,14 +421,14 @@ class _FlightEngine:
 
 
 def run_flights(scene: Scene, data: Path, offsets: Sequence[float], methods: Sequence[str],
-                tmp: Path, seed: int = 0) -> list[Row]:
+                tmp: Path, seed: int = 0, control: bool = False) -> list[Row]:
     """Each path as one batch job through ``service.jobs.JobRunner`` (the service's path:
     frame-to-frame odometry, the track narrowing each frame's search), every frame with its
     own prior as telemetry; negatives against the elsewhere reference. None for a scene
     without paths (SRIF)."""
     if not scene.paths:
         return []
-    satellite, thermal = scene_images(scene, data)
+    satellite, thermal = scene_images(scene, data, control)
     frames = cut_flights(scene, thermal, seed)
     extractor = load_extractor("llfe-fast-fr", threads=0)
     caches = reference_caches(scene, tmp, "map", satellite, extractor)
@@ -555,6 +567,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         choices=list(FLIGHT_METHODS),
                         help="methods to run with each path uploaded as one batch")
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame and prior errors")
+    parser.add_argument("--control", action="store_true",
+                        help="cut the frames from the reference's own grey instead of the "
+                             "thermal image (same geometry and errors, no change of modality, "
+                             "exact truth): what the geometry alone costs; stgl and landsat8")
     parser.add_argument("--out", type=Path, default=Path("runs/bench/dense"),
                         help="write dense-SCENE.md and dense-SCENE.json here")
 
@@ -563,19 +579,25 @@ def run_command(args: argparse.Namespace) -> int:
     """Run with parsed options: the table to stdout, markdown and JSON to ``--out``."""
     scene = SCENES[args.scene]
     offsets = args.offsets or list(scene.offsets_m)
+    if args.control and scene.name == "srif":
+        print("irfix-lab bench dense: error: --control needs a scene cut from one map "
+              "(stgl, landsat8)", file=sys.stderr)
+        return 2
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            rows = run(scene, args.data, offsets, args.methods, Path(tmp), args.seed)
+            rows = run(scene, args.data, offsets, args.methods, Path(tmp), args.seed,
+                       args.control)
             rows += run_flights(scene, args.data, offsets, args.flight_methods, Path(tmp),
-                                args.seed)
+                                args.seed, args.control)
     except FileNotFoundError as exc:
         print(f"irfix-lab bench dense: error: {exc}", file=sys.stderr)
         return 2
     summary = summarize(scene, rows)
     table = markdown(scene, summary)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"dense-{scene.name}.md").write_text(table + "\n", encoding="utf-8")
-    (args.out / f"dense-{scene.name}.json").write_text(json.dumps(
+    stem = f"dense-{scene.name}" + ("-control" if args.control else "")
+    (args.out / f"{stem}.md").write_text(table + "\n", encoding="utf-8")
+    (args.out / f"{stem}.json").write_text(json.dumps(
         {"summary": summary, "rows": [dataclasses.asdict(r) for r in rows]}, indent=1),
         encoding="utf-8")
     sys.stdout.write(table + "\n")
