@@ -579,6 +579,8 @@ def run_command(args: argparse.Namespace) -> int:
     """Run with parsed options: the table to stdout, markdown and JSON to ``--out``."""
     scene = SCENES[args.scene]
     offsets = args.offsets or list(scene.offsets_m)
+    if args.control:  # the truth is exact: no shifted-truth column
+        scene = dataclasses.replace(scene, gt_shift_px=None)
     if args.control and scene.name == "srif":
         print("irfix-lab bench dense: error: --control needs a scene cut from one map "
               "(stgl, landsat8)", file=sys.stderr)
