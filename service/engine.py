@@ -70,7 +70,7 @@ from tiles.geodesy import (
 )
 from tiles.grid import Bounds, TileGrid, TileKey
 from tiles.raster import RasterPatch
-from tiles.store import TileStore
+from tiles.store import TileStore, unit_descriptors
 
 log = logging.getLogger(__name__)
 
@@ -377,12 +377,6 @@ def candidate_tiles(reference: Reference, prior: Prior, radius_m: float,
     return keys[: config.max_candidate_tiles]
 
 
-def _renormalised(desc: NDArray[np.floating]) -> NDArray[np.float32]:
-    """float16 descriptors (N, D) back to float32 unit vectors (float16 rounding)."""
-    out = np.asarray(desc, np.float32)
-    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
-
-
 def gather_reference(reference: Reference, keys: Sequence[TileKey],
                      within: tuple[float, float, float] | None = None) -> ReferenceFeatures:
     """Union of the tiles' features in working-frame pixels, each point kept by one tile only
@@ -410,7 +404,7 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     dist[~inside] = np.inf
     idx = idx[np.argmin(dist, axis=1) == owner[idx]]
     scores = np.concatenate([t.scores for t in tiles])[idx]
-    desc = _renormalised(np.concatenate([t.descriptors for t in tiles])[idx])
+    desc = unit_descriptors(np.concatenate([t.descriptors for t in tiles])[idx])
     feats = Features(xy[idx].astype(np.float32), scores.astype(np.float32), desc, frame_size)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
 

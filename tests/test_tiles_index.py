@@ -63,7 +63,7 @@ def test_build_writes_manifest_and_tiles(built: Path, reference: Path) -> None:
     names = sorted(p.name for p in built.iterdir())
     assert names == ["manifest.json", m.tiles_file]  # no WAL side files once finished
     data = json.loads((built / "manifest.json").read_text())
-    assert data["cache_key"] == m.cache_key and data["schema_version"] == 1
+    assert data["cache_key"] == m.cache_key and data["schema_version"] == 2
 
 
 def test_stored_keypoints_are_georeferenced_and_off_nodata(built: Path,
@@ -74,9 +74,10 @@ def test_stored_keypoints_are_georeferenced_and_off_nodata(built: Path,
         for key in store.tile_keys():
             tile = store.get(key)
             assert tile is not None and len(tile) > 0
-            assert tile.descriptors.dtype == np.float16 and tile.descriptors.shape[1] == 128
-            norms = np.linalg.norm(tile.descriptors.astype(np.float32), axis=1)
-            assert np.allclose(norms, 1.0, atol=2e-3)
+            assert tile.descriptors.dtype == np.int8 and tile.descriptors.shape[1] == 128
+            assert (np.abs(tile.descriptors).max(axis=1) == 127).all()  # each row's scale
+            norms = np.linalg.norm(tile.to_features(grid.tile_px).descriptors, axis=1)
+            assert np.allclose(norms, 1.0, atol=1e-5)
             x, y = pixel_to_map(grid.transform(key), tile.xy[:, 0], tile.xy[:, 1])
             assert np.allclose(tile.map_xy[:, 0], x) and np.allclose(tile.map_xy[:, 1], y)
             assert tile.bounds == grid.bounds(key)
@@ -340,3 +341,60 @@ def test_finalize_waits_for_a_reader_of_the_partial_file(built: Path, tmp_path: 
     with contextlib.closing(sqlite3.connect(path)) as db:
         assert db.execute("PRAGMA journal_mode").fetchone() == ("delete",)
     assert not path.with_name(path.name + "-wal").exists()
+
+
+def test_int8_descriptors_keep_their_directions() -> None:
+    """Quantized descriptors give the float32 cosines to within 5e-3 and the same nearest
+    neighbours (SIFT-like non-negative and LLFE-like signed unit vectors)."""
+    from tiles.store import quantize_descriptors, unit_descriptors
+
+    rng = np.random.default_rng(0)
+    for signed in (False, True):
+        d = rng.normal(size=(400, 128)).astype(np.float32)
+        d = d if signed else np.abs(d) ** 2
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        q = quantize_descriptors(d)
+        assert q.dtype == np.int8 and q.nbytes == 400 * 128
+        back = unit_descriptors(q)
+        queries = d[:100] + 0.3 * rng.normal(size=(100, 128)).astype(np.float32)
+        queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+        exact, approx = queries @ d.T, queries @ back.T
+        assert np.abs(exact - approx).max() < 5e-3
+        top2 = np.sort(exact, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-2  # a nearest neighbour not tied within 1e-2
+        assert clear.sum() > 20
+        assert (exact.argmax(axis=1) == approx.argmax(axis=1))[clear].all()
+
+
+def test_a_schema_1_cache_with_float16_descriptors_still_serves(reference: Path,
+                                                                tmp_path: Path) -> None:
+    """A cache written before the int8 layout (schema 1, float16 descriptors) opens and gives
+    the same descriptor directions; ``irfix index`` then sees it as stale and rebuilds."""
+    import sqlite3
+
+    cache = tmp_path / "c"
+    build_index(reference, cache, SiftExtractor(), SETTINGS)
+    m = read_manifest(cache)
+    assert m is not None
+    with open_store(cache) as store:
+        new = {k: store.get(k) for k in store.tile_keys()}
+    with contextlib.closing(sqlite3.connect(cache / m.tiles_file)) as db, db:
+        for key, tile in new.items():
+            assert tile is not None
+            f16 = tile.to_features(256).descriptors.astype(np.float16)
+            db.execute("UPDATE tiles SET descriptors=? WHERE col=? AND row=?",
+                       (f16.tobytes(), key.col, key.row))
+        db.execute("UPDATE meta SET value=? WHERE name='cache_key'", ("0" * 64,))
+    manifest = json.loads((cache / "manifest.json").read_text())
+    # an old schema's key (the version is part of it) and so its own file name
+    manifest.update(schema_version=1, cache_key="0" * 64,
+                    tiles_file="tiles-" + "0" * 16 + ".sqlite")
+    (cache / m.tiles_file).rename(cache / manifest["tiles_file"])
+    (cache / "manifest.json").write_text(json.dumps(manifest))
+    with open_store(cache) as store:
+        for key, tile in new.items():
+            old = store.get(key)
+            assert old is not None and tile is not None and old.descriptors.dtype == np.float16
+            cos = (old.to_features(256).descriptors * tile.to_features(256).descriptors).sum(1)
+            assert cos.min() > 0.999
+    assert build_index(reference, cache, SiftExtractor(), SETTINGS).status == "rebuilt"

@@ -7,7 +7,7 @@ The driver (this process) plans the grid, skips the tiles already in the cache a
 batches of tile keys to one ``TileWorker`` actor per CPU. Each actor opens the reference itself
 (a path every node sees, or a COG URL) and loads the extractor once, with one thread: the number
 of workers is the parallelism. It reads its own windows and returns finished ``TileFeatures``
-(map coordinates, float16 descriptors). The driver is the single writer of the SQLite cache.
+(map coordinates, int8 descriptors). The driver is the single writer of the SQLite cache.
 It writes each result as it arrives, with a bounded number of batches in flight (``ray.wait``),
 so everything the build shares with ``build_index`` holds: the same tiles and bytes, the same
 manifest and cache key, resume after a killed driver. A killed worker process is restarted by

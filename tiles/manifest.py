@@ -22,7 +22,10 @@ from tiles.errors import CacheError
 from tiles.grid import Bounds, TileGrid, WorkingFrame
 from tiles.raster import ReferenceIdentity
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""Cache layout written by this version: 2 stores descriptors as int8, each scaled by its
+largest component (128 bytes for 128-d); 1 stored them as float16. Both are read."""
+READABLE_SCHEMAS = (1, 2)
 MANIFEST_NAME = "manifest.json"
 
 

@@ -4,7 +4,8 @@ Layout of a cache directory::
 
     manifest.json              the finished index (written atomically: temp file + os.replace)
     tiles-<key16>.sqlite       one row per processed tile: bounds, keypoints (tile pixels and
-                               map coordinates), scores, float16 descriptors
+                               map coordinates), scores, int8 descriptors (float16 in
+                               caches of schema 1, which are still read)
 
 While a build runs, its SQLite file is in WAL mode and ``manifest.json`` still describes the
 previous index (if any); each tile is one transaction, so an interrupted build resumes where
@@ -42,6 +43,7 @@ from tiles.grid import Bounds, TileGrid, TileKey, pixel_to_map
 from tiles.lookup import SpatialIndex
 from tiles.manifest import (
     MANIFEST_NAME,
+    READABLE_SCHEMAS,
     SCHEMA_VERSION,
     CacheStats,
     Manifest,
@@ -69,7 +71,8 @@ class TileFeatures:
     """Stored features of one tile.
 
     ``xy`` are tile pixels (corner origin), ``map_xy`` the same points in the working CRS;
-    ``descriptors`` are float16 (use ``to_features`` for float32 ``models`` features).
+    ``descriptors`` are int8, each row scaled by its largest component (float16 from a
+    schema-1 cache): directions only, ``to_features`` gives float32 unit vectors.
     """
 
     key: TileKey
@@ -77,7 +80,7 @@ class TileFeatures:
     xy: NDArray[np.float32]
     map_xy: NDArray[np.float64]
     scores: NDArray[np.float32]
-    descriptors: NDArray[np.float16]
+    descriptors: NDArray[Any]  # int8 (schema 2) or float16 (schema 1), (N, D)
     valid_fraction: float
 
     def __len__(self) -> int:
@@ -89,12 +92,32 @@ class TileFeatures:
                    + self.descriptors.nbytes)
 
     def to_features(self, tile_px: int) -> Features:
-        return Features(self.xy, self.scores, self.descriptors.astype(np.float32),
+        return Features(self.xy, self.scores, unit_descriptors(self.descriptors),
                         (tile_px, tile_px))
 
     def descriptor_blob(self) -> bytes:
-        """The stored descriptors (float16)."""
-        return np.ascontiguousarray(self.descriptors, np.float16).tobytes()
+        """The stored descriptors (int8)."""
+        return np.ascontiguousarray(quantize_descriptors(self.descriptors)).tobytes()
+
+
+def quantize_descriptors(desc: NDArray[np.generic]) -> NDArray[np.int8]:
+    """(N, D) descriptors → int8 directions: each row scaled so its largest component is
+    ±127 and rounded (int8 rows are returned as they are). Matching compares directions
+    (cosines), so the scale is not kept; the rounding moves a unit descriptor's cosine to
+    another by about 1e-3."""
+    d = np.asarray(desc)
+    if d.dtype == np.int8:
+        return d
+    d32 = d.astype(np.float32)
+    peak = np.maximum(np.abs(d32).max(axis=1, keepdims=True) if d32.size else 1.0, 1e-12)
+    return np.clip(np.rint(d32 * (127.0 / peak)), -127, 127).astype(np.int8)
+
+
+def unit_descriptors(desc: NDArray[np.generic]) -> NDArray[np.float32]:
+    """Stored descriptors (int8 or float16) → float32 unit vectors."""
+    out = np.asarray(desc, np.float32)
+    out = out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
+    return np.ascontiguousarray(out, np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -103,14 +126,15 @@ class TileFeatures:
 
 def make_tile_features(grid: TileGrid, key: TileKey, features: Features,
                        valid_fraction: float) -> TileFeatures:
-    """Attach map coordinates and bounds to a tile's features; descriptors → float16."""
+    """Attach map coordinates and bounds to a tile's features; descriptors → int8."""
     xy = np.ascontiguousarray(features.xy, np.float32).reshape(-1, 2)
     mx, my = pixel_to_map(grid.transform(key), xy[:, 0], xy[:, 1])
     dim = features.descriptors.shape[1] if features.descriptors.ndim == 2 else 0
     return TileFeatures(
         key=key, bounds=grid.bounds(key), xy=xy, map_xy=np.stack([mx, my], axis=1),
         scores=np.ascontiguousarray(features.scores, np.float32).reshape(-1),
-        descriptors=np.ascontiguousarray(features.descriptors, np.float16).reshape(-1, dim),
+        descriptors=quantize_descriptors(
+            np.asarray(features.descriptors, np.float32).reshape(-1, dim)),
         valid_fraction=float(valid_fraction))
 
 
@@ -159,17 +183,23 @@ CREATE TABLE IF NOT EXISTS tiles (
 """
 
 
-def _tile_from_row(row: tuple[Any, ...], dim: int) -> TileFeatures:
+def descriptor_dtype(schema_version: int) -> type[np.int8] | type[np.float16]:
+    """How a cache of this schema stores descriptors."""
+    return np.float16 if schema_version == 1 else np.int8
+
+
+def _tile_from_row(row: tuple[Any, ...], dim: int,
+                   dtype: type[np.int8] | type[np.float16] = np.int8) -> TileFeatures:
     col, r, west, south, east, north, n, vf, xy, mxy, sc, de = row
-    if len(de) != n * dim * 2:  # float16 descriptors
+    if len(de) != n * dim * np.dtype(dtype).itemsize:
         raise CacheError(f"tile ({col}, {r}) holds {len(de)} descriptor bytes, the cache's "
-                         f"model makes {n} × {dim}")
+                         f"model makes {n} × {dim} {np.dtype(dtype).name}")
     return TileFeatures(
         key=TileKey(col, r), bounds=Bounds(west, south, east, north),
         xy=np.frombuffer(xy, np.float32).reshape(n, 2),
         map_xy=np.frombuffer(mxy, np.float64).reshape(n, 2),
         scores=np.frombuffer(sc, np.float32),
-        descriptors=np.frombuffer(de, np.float16).reshape(n, dim),
+        descriptors=np.frombuffer(de, dtype).reshape(n, dim),
         valid_fraction=vf)
 
 
@@ -331,7 +361,8 @@ class TileStore:
                                    (key.col, key.row)).fetchone()
             if row is None:
                 return None
-            tile = _tile_from_row(row, self.manifest.model.descriptor_dim)
+            tile = _tile_from_row(row, self.manifest.model.descriptor_dim,
+                                  descriptor_dtype(self.manifest.schema_version))
             self._remember(tile)
             return tile
 
@@ -383,8 +414,10 @@ def check_fresh(manifest: Manifest, *, model_sha256: str | None = None,
                 check_reference: bool = True) -> None:
     """Raise ``StaleCacheError`` if the cache no longer matches its model, preprocessing or
     reference file (a missing reference file is not an error: the cache is self-contained)."""
-    if manifest.schema_version != SCHEMA_VERSION:
-        raise StaleCacheError(f"cache schema {manifest.schema_version}, expected {SCHEMA_VERSION}")
+    if manifest.schema_version not in READABLE_SCHEMAS:
+        raise StaleCacheError(f"cache schema {manifest.schema_version}, this version reads "
+                              f"{', '.join(map(str, READABLE_SCHEMAS))} (writes "
+                              f"{SCHEMA_VERSION}): rebuild it with `irfix index`")
     if model_sha256 is not None and model_sha256 != manifest.model.sha256:
         raise StaleCacheError(f"cache built with model {manifest.model.name} "
                               f"{manifest.model.sha256[:12]}, not {model_sha256[:12]}")
