@@ -172,7 +172,8 @@ def window_spectrum(values: NDArray[np.float32], template_hw: tuple[int, int]) -
     box = (max(3, tw | 1), max(3, th | 1))
     centred = np.stack([ch - cv2.blur(ch, box, borderType=cv2.BORDER_REFLECT)
                         for ch in values]).astype(np.float32)
-    shape = (cv2.getOptimalDFTSize(h + th), cv2.getOptimalDFTSize(w + tw))
+    # valid offsets only: a circular correlation of size ≥ the window never wraps into them
+    shape = (cv2.getOptimalDFTSize(h), cv2.getOptimalDFTSize(w))
     spectra = np.stack([_spectrum(ch, shape) for ch in centred])
     energy = _spectrum((centred ** 2).sum(axis=0), shape)
     return WindowSpectrum(centred, spectra, energy, shape)

@@ -76,6 +76,30 @@ def test_correlate_finds_a_masked_template_at_its_offset() -> None:
     assert np.all(surface <= 1.0 + 1e-3)
 
 
+def test_correlate_is_the_masked_ncc_at_every_valid_offset() -> None:
+    """The FFT surface equals the NCC summed directly over the template's mask, offset by
+    offset (so no circular wrap reaches the valid offsets, whatever the FFT size)."""
+    world = structure_map(texture(70, 90, seed=2).astype(np.float32) / 255)
+    template = world[:, 20:45, 30:62].copy() + 0.05
+    mask = np.ones(template.shape[1:], bool)
+    mask[:6, -8:] = False
+    spec = window_spectrum(world, template.shape[1:])
+    surface = correlate(template, mask, spec)
+    m = mask.astype(np.float32)
+    t = (template - (template * m).sum(axis=(1, 2), keepdims=True) / m.sum()) * m
+    h, w = template.shape[1:]
+    num = np.zeros(surface.shape)
+    den = np.zeros(surface.shape)
+    for y in range(surface.shape[0]):
+        for x in range(surface.shape[1]):
+            patch = spec.values[:, y:y + h, x:x + w]
+            num[y, x] = float((t * patch).sum())
+            den[y, x] = float(((patch ** 2).sum(axis=0) * m).sum())
+    floor = 0.05 * float(np.median(den))
+    direct = num / (np.sqrt((t ** 2).sum()) * np.sqrt(np.maximum(den, floor)))
+    np.testing.assert_allclose(surface, direct, atol=2e-4)
+
+
 def test_subpixel_recovers_the_vertex_of_a_parabola() -> None:
     y, x = np.mgrid[0:9, 0:9].astype(np.float32)
     surface = -((y - 4.3) ** 2) - (x - 3.8) ** 2
