@@ -715,6 +715,8 @@ def coverable(valid: NDArray[np.bool_], frame: PreparedFrame, slack: float = 1.1
     ``DENSE_MIN_VALID_FRACTION`` of its footprint over data: a square round the footprint (any
     rotation, up to ``slack`` times its scale) must hold that many valid pixels somewhere.
     A necessary condition, so it only rules out windows that are (nearly) all nodata."""
+    if valid.all():
+        return True
     h, w = frame.image.shape[:2]
     area = float(frame.valid.sum()) if frame.valid is not None else float(h * w)
     side = math.ceil(slack * math.hypot(h, w))
