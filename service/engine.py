@@ -392,11 +392,10 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     origins = np.array([[t.key.col * step, t.key.row * step] for t in tiles], np.float64)
     xy = np.concatenate([t.xy.astype(np.float64) + origins[i] for i, t in enumerate(tiles)])
     owner = np.concatenate([np.full(len(t), i) for i, t in enumerate(tiles)])
-    keep = np.ones(len(xy), bool)
+    idx = np.arange(len(xy))
     if within is not None:  # first: the ownership test below is per point and tile
         u, v, r = within
-        keep = np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r
-    idx = np.flatnonzero(keep)
+        idx = np.flatnonzero(np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r)
     centres = origins + size / 2.0
     rel = xy[idx, None, :] - origins[None, :, :]
     inside = ((rel >= 0) & (rel < size)).all(axis=2)
