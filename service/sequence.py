@@ -60,7 +60,6 @@ DEFAULT_TELEMETRY_SIGMA_M = 60.0
 
 def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                   history: list[Observation], t: float, accel_sigma: float, *,
-                  heading_hint_deg: float | None = None,
                   carried: dict[str, float] | None = None) -> tuple[Prior | None, str]:
     """The prior of one frame of a job and where its position came from:
 
@@ -72,9 +71,8 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
 
     (None, reason) when there is no position at all. ``carried``: heading, altitude and field
     of view the flight's previous frame gives this one (``FlightSequence``), used where
-    neither the frame nor the upload gives them. Without a heading, ``heading_hint_deg`` (the
-    previous frame's heading turned by an extrapolated rotation) or else the heading of the
-    flight's last fix is tried first.
+    neither the frame nor the upload gives them. Still without a heading, the heading of the
+    flight's last fix is tried first (``Prior.heading_hint_deg``).
     """
     merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
@@ -97,7 +95,7 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
             merged[k] = v
     hint = None
     if merged.get("heading_deg") is None:
-        hint = heading_hint_deg if heading_hint_deg is not None else next(
+        hint = next(
             (o.heading_deg for o in reversed(history) if o.usable and o.heading_deg is not None),
             None)
     return Prior(lat=float(merged["lat"]), lon=float(merged["lon"]),
@@ -161,9 +159,9 @@ class FlightSequence:
         if previous is not None and record is not None and "d_east_m" in record:
             history = [*history, Observation(frame.frame_id, frame.t, "pending",
                                              odometry=step_of(record))]
-        hint, predicted = _prediction(previous, guide or record)
+        predicted = _prediction(previous, guide or record)
         carried = _carried_telemetry(previous, guide, record, image)
-        fix = self._localize(localize, frame, defaults, history, name, extra, hint, predicted,
+        fix = self._localize(localize, frame, defaults, history, name, extra, predicted,
                              carried)
         features = _engine_features(fix, image) or features
         if guide is not None and previous is not None and image is not None:
@@ -218,11 +216,10 @@ class FlightSequence:
 
     def _localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
                   history: list[Observation], name: str | None, extra: dict[str, Any] | None,
-                  hint: float | None = None,
                   predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
                   carried: dict[str, float] | None = None) -> dict[str, Any]:
         prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
-                                      heading_hint_deg=hint, carried=carried)
+                                      carried=carried)
         if prior is not None and predicted is not None:
             prior = dataclasses.replace(prior, predicted_reference=predicted[0],
                                         predicted_px=predicted[1])
@@ -243,12 +240,13 @@ class FlightSequence:
 
 
 def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
-                ) -> tuple[float | None, tuple[str, tuple[tuple[float, ...], ...]] | None]:
-    """(heading hint, predicted homography) of the new frame from ``previous`` and the
-    motion to it (measured or extrapolated); Nones without them."""
+                ) -> tuple[str, tuple[tuple[float, ...], ...]] | None:
+    """The predicted homography of the new frame from ``previous`` and the motion to it
+    (measured or extrapolated); None without them. (Its heading is carried as the frame's
+    ``heading_deg`` when it has none: ``_carried_telemetry``.)"""
     if previous is None or motion is None or "matrix" not in motion:
-        return None, None
-    return predicted_heading(previous, motion), predicted_homography(previous, motion)
+        return None
+    return predicted_homography(previous, motion)
 
 
 def _has_range(frame: PendingFrame, defaults: dict[str, Any]) -> bool:
