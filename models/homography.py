@@ -27,6 +27,15 @@ def corner_to_index(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
+def similarity_normaliser(pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(3, 3) similarity taking (N, 2) ``pts`` to zero mean and RMS distance √2 (Hartley's
+    conditioning for homography estimation and its covariance)."""
+    centre = pts.mean(axis=0)
+    spread = float(np.sqrt(((pts - centre) ** 2).sum(axis=1).mean())) or 1.0
+    s = float(np.sqrt(2.0)) / spread
+    return np.array([[s, 0, -s * centre[0]], [0, s, -s * centre[1]], [0, 0, 1]], np.float64)
+
+
 def jacobian(matrix: NDArray[np.float64], x: float, y: float) -> NDArray[np.float64]:
     """2×2 Jacobian of the homography ``matrix`` at point (x, y)."""
     p = matrix @ np.array([x, y, 1.0])

@@ -23,7 +23,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import ImageInputError
-from models.homography import HomographyConfig, estimate_homography, jacobian, residuals_px
+from models.homography import (
+    HomographyConfig,
+    estimate_homography,
+    jacobian,
+    residuals_px,
+    similarity_normaliser,
+)
 from models.keypoints import DetectorConfig, detect
 from models.match import MatchConfig, match_features
 from models.types import Features
@@ -275,13 +281,6 @@ def _map_centre(matrix: NDArray[np.float64], centre: NDArray[np.float64]) -> NDA
     return out
 
 
-def _normaliser(pts: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Similarity taking ``pts`` to zero mean and unit RMS distance (conditioning)."""
-    centre = pts.mean(axis=0)
-    s = 1.0 / max(float(np.sqrt(((pts - centre) ** 2).sum(axis=1).mean())), 1e-9)
-    return np.array([[s, 0, -s * centre[0]], [0, s, -s * centre[1]], [0, 0, 1]], np.float64)
-
-
 def _apply(t: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
     out: NDArray[np.float64] = pts @ t[:2, :2].T + t[:2, 2]
     return out
@@ -303,7 +302,7 @@ def _jackknife_cov(matrix: NDArray[np.float64], pb: NDArray[np.float64],
     usable = np.flatnonzero(len(pb) - counts >= 8)
     if occupied.size < 4 or usable.size < 4:
         return None
-    tb, ta = _normaliser(pb), _normaliser(pa)
+    tb, ta = similarity_normaliser(pb), similarity_normaliser(pa)
     m = ta @ (matrix / matrix[2, 2]) @ np.linalg.inv(tb)
     m = m / m[2, 2]
     xb, xa = _apply(tb, pb), _apply(ta, pa)

@@ -47,7 +47,13 @@ from numpy.typing import NDArray
 
 from models.dense import DenseConfig, DenseResult, register_dense
 from models.errors import ImageInputError
-from models.homography import HomographyConfig, HomographyResult, corner_to_index, jacobian
+from models.homography import (
+    HomographyConfig,
+    HomographyResult,
+    corner_to_index,
+    jacobian,
+    similarity_normaliser,
+)
 from models.match import MatchConfig
 from models.refine import RefineConfig
 from models.register import RegisterConfig, refine, verify
@@ -518,13 +524,6 @@ def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Es
 # stage 5: uncertainty
 
 
-def _similarity_normaliser(pts: NDArray[np.float64]) -> Matrix:
-    centre = pts.mean(axis=0)
-    spread = float(np.sqrt(((pts - centre) ** 2).sum(axis=1).mean())) or 1.0
-    s = math.sqrt(2.0) / spread
-    return np.array([[s, 0, -s * centre[0]], [0, s, -s * centre[1]], [0, 0, 1]], np.float64)
-
-
 def _project(h: Matrix, pts: NDArray[np.float64]) -> tuple[NDArray[np.float64],
                                                          NDArray[np.float64]]:
     """Projected points (N, 2) and the Jacobian (N, 2, 8) w.r.t. h's first 8 entries."""
@@ -549,7 +548,7 @@ def homography_covariance(matrix: Matrix, src: NDArray[np.float64], dst: NDArray
     mapped point; ``inflation`` scales the result (calibrated for correlated keypoint errors).
     """
     n = src.shape[0]
-    ts, td = _similarity_normaliser(src), _similarity_normaliser(dst)
+    ts, td = similarity_normaliser(src), similarity_normaliser(dst)
     hn = td @ matrix @ np.linalg.inv(ts)
     hn = hn / hn[2, 2]
     src_n = src @ ts[:2, :2].T + ts[:2, 2]
