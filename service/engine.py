@@ -102,6 +102,11 @@ class Prior:
     a 3×3 homography from the frame's pixels to that reference's working-frame pixels (the
     previous frame's fix composed with the frame-to-frame motion). The frame is then matched
     once, warped by it, before any hypothesis search (``track_estimate``).
+
+    ``own_position`` (lat, lon, σ m): the frame's own telemetry position when ``lat``/``lon``
+    are the flight's track prediction. Keypoints are searched around the prediction; the dense
+    stage searches around ``own_position``, so that its placement does not depend on the track
+    and the flight can confirm it (``service.confirmation``).
     """
 
     lat: float
@@ -115,6 +120,15 @@ class Prior:
     roll_deg: float | None = None
     predicted_px: tuple[tuple[float, ...], ...] | None = None
     predicted_reference: str | None = None
+    own_position: tuple[float, float, float] | None = None
+
+    def dense_prior(self) -> Prior:
+        """The prior the dense stage searches around (``own_position`` when set)."""
+        if self.own_position is None:
+            return self
+        lat, lon, sigma = self.own_position
+        return dataclasses.replace(self, lat=lat, lon=lon, sigma_m=sigma, own_position=None,
+                                   predicted_px=None, predicted_reference=None)
 
 
 @dataclass(frozen=True)
@@ -820,10 +834,16 @@ def _centre(matrix: Matrix, size: tuple[int, int]) -> tuple[float, float]:
     return float(p[0] / p[2]), float(p[1] / p[2])
 
 
+def _frame_gsd(frame: PreparedFrame, reference: Reference) -> float:
+    """Metres per original frame pixel of a frame scaled to the reference's GSD."""
+    return reference.gsd_m * frame.scale
+
+
 def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: EngineConfig,
               diagnostics: dict[str, Any]) -> Fix:
-    """The fix of a dense placement: always ``low_confidence`` (no single-frame test separates
-    a right placement from a wrong one on real night thermal, docs/BENCHMARKS.md), with an
+    """The fix of a dense placement: ``low_confidence`` (no single-frame test separates a
+    right placement from a wrong one on real night thermal, docs/BENCHMARKS.md; a flight can
+    confirm it, ``service.confirmation``), with an
     isotropic σ from the sub-windows' residuals and a registration floor. When another
     rotation hypothesis placed the frame elsewhere, the covariance is that of the two
     placements as a mixture weighted by their correlation peaks (w₁Σ + w₂Σ + w₁w₂·ddᵀ)."""
@@ -832,7 +852,11 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
         "peak": round(res.peak, 4), "second": round(res.second, 4), "psr": round(res.psr, 2),
         "subwindows_agree": res.subwindows_agree, "subwindows": res.subwindows,
         "rotation_error_deg": res.rotation_deg, "scale_error": round(res.scale, 4),
-        "window_px": list(found.window_px)}
+        "window_px": list(found.window_px), "reference_gsd_m": reference.gsd_m,
+        "prior_sigma_m": prior.sigma_m if prior.sigma_m is not None
+        else config.default_prior_sigma_m,
+        "frame_half_diagonal_m": round(0.5 * math.hypot(*found.prepared.original_size)
+                                       * _frame_gsd(found.prepared, reference), 2)}
     fix = make_fix(found.estimate, found.prepared, reference, prior, config, diagnostics)
     rmse = res.rmse_px if math.isfinite(res.rmse_px) else 0.0
     sigma_m = max(rmse, config.dense_sigma_floor_px) * reference.gsd_m
@@ -1081,8 +1105,15 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     diag["hypotheses"] = list(search.tried)
     diag["frame_size"] = [w, h]
     if search.best is None:
-        return done(_without_keypoints(image, prior, near, config, progress, search, diag,
-                                       timings))
+        dense_prior, dense_near = prior.dense_prior(), near
+        if dense_prior is not prior:
+            dense_near = covering(references, dense_prior, (w, h), config)
+            if dense_near:
+                diag["dense_window"] = "own_position"
+            else:  # the frame's own position is off every reference: the track's window
+                dense_prior, dense_near = prior, near
+        return done(_without_keypoints(image, dense_prior, dense_near, config, progress,
+                                       search, diag, timings))
     est, prepared, ref, ref_feats = search.best
     if tracked is None and config.refine_passes > 0 and progress.allows("refinement"):
         t = time.perf_counter()

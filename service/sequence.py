@@ -14,6 +14,10 @@ there is no step to extrapolate, by SIFT before the new frame is localized
 A frame without heading, altitude or field of view takes them from the frame before it: the
 heading turned by the (measured or extrapolated) rotation, the altitude scaled by the scale
 change, the camera's field of view; so it is searched as a frame with telemetry is.
+
+A dense placement (``low_confidence`` on its own) becomes ``ok`` when the flight confirms it:
+the frames before it placed in a row, each by a search around its own telemetry, moved as
+the odometry says (``service.confirmation``; its ``diagnostics.confirmation``).
 """
 
 from __future__ import annotations
@@ -29,6 +33,13 @@ from typing import Any
 from numpy.typing import NDArray
 
 from models.odometry import FrameFeatures, OdometryConfig, Stretch
+from service.confirmation import (
+    DEFAULT_CONFIRMATION,
+    ConfirmConfig,
+    Placement,
+    confirm,
+    placement_of,
+)
 from service.engine import Prior
 from service.errors import BusyError, InvalidImageError
 from service.odometry import (
@@ -64,7 +75,9 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
     """The prior of one frame of a job and where its position came from:
 
     - ``track``: the flight's smoothed track (fixes and odometry so far) predicts the frame
-      more tightly than its own telemetry and agrees with it — the search is narrowed;
+      more tightly than its own telemetry and agrees with it — the keypoint search is
+      narrowed (the dense stage still searches around the frame's own position,
+      ``Prior.own_position``);
     - ``telemetry``: the frame's own position;
     - ``motion_model``: no telemetry position; the track carried forward;
     - ``upload_defaults``: the upload's default position.
@@ -78,8 +91,11 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
     predicted = predict_prior(history, t, accel_sigma)
     source = "telemetry"
+    own_position = None
     if "lat" in own and "lon" in own:
         if predicted is not None and _narrower(own, predicted):
+            own_position = (float(own["lat"]), float(own["lon"]),
+                            float(own.get("prior_sigma_m") or DEFAULT_TELEMETRY_SIGMA_M))
             own = {**own, **_carried(predicted)}
             source = "track"
     elif predicted is not None:
@@ -104,7 +120,7 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                  heading_deg=_opt(merged.get("heading_deg")),
                  hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint,
                  pitch_deg=_opt(merged.get("pitch_deg")),
-                 roll_deg=_opt(merged.get("roll_deg"))), source
+                 roll_deg=_opt(merged.get("roll_deg")), own_position=own_position), source
 
 
 def _carried(predicted: tuple[float, float, float]) -> dict[str, float]:
@@ -132,13 +148,16 @@ class FlightSequence:
     Not thread-safe: one flight's frames run one after another (``LiveFlights.hold``)."""
 
     def __init__(self, decode: DecodeFn | None, odometry: OdometryConfig | None,
-                 accel_sigma: float) -> None:
+                 accel_sigma: float, confirmation: ConfirmConfig = DEFAULT_CONFIRMATION) -> None:
         """``decode`` and ``odometry`` (both set): consecutive frames are registered to each
-        other; otherwise every frame only gets its prior from the track."""
+        other; otherwise every frame only gets its prior from the track. ``confirmation``:
+        when the flight makes a dense placement ``ok``."""
         self.decode = decode
         self.odometry = odometry
         self.accel_sigma = accel_sigma
         self.previous: SequenceFrame | None = None
+        self.confirmation = confirmation
+        self.chain: list[Placement] = []  # the latest placements in a row (confirmation)
 
     def localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
                  history: list[Observation], name: str | None = None,
@@ -173,7 +192,26 @@ class FlightSequence:
             self.previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
                                              t=frame.t, previous=previous,
                                              range_measured=_has_range(frame, defaults))
+        self._confirm(fix)
         return fix
+
+    def _confirm(self, fix: dict[str, Any]) -> None:
+        """Extend the chain of placements with ``fix`` and make a dense placement ``ok``
+        when the flight confirms it (``service.confirmation``)."""
+        placement = placement_of(fix, self.confirmation) if _independent(fix) else None
+        if placement is None:
+            self.chain = []
+            return
+        linked = (self.chain and (fix.get("odometry") or {}).get("from_frame")
+                  == self.chain[-1].frame_id and placement.step_m is not None)
+        self.chain = [*self.chain[-(self.confirmation.frames - 1):], placement] if linked \
+            else [placement]
+        confirmed = confirm(self.chain, self.confirmation)
+        if confirmed is None:
+            return
+        fix["status"] = "ok"
+        fix["reason"] = ""  # an ok fix has none; diagnostics.confirmation says why it is ok
+        fix.setdefault("diagnostics", {})["confirmation"] = confirmed
 
     def _extrapolated(self, previous: SequenceFrame | None, image: NDArray[Any] | None,
                       t: float) -> dict[str, Any] | None:
@@ -271,6 +309,18 @@ def _carried_telemetry(previous: SequenceFrame | None, guide: dict[str, Any] | N
     if heading is not None:
         out["heading_deg"] = heading
     return out
+
+
+def _independent(fix: dict[str, Any]) -> bool:
+    """The fix's placement came from a search that did not use the flight's track: a
+    keypoint fix (verified on its own), or a dense placement searched around the frame's own
+    telemetry or the upload's default position."""
+    if "dense" not in (fix.get("diagnostics") or {}):
+        return True
+    source = fix.get("prior_source")
+    return source in ("telemetry", "upload_defaults") or (
+        source == "track" and (fix.get("diagnostics") or {}).get("dense_window")
+        == "own_position")
 
 
 def _engine_features(fix: dict[str, Any], image: NDArray[Any] | None) -> FrameFeatures | None:

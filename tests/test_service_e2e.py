@@ -240,10 +240,18 @@ def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any]
 
 
 def test_stgl_thermal_fixes_frame_by_frame(stgl_flight: dict[str, Any]) -> None:
-    """The dense stage frame by frame, searching where the track predicts: most frames within
-    10 m (measured: 5 of 8; 182, 17.6, 4.4, 4.8, 6.8, 14.1, 9.0, 1.6 m), every one
-    ``low_confidence`` (no single-frame rule is trusted with ``ok`` on thermal)."""
-    errors = stgl_flight["fix_err"]
-    assert set(stgl_flight["statuses"]) == {"low_confidence"}
+    """The dense stage frame by frame, each frame searched around its own telemetry: most
+    frames within 10 m (measured: 6 of 8; 182, 17.6, 4.4, 4.8, 6.8, 3.6, 9.7, 2.1 m). A
+    placement alone is ``low_confidence``; the flight confirms the ones that end four
+    placements in a row moving as the odometry says (``service.confirmation``; measured:
+    frames 5–7), and every ``ok`` is within 10 m."""
+    errors, statuses = stgl_flight["fix_err"], stgl_flight["statuses"]
+    assert set(statuses) <= {"low_confidence", "ok"}, statuses
     assert statistics.median(errors) < 10.0, errors
     assert sum(e < 10.0 for e in errors) > len(errors) / 2, errors
+    assert statuses[:4] == ["low_confidence"] * 4  # frames 0 and 1 are 182 and 18 m off
+    assert statuses.count("ok") >= 3, statuses
+    assert all(e < 10.0 for e, s in zip(errors, statuses, strict=True) if s == "ok"), (
+        errors, statuses)
+    assert all("confirmation" in fx["diagnostics"] for fx in stgl_flight["fixes"]
+               if fx["status"] == "ok")

@@ -90,6 +90,31 @@ def test_dense_only_places_a_frame_sparse_matching_is_not_asked_about(
     assert fix.diagnostics["hypotheses"] == []  # sparse matching did not run
 
 
+def test_dense_stage_searches_around_the_frames_own_position(world: dict[str, Any]) -> None:
+    """A flight's frame whose prior is the track's prediction (``lat``/``lon``, here 200 m
+    off with σ 10 m: a window that misses the frame) is placed by the dense stage around its
+    own telemetry (``own_position``), so its placement does not depend on the track."""
+    store, size = world["store"], 224
+    col, row = 470.0, 380.0
+    frame = thermal_like(world["pixels"], col, row, size, turn_deg=30.0)
+    own = prior_near(store, col, row, size, heading_deg=36.0)
+    lat, lon = latlon(store, col - 400, row)  # the track's prediction, 200 m west
+    tracked = dataclasses.replace(own, lat=lat, lon=lon, sigma_m=10.0)
+    wrong = localize(frame, tracked, [world["ref"]], world["extractor"], DENSE_ONLY)
+    assert wrong.lat is None or haversine_m(*latlon(store, col, row), wrong.lat,
+                                            wrong.lon) > 50.0
+    assert own.sigma_m is not None
+    prior = dataclasses.replace(tracked, own_position=(own.lat, own.lon, own.sigma_m))
+    fix = localize(frame, prior, [world["ref"]], world["extractor"], DENSE_ONLY)
+    assert fix.status == "low_confidence", fix.reason
+    assert fix.lat is not None and fix.lon is not None
+    assert haversine_m(*latlon(store, col, row), fix.lat, fix.lon) < 2.0
+    assert fix.diagnostics["dense_window"] == "own_position"
+    assert fix.diagnostics["dense"]["reference_gsd_m"] == pytest.approx(GSD)
+    assert fix.prior_distance_m == pytest.approx(
+        haversine_m(own.lat, own.lon, fix.lat, fix.lon), abs=0.05)
+
+
 def test_fallback_keeps_a_verified_sparse_fix(world: dict[str, Any]) -> None:
     store, size = world["store"], 256
     col, row = 400.0, 420.0

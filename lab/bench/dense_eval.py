@@ -515,6 +515,10 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
                                        if shift is not None else None),
             "median_error_m": statistics.median(errs) if errs else None,
             "ok": sum(r.status == "ok" for r in pos),
+            "ok_within_near": sum(r.status == "ok" and r.error_m is not None
+                                  and r.error_m <= near for r in pos),
+            "ok_max_error_m": max((r.error_m for r in pos
+                                   if r.status == "ok" and r.error_m is not None), default=None),
             "low_confidence": sum(r.status == "low_confidence" for r in pos),
             "wrong_ok": wrong_pos, "negatives": len(neg), "wrong_ok_negatives": wrong_neg,
             "placed_negatives": sum(r.error_m is not None for r in neg),
@@ -535,14 +539,16 @@ def markdown(scene: Scene, summary: Sequence[dict[str, Any]]) -> str:
     shift = ("" if scene.gt_shift_px is None else
              f"within {near:g} m of GT + ({scene.gt_shift_px[0]:g}, {scene.gt_shift_px[1]:g}) px")
     lines = [f"| prior off | method | within {near:g} m | within {far:g} m | {shift} "
-             "| median error | ok / low_conf | wrong ok (pos; neg) | NEES | p50 |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             f"| median error | ok / low_conf | ok within {near:g} m, max | wrong ok (pos; neg) "
+             "| NEES | p50 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(
             f"| {s['prior_offset_m']:g} m | {s['method']} | {pct(s['within_near'])} | "
             f"{pct(s['within_far'])} | {pct(s['within_near_shifted_gt'])} | "
             f"{num(s['median_error_m'])} m | {s['ok']} / "
-            f"{s['low_confidence']} of {s['frames']} | {s['wrong_ok']}; "
+            f"{s['low_confidence']} of {s['frames']} | {s['ok_within_near']} of {s['ok']}, "
+            f"{num(s['ok_max_error_m'])} m | {s['wrong_ok']}; "
             f"{s['wrong_ok_negatives']} of {s['negatives']} | {num(s['nees'])} | "
             f"{num(s['p50_ms'], '.0f')} ms |")
     return "\n".join(lines)
@@ -566,7 +572,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),
                         choices=list(FLIGHT_METHODS),
                         help="methods to run with each path uploaded as one batch")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the frame and prior errors")
+    parser.add_argument("--seed", type=int, nargs="+", default=[0],
+                        help="seeds of the frame and prior errors: one draw of the paths per "
+                             "seed, pooled in one table")
     parser.add_argument("--control", action="store_true",
                         help="cut the frames from the reference's own grey instead of the "
                              "thermal image (same geometry and errors, no change of modality, "
@@ -587,10 +595,12 @@ def run_command(args: argparse.Namespace) -> int:
         return 2
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            rows = run(scene, args.data, offsets, args.methods, Path(tmp), args.seed,
-                       args.control)
-            rows += run_flights(scene, args.data, offsets, args.flight_methods, Path(tmp),
-                                args.seed, args.control)
+            rows = []
+            for seed in args.seed:
+                rows += run(scene, args.data, offsets, args.methods, Path(tmp), seed,
+                            args.control)
+                rows += run_flights(scene, args.data, offsets, args.flight_methods, Path(tmp),
+                                    seed, args.control)
     except FileNotFoundError as exc:
         print(f"irfix-lab bench dense: error: {exc}", file=sys.stderr)
         return 2
