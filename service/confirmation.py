@@ -16,6 +16,11 @@ placement counts only when its window is narrow: 3σ of its prior at most the fr
 diagonal beyond the frame (``ConfirmConfig.max_margin``). On the STGL benchmark, wider windows
 (100 m priors for 256–384 m frames) confirmed a pattern 220 m away on 3 of 128 negatives.
 
+Each placement must also agree with the prior its window was searched around (χ² gate,
+prior σ and the placement's covariance): the window reaches farther than 3σ from the prior
+(its radius adds the frame's half diagonal), and a look-alike out there is one the prior rules
+out.
+
 Placements are compared with their error *relative to each other*
 (``ConfirmConfig.relative_sigma_px``): the thermal↔visible offset that consecutive frames share
 cancels in a step, so the relative error is much smaller than a placement's absolute σ.
@@ -64,6 +69,9 @@ class Placement:
             (a dense placement: ``relative_sigma_px`` × the reference GSD, isotropic; a
             keypoint fix: its own covariance).
         dense: a dense placement (one that needs confirming) or a keypoint fix.
+        prior_d2: a dense placement's squared Mahalanobis distance from the prior its window
+            was searched around (prior σ and the placement's covariance); 0 for a keypoint
+            fix.
         step_m: (east, north) odometry from the flight's previous frame to this one, m.
         step_cov_m2: (2, 2) covariance of ``step_m``.
     """
@@ -75,6 +83,7 @@ class Placement:
     dense: bool
     step_m: tuple[float, float] | None = None
     step_cov_m2: NDArray[np.float64] | None = None
+    prior_d2: float = 0.0
 
 
 def placement_of(fix: dict[str, Any], config: ConfirmConfig) -> Placement | None:
@@ -88,13 +97,15 @@ def placement_of(fix: dict[str, Any], config: ConfirmConfig) -> Placement | None
         return None
     if not dense and (status != "ok" or fix.get("covariance_m") is None):
         return None
+    prior_d2 = 0.0
     if dense:
         info = fix["diagnostics"]["dense"]
-        margin_m = 3.0 * float(info.get("prior_sigma_m") or math.inf)
-        if not margin_m <= config.max_margin * float(info.get("frame_half_diagonal_m") or 0.0):
+        sigma = float(info.get("prior_sigma_m") or math.inf)
+        if not 3.0 * sigma <= config.max_margin * float(info.get("frame_half_diagonal_m") or 0):
             return None  # a window wide enough to hold look-alikes that move with the frame
         gsd = float(info.get("reference_gsd_m") or 1.0)
         rel = np.eye(2) * (config.relative_sigma_px * gsd) ** 2
+        prior_d2 = _prior_d2(fix, info, sigma)
     else:
         rel = np.asarray(fix["covariance_m"], np.float64)
     step, step_cov = None, None
@@ -103,7 +114,21 @@ def placement_of(fix: dict[str, Any], config: ConfirmConfig) -> Placement | None
         step = (float(odo["d_east_m"]), float(odo["d_north_m"]))
         step_cov = np.asarray(odo["cov_m2"], np.float64)
     return Placement(str(fix.get("frame_id")), float(fix["lat"]), float(fix["lon"]), rel, dense,
-                     step, step_cov)
+                     step, step_cov, prior_d2)
+
+
+def _prior_d2(fix: dict[str, Any], info: dict[str, Any], sigma_m: float) -> float:
+    """d² of a dense placement from the centre of its window (∞ when the fix lacks it)."""
+    if info.get("prior_lat") is None or info.get("prior_lon") is None:
+        return math.inf
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    lat = math.radians(float(fix["lat"]))
+    d = np.array([(float(fix["lon"]) - float(info["prior_lon"])) * k * math.cos(lat),
+                  (float(fix["lat"]) - float(info["prior_lat"])) * k])
+    cov = np.eye(2) * sigma_m ** 2
+    if fix.get("covariance_m") is not None:
+        cov = cov + np.asarray(fix["covariance_m"], np.float64)
+    return _d2(d, cov)
 
 
 def local_offset_m(a: Placement, b: Placement) -> NDArray[np.float64]:
@@ -128,6 +153,8 @@ def confirm(chain: Sequence[Placement], config: ConfirmConfig) -> dict[str, Any]
     run = chain[-n:]
     if any(p.step_m is None or p.step_cov_m2 is None for p in run[1:]):
         return None
+    if max(p.prior_d2 for p in run) > config.gate:  # a placement its own prior rules out
+        return None
     d2_steps = []
     total_step = np.zeros(2)
     total_step_cov = np.zeros((2, 2))
@@ -144,4 +171,5 @@ def confirm(chain: Sequence[Placement], config: ConfirmConfig) -> dict[str, Any]
     if max(d2_steps) > config.gate or d2_end > config.gate or d2_still <= config.gate:
         return None
     return {"frames": [p.frame_id for p in run], "step_d2": [round(v, 2) for v in d2_steps],
-            "end_d2": round(d2_end, 2), "motion_d2": round(d2_still, 1), "gate": config.gate}
+            "end_d2": round(d2_end, 2), "motion_d2": round(d2_still, 1),
+            "prior_d2": [round(p.prior_d2, 2) for p in run], "gate": config.gate}

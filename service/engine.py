@@ -853,6 +853,7 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
         "subwindows_agree": res.subwindows_agree, "subwindows": res.subwindows,
         "rotation_error_deg": res.rotation_deg, "scale_error": round(res.scale, 4),
         "window_px": list(found.window_px), "reference_gsd_m": reference.gsd_m,
+        "prior_lat": prior.lat, "prior_lon": prior.lon,
         "prior_sigma_m": prior.sigma_m if prior.sigma_m is not None
         else config.default_prior_sigma_m,
         "frame_half_diagonal_m": round(0.5 * math.hypot(*found.prepared.original_size)

@@ -34,10 +34,12 @@ def at(e_m: float, n_m: float) -> tuple[float, float]:
 def dense_fix(i: int, e_m: float, n_m: float, *, step: tuple[float, float] | None = STEP,
               source: str = "telemetry", status: str = "low_confidence") -> dict[str, Any]:
     lat, lon = at(e_m, n_m)
+    prior_lat, prior_lon = at(e_m + 30.0, n_m - 20.0)  # the window's centre, 36 m away
     fix: dict[str, Any] = {
         "frame_id": f"f{i}", "status": status, "lat": lat, "lon": lon, "prior_source": source,
         "covariance_m": [[64.0, 0.0], [0.0, 64.0]],
         "diagnostics": {"dense": {"peak": 0.1, "reference_gsd_m": 1.0, "prior_sigma_m": 40.0,
+                                  "prior_lat": prior_lat, "prior_lon": prior_lon,
                                   "frame_half_diagonal_m": 160.0}}}
     if step is not None and i > 0:
         fix["odometry"] = {"from_frame": f"f{i - 1}", "d_east_m": step[0], "d_north_m": step[1],
@@ -108,6 +110,21 @@ def test_a_window_wider_than_the_frame_confirms_nothing() -> None:
     for f in fixes[2:4]:
         f["diagnostics"]["dense"]["prior_sigma_m"] = 100.0
     assert [f["status"] for f in run_sequence(fixes)] == ["low_confidence"] * 6
+
+
+def test_a_placement_its_prior_rules_out_confirms_nothing() -> None:
+    """A look-alike 150 m from the window's centre (σ 40 m: d² ≈ 13 > 9.21) that moves with
+    the frames: every step agrees, but the prior rules the placement out."""
+    fixes = truth_fixes(6)
+    p = placement_of(fixes[0], CONFIG)
+    assert p is not None and p.prior_d2 == pytest.approx(36.06 ** 2 / (40 ** 2 + 64), rel=0.01)
+    for k, f in enumerate(fixes):
+        if k >= 2:  # each window centred 150 m from where the frame was placed
+            f["diagnostics"]["dense"]["prior_lat"], f["diagnostics"]["dense"]["prior_lon"] = \
+                at(k * STEP[0] - 120.0, k * STEP[1] - 90.0)
+    far = placement_of(fixes[3], CONFIG)
+    assert far is not None and far.prior_d2 == pytest.approx(13.5, abs=1.0)
+    assert all(f["status"] == "low_confidence" for f in run_sequence(fixes))
 
 
 def test_frames_without_a_placement_or_a_step_do_not_place() -> None:

@@ -6,6 +6,8 @@ Scenes (``SCENES``):
 - ``stgl``: flights cut from the real STGL FLIR Boson night-thermal map (``GT.json``: thermal ==
   satellite[512:1024, 512:1024], ±8 px), localized in the Bing satellite image, written as a
   GeoTIFF (UTM 40N, 1 m/px) and indexed like any reference. Tilts up to 20°.
+- ``stgl-640``: the same map with 640×512 frames at 0.6 m (384 × 307 m, two paths, north and
+  east, tilts up to 10°): the frame size of a radiometric UAV camera, for the latency.
 - ``landsat8``: frames cut from Landsat-8 TIRS B10 (thermal infrared, 100 m resampled to 30 m),
   localized in the B4/B3/B2 composite of the same scene (one pixel grid, EPSG:32616, 30 m).
   Nadir; 128–160 px frames (3.8–4.8 km).
@@ -82,6 +84,7 @@ class Scene:
         max_search_radius_m: the engine's cap on the searched radius (``EngineConfig``,
             ``IRFIX_MAX_SEARCH_RADIUS_M``): kilometre-wide satellite frames need more than
             the default.
+        frame_gsd_ratio: thermal pixels per frame pixel (a camera finer than the map).
     """
 
     name: str
@@ -97,6 +100,7 @@ class Scene:
     gt_shift_px: tuple[float, float] | None
     offsets_m: tuple[float, ...]
     max_search_radius_m: float = EngineConfig().max_search_radius_m
+    frame_gsd_ratio: float = 1.0  # thermal px per frame px (before each frame's ±10 %)
 
 
 STGL = Scene(  # thermal == satellite[512:1024, 512:1024] (GT.json, ±8 px); synthetic UTM 40N
@@ -106,6 +110,12 @@ STGL = Scene(  # thermal == satellite[512:1024, 512:1024] (GT.json, ±8 px); syn
         ("south-west", 225.0, (256, 256), (205.0, 305.0), (14.0, -14.0)),
         ("north-west", 320.0, (256, 256), (305.0, 305.0), (-14.0, -13.0)),
     ), 20.0, (10.0, 20.0), 20.0, (6.0, 1.0), (25.0, 50.0, 100.0))
+# 640×512 frames at 0.6 m (384 × 307 m), north and east so that they stay inside the 512 m map
+STGL_640 = dataclasses.replace(
+    STGL, name="stgl-640", paths=(
+        ("north", 0.0, (640, 512), (230.0, 220.0), (8.0, 10.0)),
+        ("east", 90.0, (640, 512), (200.0, 230.0), (10.0, 6.0)),
+    ), max_tilt_deg=10.0, offsets_m=(50.0,), frame_gsd_ratio=0.6)
 # B10 and B4/B3/B2 on one grid (identity, the data's README), the GeoTIFFs' own georeference.
 # Whole-scene phase correlation of the gradient magnitudes (σ 2 px) puts B10's structure at
 # (-4.81, +10.94) px from B4's (response 0.62; B11 at (-2.7, +6.1), B2 at (0.3, -1.4), 0.90):
@@ -121,7 +131,7 @@ LANDSAT8 = Scene(
 SRIF = Scene(  # each test pair its own reference, one synthetic georeference for all (1 m/px)
     "srif", "EPSG:32640", 300_000.0, 2_700_000.0, 1.0, 0.0, (), 0.0, (3.0, 6.0), 6.0, None,
     (5.0, 10.0, 20.0))
-SCENES = {s.name: s for s in (STGL, LANDSAT8, SRIF)}
+SCENES = {s.name: s for s in (STGL, STGL_640, LANDSAT8, SRIF)}
 
 
 @dataclass(frozen=True)
@@ -149,6 +159,14 @@ class Row:
     nees: float | None
     latency_ms: float
     reason: str
+    dense: dict[str, Any] | None = None  # diagnostics.dense (and .confirmation) of the fix
+
+
+def _dense_diagnostics(diagnostics: Any) -> dict[str, Any] | None:
+    d = dict(diagnostics or {})
+    if "dense" not in d:
+        return None
+    return {**d["dense"], **({"confirmation": d["confirmation"]} if "confirmation" in d else {})}
 
 
 def scene_images(scene: Scene, data: Path, control: bool = False,
@@ -230,7 +248,7 @@ def cut_flights(scene: Scene, thermal: NDArray[np.uint8], seed: int = 0) -> list
     for name, heading, size, start, step in scene.paths:
         for i in range(FRAMES_PER_PATH):
             centre = (start[0] + i * step[0], start[1] + i * step[1])
-            gsd = float(rng.uniform(0.9, 1.1))
+            gsd = scene.frame_gsd_ratio * float(rng.uniform(0.9, 1.1))
             tilt = float(rng.uniform(0, scene.max_tilt_deg))
             axis = float(rng.uniform(0, 360))
             m = frame_warp(centre, size, heading, gsd, tilt, axis)
@@ -476,7 +494,8 @@ def _flight(scene: Scene, method: str, picked: Sequence[tuple[Frame, Prior]],
                   covariance_m=fx.get("covariance_m"))
         err, en, nees = error_and_nees(scene, fix, f)
         out.append(Row(method, offset, negative, f.path, f.index, fx["status"], err, en, nees,
-                       engine.latency_ms.get(name, float("nan")), fx.get("reason", "")))
+                       engine.latency_ms.get(name, float("nan")), fx.get("reason", ""),
+                       _dense_diagnostics(fx.get("diagnostics"))))
     return out
 
 
@@ -488,7 +507,7 @@ def _one(scene: Scene, method: str, frame: Frame, prior: Prior, refs: list[Refer
     ms = (time.perf_counter() - t) * 1000
     err, en, nees = error_and_nees(scene, fix, frame)
     return Row(method, offset, negative, frame.path, frame.index, fix.status, err, en, nees, ms,
-               fix.reason)
+               fix.reason, _dense_diagnostics(fix.diagnostics))
 
 
 def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
@@ -560,6 +579,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="data root holding cross_modal/stgl_boson and landsat8_tir")
     parser.add_argument("--scene", choices=list(SCENES), default="stgl",
                         help="stgl: FLIR Boson night thermal in a Bing satellite image (1 m); "
+                             "stgl-640: the same with 640x512 frames at 0.6 m (two paths, "
+                             "tilt up to 10 deg); "
                              "landsat8: Landsat-8 TIRS B10 in its B4/B3/B2 composite (30 m); "
                              "srif: SRIF optical-infrared test pairs 61-100")
     parser.add_argument("--offsets", type=float, nargs="+", default=None,
