@@ -6,9 +6,9 @@ No single-frame statistic separates a right dense placement on night thermal fro
 (docs/BENCHMARKS.md, "Night thermal"). A flight gives another test. Consecutive frames overlap,
 so a wrong peak of one frame tends to move with the frame; one agreeing step proves little.
 ``confirm`` therefore asks for ``frames`` placements in a row, every step between them and the
-chain end to end within the χ² gate of the odometry, and a chain whose motion could not be
-mistaken for standing still under the same gate (placements stuck on one structure of the
-window fail it).
+chain end to end within the χ² gate of the odometry, and a chain that moved at least twice the
+radius within which its ends must agree (placements stuck on one structure of the window, or
+scattered over a window that the frames barely cross, fail it).
 
 Repeated ground (a grid of fields) can hold a look-alike of the frame that moves with it, and
 then every step agrees. No motion test can tell it from the frame's own ground, so a dense
@@ -47,12 +47,15 @@ class ConfirmConfig:
     relative to its neighbour's, in reference pixels; ``gate``: the χ² (2 dof) bound;
     ``max_margin``: a dense placement counts only when its window reaches at most this many
     frame half-diagonals beyond the frame (3σ of its prior ≤ ``max_margin`` × the frame's half
-    diagonal)."""
+    diagonal); ``min_motion``: the chain's odometry must be at least this many times the radius
+    within which its ends have to agree (d² against standing still > ``min_motion``² ×
+    ``gate``)."""
 
     frames: int = 4
     relative_sigma_px: float = 4.0
     gate: float = CHI2_2DOF_99
     max_margin: float = 1.0
+    min_motion: float = 2.0
 
 
 DEFAULT_CONFIRMATION = ConfirmConfig()
@@ -168,7 +171,8 @@ def confirm(chain: Sequence[Placement], config: ConfirmConfig) -> dict[str, Any]
     end_cov = run[0].relative_cov_m2 + run[-1].relative_cov_m2 + total_step_cov
     d2_end = _d2(local_offset_m(run[0], run[-1]) - total_step, end_cov)
     d2_still = _d2(total_step, end_cov)  # the chain's motion against standing still
-    if max(d2_steps) > config.gate or d2_end > config.gate or d2_still <= config.gate:
+    if (max(d2_steps) > config.gate or d2_end > config.gate
+            or d2_still <= config.min_motion ** 2 * config.gate):
         return None
     return {"frames": [p.frame_id for p in run], "step_d2": [round(v, 2) for v in d2_steps],
             "end_d2": round(d2_end, 2), "motion_d2": round(d2_still, 1),

@@ -89,6 +89,15 @@ def test_placements_stuck_in_one_place_are_not_motion() -> None:
     assert confirm(chain(stuck, step=slow), CONFIG) is None
 
 
+def test_a_chain_must_move_twice_its_agreement_radius() -> None:
+    """Frames that move 8 m a frame (24 m over the chain) in a window where placements must
+    agree within ≈ 18 m: right placements, but the chain cannot tell them from a scatter."""
+    short = (8.0, 0.0)
+    offsets = [(-k * (STEP[0] - short[0]), -k * STEP[1]) for k in range(4)]
+    assert confirm(chain(offsets, step=short), CONFIG) is None
+    assert confirm(chain([(0, 0)] * 4), CONFIG) is not None  # 25 m a frame: 75 m
+
+
 def test_a_keypoint_fix_is_not_confirmed_but_can_anchor_a_chain() -> None:
     anchor = placement_of({**dense_fix(0, 0, 0, status="ok"), "diagnostics": {}}, CONFIG)
     assert anchor is not None and not anchor.dense
