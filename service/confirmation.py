@@ -39,6 +39,16 @@ from numpy.typing import NDArray
 
 EARTH_RADIUS_M = 6_371_008.8
 CHI2_2DOF_99 = 9.21
+MAX_WINDOW_MARGIN = 1.0
+"""A dense placement can be confirmed when 3σ of its prior is at most this many frame
+half-diagonals (``confirmable``)."""
+
+
+def confirmable(prior_sigma_m: float, frame_half_diagonal_m: float,
+                max_margin: float = MAX_WINDOW_MARGIN) -> bool:
+    """Whether a dense placement searched ±3σ around a prior could be confirmed: its window
+    reaches at most ``max_margin`` frame half-diagonals beyond the frame."""
+    return 3.0 * prior_sigma_m <= max_margin * frame_half_diagonal_m
 
 
 @dataclass(frozen=True)
@@ -54,7 +64,7 @@ class ConfirmConfig:
     frames: int = 4
     relative_sigma_px: float = 4.0
     gate: float = CHI2_2DOF_99
-    max_margin: float = 1.0
+    max_margin: float = MAX_WINDOW_MARGIN
     min_motion: float = 2.0
 
 
@@ -104,7 +114,8 @@ def placement_of(fix: dict[str, Any], config: ConfirmConfig) -> Placement | None
     if dense:
         info = fix["diagnostics"]["dense"]
         sigma = float(info.get("prior_sigma_m") or math.inf)
-        if not 3.0 * sigma <= config.max_margin * float(info.get("frame_half_diagonal_m") or 0):
+        if not confirmable(sigma, float(info.get("frame_half_diagonal_m") or 0.0),
+                           config.max_margin):
             return None  # a window wide enough to hold look-alikes that move with the frame
         gsd = float(info.get("reference_gsd_m") or 1.0)
         rel = np.eye(2) * (config.relative_sigma_px * gsd) ** 2

@@ -66,6 +66,7 @@ from models.rotation import (
     tilt_problem,
 )
 from models.types import Features
+from service.confirmation import confirmable
 from tiles.extract import FeatureExtractor, erode_mask, keep_valid
 from tiles.geodesy import (
     haversine_m,
@@ -105,8 +106,9 @@ class Prior:
 
     ``own_position`` (lat, lon, σ m): the frame's own telemetry position when ``lat``/``lon``
     are the flight's track prediction. Keypoints are searched around the prediction; the dense
-    stage searches around ``own_position``, so that its placement does not depend on the track
-    and the flight can confirm it (``service.confirmation``).
+    stage searches around ``own_position`` where the flight could confirm its placement
+    (``service.confirmation.confirmable``), so that the placement does not depend on the
+    track.
     """
 
     lat: float
@@ -1106,7 +1108,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     diag["hypotheses"] = list(search.tried)
     diag["frame_size"] = [w, h]
     if search.best is None:
-        dense_prior, dense_near = prior.dense_prior(), near
+        dense_prior, dense_near = _dense_prior(prior, (w, h), config), near
         if dense_prior is not prior:
             dense_near = covering(references, dense_prior, (w, h), config)
             if dense_near:
@@ -1129,6 +1131,19 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     _lap(timings, "geometry", t)
     log.debug("fix %s %.6f %.6f inliers=%d", fix.status, fix.lat, fix.lon, fix.inliers)
     return done(fix)
+
+
+def _dense_prior(prior: Prior, frame_size: tuple[int, int], config: EngineConfig) -> Prior:
+    """The prior the dense stage searches around: the frame's ``own_position`` where a
+    placement there could be confirmed by the flight (``service.confirmation.confirmable``),
+    else the prior (the track's narrower window)."""
+    own = prior.dense_prior()
+    if own is prior or prior.altitude_m is None or prior.hfov_deg is None:
+        return prior
+    w, h = frame_size
+    half_diag = 0.5 * math.hypot(w, h) * frame_gsd_m(w, prior.altitude_m, prior.hfov_deg)
+    sigma = own.sigma_m if own.sigma_m is not None else config.default_prior_sigma_m
+    return own if confirmable(sigma, half_diag) else prior
 
 
 def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,

@@ -113,6 +113,12 @@ def test_dense_stage_searches_around_the_frames_own_position(world: dict[str, An
     assert fix.diagnostics["dense"]["reference_gsd_m"] == pytest.approx(GSD)
     assert fix.prior_distance_m == pytest.approx(
         haversine_m(own.lat, own.lon, fix.lat, fix.lon), abs=0.05)
+    # an own window too wide for the flight to confirm a placement in it (3σ = 300 m > the
+    # frame's 79 m half diagonal): the track's window is searched, as without own_position
+    loose = dataclasses.replace(tracked, own_position=(own.lat, own.lon, 100.0))
+    kept = localize(frame, loose, [world["ref"]], world["extractor"], DENSE_ONLY)
+    assert "dense_window" not in kept.diagnostics
+    assert (kept.lat, kept.lon) == (wrong.lat, wrong.lon)
 
 
 def test_fallback_keeps_a_verified_sparse_fix(world: dict[str, Any]) -> None:
