@@ -135,22 +135,25 @@ def _prior_d2(fix: dict[str, Any], info: dict[str, Any], sigma_m: float) -> floa
     """d² of a dense placement from the centre of its window (∞ when the fix lacks it)."""
     if info.get("prior_lat") is None or info.get("prior_lon") is None:
         return math.inf
-    k = math.pi / 180.0 * EARTH_RADIUS_M
-    lat = math.radians(float(fix["lat"]))
-    d = np.array([(float(fix["lon"]) - float(info["prior_lon"])) * k * math.cos(lat),
-                  (float(fix["lat"]) - float(info["prior_lat"])) * k])
+    d = east_north_m(float(info["prior_lat"]), float(info["prior_lon"]), float(fix["lat"]),
+                     float(fix["lon"]))
     cov = np.eye(2) * sigma_m ** 2
     if fix.get("covariance_m") is not None:
         cov = cov + np.asarray(fix["covariance_m"], np.float64)
     return _d2(d, cov)
 
 
-def local_offset_m(a: Placement, b: Placement) -> NDArray[np.float64]:
-    """(east, north) metres from ``a`` to ``b`` (local tangent plane; frames tens of metres
-    apart)."""
+def east_north_m(lat0: float, lon0: float, lat1: float, lon1: float) -> NDArray[np.float64]:
+    """(east, north) metres from (lat0, lon0) to (lat1, lon1) on the local tangent plane
+    (points up to a few kilometres apart)."""
     k = math.pi / 180.0 * EARTH_RADIUS_M
-    lat = math.radians(0.5 * (a.lat + b.lat))
-    return np.array([(b.lon - a.lon) * k * math.cos(lat), (b.lat - a.lat) * k])
+    lat = math.radians(0.5 * (lat0 + lat1))
+    return np.array([(lon1 - lon0) * k * math.cos(lat), (lat1 - lat0) * k])
+
+
+def local_offset_m(a: Placement, b: Placement) -> NDArray[np.float64]:
+    """(east, north) metres from placement ``a`` to ``b``."""
+    return east_north_m(a.lat, a.lon, b.lat, b.lon)
 
 
 def _d2(r: NDArray[np.float64], cov: NDArray[np.float64]) -> float:
