@@ -124,14 +124,6 @@ class Prior:
     predicted_reference: str | None = None
     own_position: tuple[float, float, float] | None = None
 
-    def dense_prior(self) -> Prior:
-        """The prior the dense stage searches around (``own_position`` when set)."""
-        if self.own_position is None:
-            return self
-        lat, lon, sigma = self.own_position
-        return dataclasses.replace(self, lat=lat, lon=lon, sigma_m=sigma, own_position=None,
-                                   predicted_px=None, predicted_reference=None)
-
 
 @dataclass(frozen=True)
 class EngineConfig:
@@ -384,12 +376,19 @@ def search_radius_m(prior: Prior, frame_size: tuple[int, int], reference_gsd_m: 
                     config: EngineConfig) -> float:
     """Radius around the prior whose tiles can hold the frame: k·σ + the frame's half diagonal."""
     sigma = prior.sigma_m if prior.sigma_m is not None else config.default_prior_sigma_m
+    half_diag = frame_half_diagonal_m(frame_size, prior, reference_gsd_m)
+    return min(config.sigma_radius_factor * sigma + half_diag, config.max_search_radius_m)
+
+
+def frame_half_diagonal_m(frame_size: tuple[int, int], prior: Prior,
+                          reference_gsd_m: float) -> float:
+    """Half the frame's diagonal on the ground (m): at the GSD its altitude and field of view
+    give, else at the reference's."""
     w, h = frame_size
     gsd = reference_gsd_m
     if prior.altitude_m is not None and prior.hfov_deg is not None:
         gsd = frame_gsd_m(w, prior.altitude_m, prior.hfov_deg)
-    half_diag = 0.5 * math.hypot(w, h) * gsd
-    return min(config.sigma_radius_factor * sigma + half_diag, config.max_search_radius_m)
+    return 0.5 * math.hypot(w, h) * gsd
 
 
 def candidate_tiles(reference: Reference, prior: Prior, radius_m: float,
@@ -836,11 +835,6 @@ def _centre(matrix: Matrix, size: tuple[int, int]) -> tuple[float, float]:
     return float(p[0] / p[2]), float(p[1] / p[2])
 
 
-def _frame_gsd(frame: PreparedFrame, reference: Reference) -> float:
-    """Metres per original frame pixel of a frame scaled to the reference's GSD."""
-    return reference.gsd_m * frame.scale
-
-
 def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: EngineConfig,
               diagnostics: dict[str, Any]) -> Fix:
     """The fix of a dense placement: ``low_confidence`` (no single-frame test separates a
@@ -858,8 +852,8 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
         "prior_lat": prior.lat, "prior_lon": prior.lon,
         "prior_sigma_m": prior.sigma_m if prior.sigma_m is not None
         else config.default_prior_sigma_m,
-        "frame_half_diagonal_m": round(0.5 * math.hypot(*found.prepared.original_size)
-                                       * _frame_gsd(found.prepared, reference), 2)}
+        "frame_half_diagonal_m": round(frame_half_diagonal_m(
+            found.prepared.original_size, prior, reference.gsd_m), 2)}
     fix = make_fix(found.estimate, found.prepared, reference, prior, config, diagnostics)
     rmse = res.rmse_px if math.isfinite(res.rmse_px) else 0.0
     sigma_m = max(rmse, config.dense_sigma_floor_px) * reference.gsd_m
@@ -1108,7 +1102,7 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     diag["hypotheses"] = list(search.tried)
     diag["frame_size"] = [w, h]
     if search.best is None:
-        dense_prior, dense_near = _dense_prior(prior, (w, h), config), near
+        dense_prior, dense_near = _dense_prior(prior, (w, h)), near
         if dense_prior is not prior:
             dense_near = covering(references, dense_prior, (w, h), config)
             if dense_near:
@@ -1133,17 +1127,18 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
     return done(fix)
 
 
-def _dense_prior(prior: Prior, frame_size: tuple[int, int], config: EngineConfig) -> Prior:
+def _dense_prior(prior: Prior, frame_size: tuple[int, int]) -> Prior:
     """The prior the dense stage searches around: the frame's ``own_position`` where a
     placement there could be confirmed by the flight (``service.confirmation.confirmable``),
     else the prior (the track's narrower window)."""
-    own = prior.dense_prior()
-    if own is prior or prior.altitude_m is None or prior.hfov_deg is None:
+    if prior.own_position is None:
         return prior
-    w, h = frame_size
-    half_diag = 0.5 * math.hypot(w, h) * frame_gsd_m(w, prior.altitude_m, prior.hfov_deg)
-    sigma = own.sigma_m if own.sigma_m is not None else config.default_prior_sigma_m
-    return own if confirmable(sigma, half_diag) else prior
+    lat, lon, sigma = prior.own_position
+    half_diag = frame_half_diagonal_m(frame_size, prior, 0.0)  # 0 without altitude and FOV
+    if not confirmable(sigma, half_diag):
+        return prior
+    return dataclasses.replace(prior, lat=lat, lon=lon, sigma_m=sigma, own_position=None,
+                               predicted_px=None, predicted_reference=None)
 
 
 def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,

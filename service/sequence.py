@@ -76,8 +76,8 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
 
     - ``track``: the flight's smoothed track (fixes and odometry so far) predicts the frame
       more tightly than its own telemetry and agrees with it — the keypoint search is
-      narrowed (the dense stage still searches around the frame's own position,
-      ``Prior.own_position``);
+      narrowed (the dense stage searches around the frame's own position,
+      ``Prior.own_position``, where the flight could confirm its placement);
     - ``telemetry``: the frame's own position;
     - ``motion_model``: no telemetry position; the track carried forward;
     - ``upload_defaults``: the upload's default position.
