@@ -56,12 +56,16 @@ from service.compose import open_references
 from service.engine import EngineConfig, Fix, Prior, Reference, fix_to_dict, localize
 from service.imageio import decode_image
 from service.jobs import JobRunner
+from service.settings import Settings
 from service.store import NewFrame, Store
+from service.trajectory import flight_track
 from tiles.extract import FeatureExtractor, load_extractor
 from tiles.geodesy import haversine_m, map_to_lonlat, parse_crs
 from tiles.index import IndexSettings, build_index
 
 log = logging.getLogger(__name__)
+
+ACCEL_SIGMA_MPS2 = Settings().accel_sigma_mps2  # the service's default motion model
 
 HFOV_DEG = 50.0
 FRAMES_PER_PATH = 8
@@ -160,6 +164,7 @@ class Row:
     latency_ms: float
     reason: str
     dense: dict[str, Any] | None = None  # diagnostics.dense (and .confirmation) of the fix
+    track_error_m: float | None = None  # flights: the smoothed track's point (GET /trajectory)
 
 
 def _dense_diagnostics(diagnostics: Any) -> dict[str, Any] | None:
@@ -484,8 +489,11 @@ def _flight(scene: Scene, method: str, picked: Sequence[tuple[Frame, Prior]],
     db = tmp / f"flight-{len(list(tmp.glob('flight-*.sqlite')))}.sqlite"
     with Store(db) as store:
         store.create_job("j", "f", upload, {})
-        JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0]).run_job("j")
-        fixes = {fx["frame_id"]: fx for fx in store.fixes("f")}
+        JobRunner(store, engine, accel_sigma=ACCEL_SIGMA_MPS2,
+                  decode=lambda b, n: decode_image(b, n)[0]).run_job("j")
+        stored = store.fixes("f")
+    fixes = {fx["frame_id"]: fx for fx in stored}
+    points = {p.frame_id: p for p in flight_track(stored, ACCEL_SIGMA_MPS2).points}
     out = []
     for f, _ in picked:
         name = f"{f.path}-{f.index:02d}.png"
@@ -493,9 +501,12 @@ def _flight(scene: Scene, method: str, picked: Sequence[tuple[Frame, Prior]],
         fix = Fix(fx["status"], fx.get("reason", ""), lat=fx.get("lat"), lon=fx.get("lon"),
                   covariance_m=fx.get("covariance_m"))
         err, en, nees = error_and_nees(scene, fix, f)
+        point = points.get(name)
+        lon, lat = to_lonlat(scene, *f.centre_px)
+        track_err = None if point is None else haversine_m(lat, lon, point.lat, point.lon)
         out.append(Row(method, offset, negative, f.path, f.index, fx["status"], err, en, nees,
                        engine.latency_ms.get(name, float("nan")), fx.get("reason", ""),
-                       _dense_diagnostics(fx.get("diagnostics"))))
+                       _dense_diagnostics(fx.get("diagnostics")), track_err))
     return out
 
 
@@ -533,6 +544,10 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
             "within_near_shifted_gt": (sum(e <= near for e in shifted) / max(len(pos), 1)
                                        if shift is not None else None),
             "median_error_m": statistics.median(errs) if errs else None,
+            "track_within_near": _share(r.track_error_m <= near for r in pos
+                                        if r.track_error_m is not None),
+            "track_within_far": _share(r.track_error_m <= far for r in pos
+                                       if r.track_error_m is not None),
             "ok": sum(r.status == "ok" for r in pos),
             "ok_within_near": sum(r.status == "ok" and r.error_m is not None
                                   and r.error_m <= near for r in pos),
@@ -547,6 +562,12 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
     return out
 
 
+def _share(flags: Any) -> float | None:
+    """The share of true values, None when there are none."""
+    values = list(flags)
+    return sum(values) / len(values) if values else None
+
+
 def markdown(scene: Scene, summary: Sequence[dict[str, Any]]) -> str:
     def pct(v: float | None) -> str:
         return "—" if v is None else f"{100 * v:.0f} %"
@@ -558,14 +579,15 @@ def markdown(scene: Scene, summary: Sequence[dict[str, Any]]) -> str:
     shift = ("" if scene.gt_shift_px is None else
              f"within {near:g} m of GT + ({scene.gt_shift_px[0]:g}, {scene.gt_shift_px[1]:g}) px")
     lines = [f"| prior off | method | within {near:g} m | within {far:g} m | {shift} "
-             f"| median error | ok / low_conf | ok within {near:g} m, max | wrong ok (pos; neg) "
-             "| NEES | p50 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"| median error | track within {near:g} / {far:g} m | ok / low_conf "
+             f"| ok within {near:g} m, max | wrong ok (pos; neg) | NEES | p50 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(
             f"| {s['prior_offset_m']:g} m | {s['method']} | {pct(s['within_near'])} | "
             f"{pct(s['within_far'])} | {pct(s['within_near_shifted_gt'])} | "
-            f"{num(s['median_error_m'])} m | {s['ok']} / "
+            f"{num(s['median_error_m'])} m | {pct(s['track_within_near'])} / "
+            f"{pct(s['track_within_far'])} | {s['ok']} / "
             f"{s['low_confidence']} of {s['frames']} | {s['ok_within_near']} of {s['ok']}, "
             f"{num(s['ok_max_error_m'])} m | {s['wrong_ok']}; "
             f"{s['wrong_ok_negatives']} of {s['negatives']} | {num(s['nees'])} | "
