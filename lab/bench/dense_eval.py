@@ -65,7 +65,7 @@ from tiles.index import IndexSettings, build_index
 
 log = logging.getLogger(__name__)
 
-ACCEL_SIGMA_MPS2 = Settings().accel_sigma_mps2  # the service's default motion model
+ACCEL_SIGMA_MPS2 = float(Settings.model_fields["accel_sigma_mps2"].default)  # service default
 
 HFOV_DEG = 50.0
 FRAMES_PER_PATH = 8
