@@ -81,18 +81,22 @@ def sample_descriptors(dense: NDArray[np.float32], xy: NDArray[np.float32],
                        scale: tuple[float, float] = (1.0, 1.0)) -> NDArray[np.float32]:
     """Bilinear samples of a (D, h, w) map at (N, 2) image pixel-corner coordinates,
     renormalised. ``scale`` = (w / W, h / H) for a map coarser than the image (the same
-    mapping as bilinear upsampling with align_corners=False)."""
-    _, height, width = dense.shape
+    mapping as bilinear upsampling with align_corners=False). The four neighbours are
+    gathered with one ``take`` along the flattened map's rows."""
+    dim, height, width = dense.shape
     x = np.clip(xy[:, 0] * scale[0] - 0.5, 0, width - 1.001)
     y = np.clip(xy[:, 1] * scale[1] - 0.5, 0, height - 1.001)
     x0 = np.floor(x).astype(np.intp)
     y0 = np.floor(y).astype(np.intp)
-    ax = (x - x0)[None].astype(np.float32)
-    ay = (y - y0)[None].astype(np.float32)
-    d = (dense[:, y0, x0] * (1 - ax) * (1 - ay) + dense[:, y0, x0 + 1] * ax * (1 - ay)
-         + dense[:, y0 + 1, x0] * (1 - ax) * ay + dense[:, y0 + 1, x0 + 1] * ax * ay)
-    d = d.T
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    ax = (x - x0).astype(np.float32)
+    ay = (y - y0).astype(np.float32)
+    n = len(x0)
+    top_left = y0 * width + x0
+    corners = np.concatenate([top_left, top_left + 1, top_left + width, top_left + width + 1])
+    g = dense.reshape(dim, -1).take(corners, axis=1)
+    d = (g[:, :n] * ((1 - ax) * (1 - ay)) + g[:, n:2 * n] * (ax * (1 - ay))
+         + g[:, 2 * n:3 * n] * ((1 - ax) * ay) + g[:, 3 * n:] * (ax * ay)).T
+    norm = np.sqrt(np.einsum("nd,nd->n", d, d))[:, None]
     return (d / np.maximum(norm, 1e-8)).astype(np.float32)
 
 

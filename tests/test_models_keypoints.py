@@ -56,3 +56,21 @@ def test_coarse_descriptor_sampling_matches_upsampling() -> None:
     a = sample_descriptors(coarse, xy, (0.5, 0.5))
     b = sample_descriptors(full, xy)
     assert np.allclose(a, b, atol=1e-5)
+
+
+def test_descriptor_sampling_is_bilinear_at_every_point() -> None:
+    """Each sample is the bilinear mix of its four neighbours (written out point by point),
+    renormalised, including points clipped at the map's last row and column."""
+    rng = np.random.default_rng(5)
+    dense = rng.normal(size=(6, 9, 11)).astype(np.float32)
+    xy = np.concatenate([rng.uniform(0, 22, (40, 1)), rng.uniform(0, 18, (40, 1))], 1)
+    xy = np.vstack([xy, [[21.99, 17.99], [0.0, 0.0]]]).astype(np.float32)
+    got = sample_descriptors(dense, xy, (0.5, 0.5))
+    for (px, py), d in zip(xy, got, strict=True):
+        x = min(max(px * 0.5 - 0.5, 0), 11 - 1.001)
+        y = min(max(py * 0.5 - 0.5, 0), 9 - 1.001)
+        i, j = int(np.floor(y)), int(np.floor(x))
+        b, a = y - i, x - j
+        want = (dense[:, i, j] * (1 - a) * (1 - b) + dense[:, i, j + 1] * a * (1 - b)
+                + dense[:, i + 1, j] * (1 - a) * b + dense[:, i + 1, j + 1] * a * b)
+        assert np.allclose(d, want / np.linalg.norm(want), atol=1e-5)

@@ -398,3 +398,51 @@ def test_a_schema_1_cache_with_float16_descriptors_still_serves(reference: Path,
             cos = (old.to_features(256).descriptors * tile.to_features(256).descriptors).sum(1)
             assert cos.min() > 0.999
     assert build_index(reference, cache, SiftExtractor(), SETTINGS).status == "rebuilt"
+
+
+class _Recorder:
+    """A SIFT extractor that records the shape of every image it is given."""
+
+    def __init__(self) -> None:
+        self.inner = SiftExtractor()
+        self.shapes: list[tuple[int, ...]] = []
+        self.name, self.sha256 = self.inner.name, self.inner.sha256
+        self.descriptor_dim, self.preprocessing = 128, self.inner.preprocessing
+
+    def extract(self, image: np.ndarray, **kw: object) -> object:
+        self.shapes.append(image.shape)
+        return self.inner.extract(image, **kw)  # type: ignore[arg-type]
+
+
+def test_data_window_is_the_bounding_box_of_valid_pixels() -> None:
+    from tiles.extract import data_window
+
+    valid = np.zeros((100, 120), bool)
+    valid[10:60, 70:120] = True
+    assert data_window(valid) == (10, 60, 70, 120)
+    valid[:] = False
+    valid[50, 3:8] = True  # a sliver is widened to the minimum side, inside the array
+    r0, r1, c0, c1 = data_window(valid, 32)
+    assert (r1 - r0, c1 - c0) == (32, 32) and 0 <= r0 <= 50 < r1 <= 100 and c0 == 0
+    assert data_window(np.zeros((20, 20), bool)) == (0, 20, 0, 20)
+
+
+def test_an_edge_tile_is_extracted_on_its_data_only() -> None:
+    """The extractor sees only the data's bounding box; keypoints come back in the tile's
+    pixels, on data, where the same texture has its keypoints."""
+    from tiles.extract import ExtractionSettings, extract_patch
+    from tiles.raster import RasterPatch
+
+    pixels = np.asarray(textured(256, 256, 3, "uint8", 1), np.float32)[0]
+    valid = np.zeros((256, 256), bool)
+    valid[40:, 166:] = True  # a corner tile: the raster ends above and left of it
+    patch = RasterPatch(np.where(valid, pixels, 0).astype(np.float32), valid,
+                        Affine.identity(), "EPSG:32633")
+    recorder = _Recorder()
+    f = extract_patch(recorder, patch, ExtractionSettings())  # type: ignore[arg-type]
+    assert recorder.shapes == [(216, 90)]
+    assert len(f) > 20 and f.image_size == (256, 256)
+    assert f.xy[:, 0].min() >= 166 + 4 and f.xy[:, 1].min() >= 40 + 4
+    whole = SiftExtractor().extract(pixels, max_keypoints=4096)
+    nearest = np.hypot(*(f.xy[:, None, :] - whole.xy[None]).transpose(2, 0, 1)).min(axis=1)
+    assert np.median(nearest) < 0.5  # the same texture's keypoints, not shifted

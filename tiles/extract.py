@@ -51,7 +51,7 @@ class ExtractionSettings:
 
     def as_dict(self) -> dict[str, object]:
         return {"max_keypoints": self.max_keypoints, "score_threshold": self.score_threshold,
-                "mask_erosion_px": self.mask_erosion_px}
+                "mask_erosion_px": self.mask_erosion_px, "window": "data"}
 
 
 def erode_mask(valid: NDArray[np.bool_], radius_px: int) -> NDArray[np.bool_]:
@@ -63,17 +63,44 @@ def erode_mask(valid: NDArray[np.bool_], radius_px: int) -> NDArray[np.bool_]:
     return out.astype(bool)
 
 
+MIN_CROP_PX = 32  # a cropped patch is never narrower than this (the extractors' minimum is 16)
+
+
+def data_window(valid: NDArray[np.bool_], min_side_px: int = MIN_CROP_PX,
+                ) -> tuple[int, int, int, int]:
+    """(row0, row1, col0, col1): the bounding box of ``valid``'s True pixels, widened where
+    needed to ``min_side_px`` within the array (the whole array when nothing is valid)."""
+    h, w = valid.shape
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    if rows.size == 0:
+        return 0, h, 0, w
+
+    def widen(lo: int, hi: int, size: int) -> tuple[int, int]:
+        grow = max(min(min_side_px, size) - (hi - lo), 0)
+        lo = max(lo - grow // 2, 0)
+        return lo, max(hi, min(lo + min(min_side_px, size), size))
+
+    r0, r1 = widen(int(rows[0]), int(rows[-1]) + 1, h)
+    c0, c1 = widen(int(cols[0]), int(cols[-1]) + 1, w)
+    return r0, r1, c0, c1
+
+
 def extract_patch(extractor: FeatureExtractor, patch: RasterPatch,
                   settings: ExtractionSettings) -> Features:
-    """Features of one reference patch, none on (or next to) nodata."""
+    """Features of one reference patch, none on (or next to) nodata. The extractor sees only
+    the bounding box of the patch's data (an edge tile's or a collar's nodata costs
+    nothing); keypoints are in the patch's pixels."""
     size = (patch.width, patch.height)
     valid = erode_mask(patch.valid, settings.mask_erosion_px)
     if not valid.any():
         return Features.empty(extractor.descriptor_dim, size)
-    features = extractor.extract(patch.pixels, valid=valid,
+    r0, r1, c0, c1 = data_window(patch.valid)
+    features = extractor.extract(patch.pixels[r0:r1, c0:c1], valid=valid[r0:r1, c0:c1],
                                  max_keypoints=settings.max_keypoints,
                                  score_threshold=settings.score_threshold)
-    return keep_valid(features, valid)
+    features = keep_valid(features, valid[r0:r1, c0:c1])
+    return Features(features.xy + np.array([c0, r0], np.float32), features.scores,
+                    features.descriptors, size)
 
 
 class SiftExtractor:

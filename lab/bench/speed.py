@@ -6,8 +6,9 @@ For each extractor (the default LLFE model and SIFT) on one reference GeoTIFF:
 2. serve the index with a real uvicorn and time ``POST /localize`` of a 640×512 frame (a grey,
    tone-mapped crop of the reference) with heading, altitude and field of view given:
    client p50/p95 over HTTP and the mean share of each engine stage;
-3. time one **bare OpenCV SIFT extraction** of the same frame: the unit of the ratios, which
-   makes them comparable across machines;
+3. time one **bare OpenCV SIFT extraction** of the same frame before each request: the
+   unit of the ratios (their median), which makes them comparable across machines and
+   across a shared machine's load;
 4. upload a **batch flight** of crops along a path, with a telemetry CSV (position 30 m off,
    heading, altitude, field of view), with onnxruntime on 1 and on 2 threads: frames/s from
    the 202 to the job's end.
@@ -118,7 +119,8 @@ def index(reference: Path, extractor: FeatureExtractor, cache: Path) -> tuple[Sc
 
 
 def sift_extraction_ms(image: NDArray[np.uint8], repeats: int = 15) -> float:
-    """Median time of one bare ``cv2.SIFT.detectAndCompute`` of ``image``."""
+    """Median time of one bare ``cv2.SIFT.detectAndCompute`` of ``image`` (after one
+    untimed call)."""
     sift = cv2.SIFT_create()  # type: ignore[attr-defined]
     sift.detectAndCompute(image, None)
     times = []
@@ -130,18 +132,23 @@ def sift_extraction_ms(image: NDArray[np.uint8], repeats: int = 15) -> float:
 
 
 def localize_latency(server: LiveServer, scene: Scene, requests: int,
-                     ) -> tuple[list[float], list[dict[str, float]], list[str]]:
+                     ) -> tuple[list[float], list[dict[str, float]], list[str], list[float]]:
+    """Client times of ``requests`` ``POST /localize`` calls, their stage times and statuses,
+    and, before each call, one bare SIFT extraction of the same frame (ms): the unit is timed
+    in turn with the requests, so both see the machine in the same state."""
     import httpx
 
     f = scene.frame
     cx, cy = f.width // 2, f.height // 2
-    png = _png(scene.crop(cx, cy))
+    frame = scene.crop(cx, cy)
+    png = _png(frame)
     lon, lat = scene.lonlat(cx + PRIOR_OFFSET_M / f.gsd_m, cy)
     form = {"lat": str(lat), "lon": str(lon), "prior_sigma_m": "30", "heading_deg": "0",
             "altitude_m": f"{scene.altitude_m:.3f}", "hfov_deg": str(HFOV_DEG)}
-    latencies, stages, statuses = [], [], []
+    latencies, stages, statuses, sift_ms = [], [], [], []
     with httpx.Client(base_url=server.url, timeout=120) as http:
         for i in range(requests + WARMUP):
+            unit = sift_extraction_ms(frame, repeats=1)
             t = time.perf_counter()
             r = http.post("/localize", data=form,
                           files={"frame": ("frame.png", png, "image/png")})
@@ -150,10 +157,11 @@ def localize_latency(server: LiveServer, scene: Scene, requests: int,
             if i < WARMUP:  # caches, onnxruntime arenas
                 continue
             fix = r.json()
+            sift_ms.append(unit)
             latencies.append(elapsed)
             stages.append(fix["timings_ms"])
             statuses.append(fix["status"])
-    return latencies, stages, statuses
+    return latencies, stages, statuses, sift_ms
 
 
 def flight_upload(scene: Scene, n: int) -> tuple[list[tuple[str, bytes]], bytes]:
@@ -214,14 +222,14 @@ def run_one(name: str, reference: Path, requests: int, flight_frames: int, work:
         with LiveServer(create_app(settings, extractor=ex)) as server:
             if threads == 2:
                 log.info("%s: %d /localize requests", extractor.name, requests)
-                latencies, stages, st = localize_latency(server, scene, requests)
+                latencies, stages, st, units = localize_latency(server, scene, requests)
                 statuses = {s: st.count(s) for s in sorted(set(st))}
             log.info("%s: a %d-frame flight on %d thread(s)", extractor.name, flight_frames,
                      threads)
             files, telemetry = flight_upload(scene, flight_frames)
             fps[f"{threads} thread{'s' if threads > 1 else ''}"], _ = batch_fps(
                 server, f"speed-{threads}", files, telemetry)
-    sift_ms = sift_extraction_ms(scene.crop(scene.frame.width // 2, scene.frame.height // 2))
+    sift_ms = float(np.median(units))
     names = sorted({k for s in stages for k in s} - {"total"})
     p50, p95 = (float(np.percentile(latencies, q)) for q in (50, 95))
     return Row(extractor.name, round(mpx_s, 3), round(mib_km2, 2), round(p50, 1), round(p95, 1),

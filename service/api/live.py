@@ -24,7 +24,10 @@ class LiveServer:
     def __init__(self, app: Any, start_timeout_s: float = 60.0) -> None:
         import uvicorn
 
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        # IPPROTO_TCP (not 0) so that asyncio sets TCP_NODELAY on every accepted connection,
+        # as it does for the sockets uvicorn binds itself: without it Nagle's algorithm holds
+        # a response's body until the client's delayed ACK of its headers (~40 ms a request)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         self.sock.bind(("127.0.0.1", 0))
         self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
         self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
