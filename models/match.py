@@ -92,16 +92,46 @@ def _mutual(nn01: NDArray[np.intp], s1: NDArray[np.float32],
     return keep
 
 
-def match_features(query: Features, reference: Features,
-                   config: MatchConfig | None = None) -> Matches:
-    """Match query descriptors to reference descriptors (one pass over the similarities)."""
-    config = config or MatchConfig()
-    if len(query) == 0 or len(reference) == 0:
-        empty = np.zeros(0, np.intp)
-        return Matches(empty, empty, np.zeros(0, np.float32))
-    nn01, s1, s2, col_best = _scan(query.descriptors.astype(np.float32, copy=False),
-                               reference.descriptors.astype(np.float32, copy=False),
-                               config.chunk)
+class MatchScan:
+    """``match_features`` over the query's rows a prefix at a time, for query features in
+    order of strength (as the extractors return them): ``matches(k)`` gives the matches of
+    the first ``k`` query keypoints (the ratio test and the mutual check among those rows),
+    scanning only the rows not scanned yet, so ``matches(k)`` and then ``matches(len(query))``
+    cost one pass, and the latter equals ``match_features``."""
+
+    def __init__(self, query: Features, reference: Features,
+                 config: MatchConfig | None = None) -> None:
+        self.config = config or MatchConfig()
+        self._a = query.descriptors.astype(np.float32, copy=False)
+        self._b = reference.descriptors.astype(np.float32, copy=False)
+        n, m = len(query), len(reference)
+        self._best = np.zeros(n, np.intp)
+        self._s1 = np.full(n, -np.inf, np.float32)
+        self._s2 = np.full(n, -np.inf, np.float32)
+        self._col_best = np.full(m, -np.inf, np.float32)
+        self.scanned = 0
+
+    def matches(self, rows: int) -> Matches:
+        """Matches of the first ``rows`` query keypoints (never fewer than already scanned)."""
+        rows = min(rows, len(self._a))
+        if rows < self.scanned:
+            raise ValueError(f"{self.scanned} rows are scanned already; cannot match {rows}")
+        if len(self._a) == 0 or len(self._b) == 0:
+            empty = np.zeros(0, np.intp)
+            return Matches(empty, empty, np.zeros(0, np.float32))
+        if rows > self.scanned:
+            lo = self.scanned
+            best, s1, s2, col_best = _scan(self._a[lo:rows], self._b, self.config.chunk)
+            self._best[lo:rows], self._s1[lo:rows], self._s2[lo:rows] = best, s1, s2
+            np.maximum(self._col_best, col_best, out=self._col_best)
+            self.scanned = rows
+        return _select(self._best[:rows], self._s1[:rows], self._s2[:rows], self._col_best,
+                       self.config)
+
+
+def _select(nn01: NDArray[np.intp], s1: NDArray[np.float32], s2: NDArray[np.float32],
+            col_best: NDArray[np.float32], config: MatchConfig) -> Matches:
+    """The matches that pass the similarity floor, the ratio test and the mutual check."""
     keep = s1 >= config.min_similarity
     if config.ratio < 1.0:
         # a second best within rounding of the best is a tie: equal distances, rejected
@@ -114,3 +144,9 @@ def match_features(query: Features, reference: Features,
         keep &= _mutual(nn01, s1, col_best)
     idx0 = np.nonzero(keep)[0]
     return Matches(idx0, nn01[idx0], s1[idx0].astype(np.float32))
+
+
+def match_features(query: Features, reference: Features,
+                   config: MatchConfig | None = None) -> Matches:
+    """Match query descriptors to reference descriptors (one pass over the similarities)."""
+    return MatchScan(query, reference, config).matches(len(query))

@@ -13,6 +13,7 @@ Coordinates: image px → reference px, origin at the top-left pixel corner.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.homography import HomographyConfig, HomographyResult, estimate_homography
-from models.match import MatchConfig, Matches, match_features
+from models.match import MatchConfig, Matches, MatchScan, match_features
 from models.refine import MaskedExtract, RefineConfig, Refinement, refine_homography
 from models.rotation import Hypothesis, rotate_image
 from models.types import Features
@@ -63,6 +64,7 @@ class Verification:
         points1: (M, 2) matched reference points, px.
         homography: the RANSAC estimate from them (image px → reference px).
         match_ms, ransac_ms: time spent in each step.
+        rows: how many of ``features`` (the strongest first) were matched.
     """
 
     matches: Matches
@@ -71,22 +73,57 @@ class Verification:
     homography: HomographyResult
     match_ms: float = 0.0
     ransac_ms: float = 0.0
+    rows: int = 0
+
+
+@dataclass(frozen=True)
+class Staged:
+    """Match the strongest ``keypoints`` first and keep that estimate when it has at least
+    ``accept_inliers`` inliers and passes the check; else every keypoint (one pass over the
+    similarities in all: the rows already compared are not compared again)."""
+
+    keypoints: int = 1024
+    accept_inliers: int = 60
 
 
 def verify(features: Features, reference: Features, match_config: MatchConfig | None = None,
            homography_config: HomographyConfig | None = None,
-           matcher: Matcher | None = None) -> Verification:
+           matcher: Matcher | None = None, staged: Staged | None = None,
+           check: Check | None = None) -> Verification:
     """Match ``features`` to ``reference`` (``matcher``, default ``match_features``) and fit
-    a homography to the matches."""
+    a homography to the matches. With ``staged`` (and no ``matcher``) the strongest
+    keypoints go first (``Staged``); ``check`` then decides whether that estimate stands."""
+    if staged is None or matcher is not None or staged.keypoints >= len(features):
+        t0 = time.perf_counter()
+        m = matcher(features, reference) if matcher else match_features(features, reference,
+                                                                         match_config)
+        return _fit(features, reference, m, homography_config, (time.perf_counter() - t0) * 1000,
+                    len(features))
+    scan = MatchScan(features, reference, match_config)
     t0 = time.perf_counter()
-    m = matcher(features, reference) if matcher else match_features(features, reference,
-                                                                     match_config)
+    first = _fit(features, reference, scan.matches(staged.keypoints), homography_config,
+                 (time.perf_counter() - t0) * 1000, staged.keypoints)
+    h = first.homography
+    if (h.matrix is not None and h.n_inliers >= staged.accept_inliers
+            and not (check and check(np.asarray(h.matrix, np.float64)))):
+        return first
+    t0 = time.perf_counter()
+    out = _fit(features, reference, scan.matches(len(features)), homography_config,
+               (time.perf_counter() - t0) * 1000, len(features))
+    return dataclasses.replace(out, match_ms=out.match_ms + first.match_ms,
+                               ransac_ms=out.ransac_ms + first.ransac_ms)
+
+
+def _fit(features: Features, reference: Features, m: Matches,
+         homography_config: HomographyConfig | None, match_ms: float,
+         rows: int) -> Verification:
+    """The homography of matches ``m`` (of the first ``rows`` features) as a
+    ``Verification``."""
     t1 = time.perf_counter()
     p0 = features.xy[m.index0].astype(np.float64)
     p1 = reference.xy[m.index1].astype(np.float64)
     res = estimate_homography(p0, p1, homography_config)
-    t2 = time.perf_counter()
-    return Verification(m, p0, p1, res, (t1 - t0) * 1000, (t2 - t1) * 1000)
+    return Verification(m, p0, p1, res, match_ms, (time.perf_counter() - t1) * 1000, rows)
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ from models.homography import (
 )
 from models.match import MatchConfig
 from models.refine import RefineConfig
-from models.register import RegisterConfig, refine, verify
+from models.register import RegisterConfig, Staged, refine, verify
 from models.rotation import (
     ROTATIONS_45,
     rectify_image,
@@ -141,6 +141,7 @@ class EngineConfig:
     confident_inliers: int = 25
     confident_inlier_ratio: float = 0.08
     early_accept_inliers: int = 60
+    first_pass_keypoints: int = 1024  # match the strongest first (Staged); 0: all at once
     rotations_deg: tuple[float, ...] = ROTATIONS_45
     scales_without_altitude: tuple[float, ...] = scale_hypotheses(2.0)
     refine_passes: int = 1
@@ -268,6 +269,7 @@ class Estimate:
     reason: str = ""
     verified: tuple[int, int] | None = None  # (inliers, matches) of the pass that verified it
     features: Features | None = None  # every frame keypoint of the pass, prepared px
+    matched_keypoints: int = 0  # how many of them, the strongest first, were matched
 
     @property
     def inliers(self) -> int:
@@ -478,7 +480,11 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, 0, len(feats),
                         "no keypoints in the frame" if len(feats) == 0 else
                         "no reference keypoints around the prior")
-    v = verify(feats, ref.features, config.match, homography_config(config))
+    h, w = frame.image.shape[:2]
+    staged = (Staged(config.first_pass_keypoints, config.early_accept_inliers)
+              if config.first_pass_keypoints > 0 else None)
+    v = verify(feats, ref.features, config.match, homography_config(config), staged=staged,
+               check=lambda m: plausibility(m, (w, h), config, expect_unit_scale))
     m, res = v.matches, v.homography
     src, dst = v.points0, v.points1
     if timings is not None:
@@ -487,14 +493,14 @@ def estimate(frame: PreparedFrame, feats: Features, ref: ReferenceFeatures,
     if res.matrix is None:
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
                         len(feats), res.reason)
-    h, w = frame.image.shape[:2]
     matrix = np.asarray(res.matrix, np.float64)
     reason = plausibility(matrix, (w, h), config, expect_unit_scale)
     if reason:
         return Estimate(ref.reference, frame.rotation_deg, None, empty, empty, len(m),
                         len(feats), reason)
     return Estimate(ref.reference, frame.rotation_deg, matrix, src[res.inliers],
-                    dst[res.inliers], len(m), len(feats), features=feats)
+                    dst[res.inliers], len(m), len(feats), features=feats,
+                    matched_keypoints=v.rows)
 
 
 def refine_estimate(extractor: FeatureExtractor, frame: PreparedFrame, first: Estimate,
@@ -1055,8 +1061,10 @@ def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: Fe
             est = estimate(prepared, feats, ref_feats, config, expect_unit, timings)
             tried.append({"reference": ref.name, "rotation_deg": rotation,
                           "scale": round(prepared.scale, 4),
-                          "frame_keypoints": est.frame_keypoints, "matches": est.matches,
-                          "inliers": est.inliers, "reason": est.reason})
+                          "frame_keypoints": est.frame_keypoints,
+                          "matched_keypoints": est.matched_keypoints or est.frame_keypoints,
+                          "matches": est.matches, "inliers": est.inliers,
+                          "reason": est.reason})
             if est.matrix is None:
                 last_reason = est.reason
             elif best is None or est.inliers > best[0].inliers:

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from models.homography import HomographyConfig, estimate_homography, residuals_px
-from models.match import SIMILARITY_TIE, MatchConfig, match_features
+from models.match import SIMILARITY_TIE, MatchConfig, MatchScan, match_features
+from models.register import Staged, verify
 from models.types import Features
 
 
@@ -117,6 +118,57 @@ def test_single_pass_equals_brute_force(chunk: int) -> None:
         expected = brute_force(q, ref, config)
         assert len(got) > 50
         assert np.array_equal(np.stack([got.index0, got.index1], axis=1), expected)
+
+
+def test_a_scan_by_prefixes_equals_brute_force_on_each_prefix() -> None:
+    """``MatchScan.matches(k)`` is brute force on the first k query rows; growing k scans
+    only the new rows and ends at ``match_features``; shrinking it is refused."""
+    rng = np.random.default_rng(8)
+    ref = rng.normal(size=(700, 32)).astype(np.float32)
+    q = ref[rng.choice(700, 250, replace=False)] + rng.normal(0, 0.6, (250, 32))
+    q = np.vstack([q, rng.normal(size=(80, 32))]).astype(np.float32)
+    for arr in (ref, q):
+        arr /= np.linalg.norm(arr, axis=1, keepdims=True)
+
+    def feats(d: np.ndarray) -> Features:
+        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
+                        (10, 10))
+
+    config = MatchConfig(chunk=37)
+    scan = MatchScan(feats(q), feats(ref), config)
+    for k in (100, 101, 330):
+        got = scan.matches(k)
+        assert scan.scanned == k and len(got) > 20
+        assert np.array_equal(np.stack([got.index0, got.index1], axis=1),
+                              brute_force(q[:k], ref, config))
+    with pytest.raises(ValueError):
+        scan.matches(50)
+
+
+def test_staged_verification_keeps_a_strong_first_pass_else_matches_every_keypoint() -> None:
+    """The strongest keypoints alone when their homography has enough inliers and passes the
+    check; otherwise every keypoint, with the same matches as an unstaged verification."""
+    rng = np.random.default_rng(9)
+    n = 600
+    xy0 = rng.uniform(0, 500, (n, 2)).astype(np.float32)
+    xy1 = (xy0 + np.array([40.0, -25.0], np.float32)).astype(np.float32)
+    desc = rng.normal(size=(n, 32)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    noisy = desc + rng.normal(0, 0.15, desc.shape).astype(np.float32)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    ref = Features(xy1, np.ones(n, np.float32), desc, (600, 600))
+    frame = Features(xy0, np.linspace(1, 0, n, dtype=np.float32), noisy, (600, 600))
+    staged = Staged(keypoints=200, accept_inliers=60)
+    v = verify(frame, ref, staged=staged)
+    assert v.rows == 200 and v.homography.n_inliers >= 60
+    assert v.matches.index0.max() < 200
+    refused = verify(frame, ref, staged=staged, check=lambda m: "implausible")
+    plain = verify(frame, ref)
+    assert refused.rows == n == plain.rows
+    assert np.array_equal(refused.matches.index0, plain.matches.index0)
+    assert np.array_equal(refused.matches.index1, plain.matches.index1)
+    weak = Staged(keypoints=200, accept_inliers=500)  # the first pass cannot reach it
+    assert verify(frame, ref, staged=weak).rows == n
 
 
 def test_homography_recovered_with_outliers() -> None:
