@@ -8,6 +8,9 @@ always sees the same input distribution.
 
 from __future__ import annotations
 
+import math
+from typing import Any, cast
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -38,6 +41,23 @@ def to_grey(image: NDArray[np.generic]) -> NDArray[np.float32]:
     return arr.astype(np.float32).mean(axis=2)
 
 
+def percentiles_of(values: NDArray[np.generic], q: tuple[float, float]) -> tuple[float, float]:
+    """``np.percentile(values, q)`` (linear interpolation between order statistics); for 8- and
+    16-bit integers from a histogram, which gives the same order statistics without a sort."""
+    if (values.dtype.kind not in "ui" or values.itemsize > 2 or values.size == 0
+            or (values.dtype.kind == "i" and int(values.min()) < 0)):
+        low, high = np.percentile(cast("NDArray[np.floating[Any]]", values), q)
+        return float(low), float(high)
+    cumulative = np.cumsum(np.bincount(values.astype(np.intp)))
+    out = []
+    for p in q:
+        pos = p / 100.0 * (values.size - 1)
+        below, above = math.floor(pos), math.ceil(pos)
+        v0, v1 = np.searchsorted(cumulative, [below, above], side="right")
+        out.append(float(v0) + (float(v1) - float(v0)) * (pos - below))
+    return out[0], out[1]
+
+
 def normalize(
     image: NDArray[np.generic],
     valid: NDArray[np.bool_] | None = None,
@@ -59,13 +79,18 @@ def normalize(
             raise ImageInputError(f"mask shape {valid.shape} != image shape {grey.shape}")
         mask &= valid.astype(bool)
     out = np.zeros(grey.shape, np.float32)
-    if not mask.any():
+    every = bool(mask.all())  # no mask indexing then (the same values, faster)
+    if not every and not mask.any():
         return out
-    values = grey[mask]
+    raw = np.asarray(image)
+    source = raw if raw.ndim == 2 and raw.dtype.kind in "ui" and raw.itemsize <= 2 else grey
+    values = source.reshape(-1) if every else source[mask]
     if values.size > 200_000:  # percentiles of a strided sample are plenty and much faster
         values = values[:: values.size // 200_000]
-    low, high = np.percentile(values, percentiles)
+    low, high = percentiles_of(values, percentiles)
     if not high > low:
         return out
+    if every:
+        return np.clip((grey - low) / (high - low), 0.0, 1.0).astype(np.float32)
     out[mask] = np.clip((grey[mask] - low) / (high - low), 0.0, 1.0)
     return out

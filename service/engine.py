@@ -406,7 +406,7 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     (the candidate tile whose centre is nearest), so overlaps do not duplicate descriptors;
     ``within`` = (u, v, r): only points within r px of working-frame pixel (u, v)."""
     grid = reference.grid
-    step, size = grid.step_px, grid.tile_px
+    step = grid.step_px
     tiles = [t for t in (reference.store.get(k) for k in keys) if t is not None and len(t)]
     dim = reference.store.manifest.model.descriptor_dim
     frame_size = (grid.frame.width, grid.frame.height)
@@ -416,19 +416,42 @@ def gather_reference(reference: Reference, keys: Sequence[TileKey],
     xy = np.concatenate([t.xy.astype(np.float64) + origins[i] for i, t in enumerate(tiles)])
     owner = np.concatenate([np.full(len(t), i) for i, t in enumerate(tiles)])
     idx = np.arange(len(xy))
-    if within is not None:  # first: the ownership test below is per point and tile
+    if within is not None:  # first: the ownership test below is per point
         u, v, r = within
         idx = np.flatnonzero(np.hypot(xy[:, 0] - u, xy[:, 1] - v) <= r)
-    centres = origins + size / 2.0
-    rel = xy[idx, None, :] - origins[None, :, :]
-    inside = ((rel >= 0) & (rel < size)).all(axis=2)
-    dist = np.abs(xy[idx, None, :] - centres[None, :, :]).max(axis=2)
-    dist[~inside] = np.inf
-    idx = idx[np.argmin(dist, axis=1) == owner[idx]]
+    idx = idx[_owned(grid, tiles, origins, xy[idx], owner[idx])]
     scores = np.concatenate([t.scores for t in tiles])[idx]
     desc = unit_descriptors(np.concatenate([t.descriptors for t in tiles])[idx])
     feats = Features(xy[idx].astype(np.float32), scores.astype(np.float32), desc, frame_size)
     return ReferenceFeatures(reference.name, tuple(t.key for t in tiles), feats)
+
+
+def _owned(grid: TileGrid, tiles: Sequence[Any], origins: NDArray[np.float64],
+           xy: NDArray[np.float64], owner: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """Which points (xy in working px, from tile ``owner``) their own tile keeps: the tile
+    whose centre is nearest (Chebyshev) among the loaded tiles that contain the point.
+
+    On the full grid that tile is the nearest centre along each axis, which contains the
+    point since the overlap is at most half a tile; only points whose nearest tile is not
+    loaded are compared with every loaded tile."""
+    step, size = grid.step_px, grid.tile_px
+    col = np.clip(np.floor((xy[:, 0] - size / 2) / step + 0.5), 0, grid.cols - 1).astype(int)
+    row = np.clip(np.floor((xy[:, 1] - size / 2) / step + 0.5), 0, grid.rows - 1).astype(int)
+    slot = np.full((grid.rows, grid.cols), -1, np.intp)
+    for i, t in enumerate(tiles):
+        slot[t.key.row, t.key.col] = i
+    nearest = slot[row, col]
+    inside = ((xy >= origins[np.maximum(nearest, 0)])
+              & (xy < origins[np.maximum(nearest, 0)] + size)).all(axis=1)
+    keep = (nearest == owner) & inside
+    rest = np.flatnonzero((nearest < 0) | ~inside)
+    if rest.size:  # the nearest tile is not a candidate: the nearest loaded one
+        rel = xy[rest, None, :] - origins[None, :, :]
+        contains = ((rel >= 0) & (rel < size)).all(axis=2)
+        dist = np.abs(rel - size / 2.0).max(axis=2)
+        dist[~contains] = np.inf
+        keep[rest] = np.argmin(dist, axis=1) == owner[rest]
+    return keep
 
 
 # ---------------------------------------------------------------------------------------------

@@ -55,3 +55,31 @@ def test_bad_shapes_raise() -> None:
         to_grey(np.zeros((2, 2, 2, 2)))
     with pytest.raises(ImageInputError):
         normalize(np.zeros((4, 4)), np.ones((3, 3), bool))
+
+
+@pytest.mark.parametrize("dtype,high", [(np.uint8, 256), (np.uint16, 65536), (np.int16, 3000),
+                                        (np.int16, -1), (np.float32, 1)])
+def test_percentiles_from_a_histogram_equal_numpys(dtype: type, high: int) -> None:
+    """8/16-bit integers go through a histogram; the result is ``np.percentile``'s (linear
+    interpolation), for any size, negative integers and floats included."""
+    from models.preprocess import percentiles_of
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 7, 1000, 200_001):
+        if high == -1:
+            v = rng.integers(-500, 500, n).astype(dtype)
+        elif high == 1:
+            v = rng.random(n).astype(dtype)
+        else:
+            v = rng.integers(0, high, n).astype(dtype)
+        got = percentiles_of(v, (1.0, 99.0))
+        np.testing.assert_allclose(got, np.percentile(v, (1.0, 99.0)), rtol=1e-6, atol=1e-6)
+
+
+def test_an_8_bit_frame_normalizes_as_its_float_copy() -> None:
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (120, 90)).astype(np.uint8)
+    valid = rng.random((120, 90)) > 0.1
+    for mask in (None, valid):
+        np.testing.assert_allclose(normalize(img, mask), normalize(img.astype(np.float64), mask),
+                                   atol=1e-6)

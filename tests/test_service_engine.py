@@ -140,6 +140,35 @@ def test_gather_reference_keeps_each_overlap_point_once(world: dict[str, Any]) -
     assert len(np.unique(xy, axis=0)) >= 0.97 * len(xy)  # no duplicated overlap points
 
 
+def test_each_point_of_an_overlap_is_kept_by_exactly_one_tile(world: dict[str, Any]) -> None:
+    """A ground point seen by several loaded tiles is kept once: by the tile whose core (its
+    centre's step-wide cell) holds it, or where that tile is not loaded, by the loaded tile
+    whose centre is nearest."""
+    from types import SimpleNamespace
+
+    from service.engine import _owned
+
+    grid = world["ref"].grid
+    step, size = grid.step_px, grid.tile_px
+    everything = [SimpleNamespace(key=k) for k in grid.tile_keys()]
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, [grid.frame.width, grid.frame.height], (400, 2))
+    for loaded in (everything, everything[1::2]):
+        origins = np.array([[t.key.col * step, t.key.row * step] for t in loaded], np.float64)
+        copies = [(i, j) for i, p in enumerate(pts) for j, o in enumerate(origins)
+                  if ((p >= o) & (p < o + size)).all()]
+        point, tile = (np.array(c) for c in zip(*copies, strict=True))
+        keep = _owned(grid, loaded, origins, pts[point], tile)
+        seen = [p for p in range(len(pts)) if (point == p).any()]
+        assert sorted(point[keep].tolist()) == seen  # once each
+        for p_, t_ in zip(point[keep], tile[keep], strict=True):
+            offsets = np.abs(pts[p_] - origins[tile[point == p_]] - size / 2)  # (copies, 2)
+            mine = np.abs(pts[p_] - origins[t_] - size / 2)
+            if loaded is everything:  # the nearest centre along each axis
+                assert (mine <= offsets.min(axis=0) + 1e-9).all()
+            assert mine.max() <= offsets.max(axis=1).min() + 1e-9
+
+
 def test_a_rival_rotation_widens_the_dense_covariance_along_the_two_placements() -> None:
     """A placement alone keeps its σ; a rival 40 px east under another rotation with the same
     peak makes it a half/half mixture: σ² + ¼·(40 px · 0.5 m)² east, nothing north; a weak
