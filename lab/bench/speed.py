@@ -7,8 +7,8 @@ For each extractor (the default LLFE model and SIFT) on one reference GeoTIFF:
    tone-mapped crop of the reference) with heading, altitude and field of view given:
    client p50/p95 over HTTP and the mean share of each engine stage;
 3. time one **bare OpenCV SIFT extraction** of the same frame before each request: the
-   unit of the ratios (their median), which makes them comparable across machines and
-   across a shared machine's load;
+   unit of the ratios (each request's time ÷ the unit timed just before it; their p50 and
+   p95), which makes them comparable across machines and across a shared machine's load;
 4. upload a **batch flight** of crops along a path, with a telemetry CSV (position 30 m off,
    heading, altitude, field of view), with onnxruntime on 1 and on 2 threads: frames/s from
    the 202 to the job's end.
@@ -232,8 +232,10 @@ def run_one(name: str, reference: Path, requests: int, flight_frames: int, work:
     sift_ms = float(np.median(units))
     names = sorted({k for s in stages for k in s} - {"total"})
     p50, p95 = (float(np.percentile(latencies, q)) for q in (50, 95))
+    ratios = np.array(latencies) / np.array(units)  # each request ÷ the unit timed just before
+    r50, r95 = (float(np.percentile(ratios, q)) for q in (50, 95))
     return Row(extractor.name, round(mpx_s, 3), round(mib_km2, 2), round(p50, 1), round(p95, 1),
-               round(sift_ms, 1), round(p50 / sift_ms, 2), round(p95 / sift_ms, 2),
+               round(sift_ms, 1), round(r50, 2), round(r95, 2),
                {k: round(statistics.mean(s.get(k, 0.0) for s in stages), 1) for k in names},
                statuses, {k: round(v, 2) for k, v in fps.items()})
 
