@@ -154,7 +154,7 @@ class EngineConfig:
     dense: DenseMode = "fallback"  # dense registration: when sparse fails, instead, or never
     dense_config: DenseConfig = field(default_factory=DenseConfig)
     dense_sigma_floor_px: float = 8.0
-    frame_budget_s: float = 5.0  # no new hypothesis or stage starts after this (wall clock)
+    frame_budget_s: float = 5.0  # wall clock; no step starts that its last run says ends later
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.frame_budget_s) and self.frame_budget_s > 0):
@@ -190,10 +190,15 @@ class Progress:
     tried: int = 0
     total: int = 0
     cut: list[str] = field(default_factory=list)
+    last_s: dict[str, float] = field(default_factory=dict)  # the stage's last run, s
 
-    def allows(self, stage: str) -> bool:
-        """Whether work of ``stage`` may start now; if not, ``stage`` is recorded as cut."""
-        if not self.budget.over():
+    def allows(self, stage: str, like: str | None = None) -> bool:
+        """Whether work of ``stage`` may start now: only when it would end before the
+        deadline if it took as long as the last run of ``stage`` (or of ``like``, a stage of
+        about its cost; nothing known: as long as the deadline has not passed). If not,
+        ``stage`` is recorded as cut."""
+        expected = self.last_s.get(stage, self.last_s.get(like or stage, 0.0))
+        if time.monotonic() + expected < self.budget.deadline_s:
             return True
         if stage not in self.cut:
             self.cut.append(stage)
@@ -202,6 +207,10 @@ class Progress:
     @property
     def exhausted(self) -> bool:
         return bool(self.cut)
+
+    def took(self, stage: str, since_s: float) -> None:
+        """Record a run of ``stage`` that started at ``time.monotonic()`` = ``since_s``."""
+        self.last_s[stage] = time.monotonic() - since_s
 
     def reason(self) -> str:
         return (f"time budget of {self.budget.budget_s:g} s spent after {self.tried} of "
@@ -802,11 +811,14 @@ def dense_estimate(image: NDArray[Any], prior: Prior, reference: Reference, radi
         if started == 1 and not coverable(patch.valid, prepared):
             return ("dense stage: no placement in the searched window lies over reference data "
                     f"({patch.valid.mean():.0%} of the window has data)")
+        began = time.monotonic()
         try:
             res = register_dense(prepared.image, patch.pixels, frame_valid=prepared.valid,
                                  window_valid=patch.valid, config=dc)
         except ImageInputError as exc:
             return f"dense stage: {exc}"
+        if progress is not None:
+            progress.took("dense", began)
         if res is not None and (best is None or res.peak > best[0].peak):
             rival = best if best is not None else rival
             best = (res, prepared)
@@ -1075,6 +1087,7 @@ def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: Fe
             if not progress.allows("hypotheses"):
                 break
             progress.tried += 1
+            began = time.monotonic()
             t = time.perf_counter()
             prepared = prepare_frame(image, prior, ref.gsd_m, rotation,
                                      config.max_prepared_side_px, scale)
@@ -1082,6 +1095,7 @@ def keypoint_search(image: NDArray[Any], prior: Prior, near: Near, extractor: Fe
             feats = extract_frame(extractor, prepared, config)
             _lap(timings, "extract", t)
             est = estimate(prepared, feats, ref_feats, config, expect_unit, timings)
+            progress.took("hypotheses", began)
             tried.append({"reference": ref.name, "rotation_deg": rotation,
                           "scale": round(prepared.scale, 4),
                           "frame_keypoints": est.frame_keypoints,
@@ -1143,7 +1157,8 @@ def localize(image: NDArray[Any], prior: Prior, references: Sequence[Reference],
         return done(_without_keypoints(image, dense_prior, dense_near, config, progress,
                                        search, diag, timings))
     est, prepared, ref, ref_feats = search.best
-    if tracked is None and config.refine_passes > 0 and progress.allows("refinement"):
+    if (tracked is None and config.refine_passes > 0
+            and progress.allows("refinement", like="hypotheses")):
         t = time.perf_counter()
         expect_unit = prior.altitude_m is not None and prior.hfov_deg is not None
         est, diag["refinement"] = refine_estimate(extractor, prepared, est, ref_feats, config,

@@ -89,9 +89,10 @@ class Settings(BaseSettings):
     frame_budget_s: float = Field(
         default=5.0,
         description="time budget of one frame (s): its hypotheses run in order of likelihood "
-                    "and none, nor the refinement or dense stage, starts once it is spent (the "
-                    "answer says so in diagnostics.budget); an HTTP request waits at most twice "
-                    "this for an inference slot, else 503 with Retry-After")
+                    "and none, nor the refinement or a dense rotation, starts unless it would "
+                    "end within the budget, judged by the last step of its kind (the answer "
+                    "says so in diagnostics.budget); an HTTP request waits at most twice this "
+                    "for an inference slot, else 503 with Retry-After")
     concurrency: int = Field(default=1, gt=0, description="frames localized at the same time")
     max_queue: int = Field(
         default=16, ge=0,

@@ -3,6 +3,7 @@ spent, the answer says so; an HTTP request waits a bounded time for an inference
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections.abc import Iterator
@@ -31,7 +32,7 @@ from tiles.raster import open_reference
 from tiles.store import open_store
 
 HYPOTHESIS_S = 0.2  # what the slow extractor adds to every hypothesis
-BUDGET_S = 0.5
+BUDGET_S = 1.0
 SLACK_S = 0.3  # matching, geometry, a loaded CI machine
 FW, FH = 240, 200
 
@@ -90,14 +91,16 @@ def test_an_unmatched_frame_stops_within_its_budget_and_says_so(
     elapsed = time.monotonic() - t0
     budget = fix.diagnostics["budget"]
     assert fix.status == "no_match" and fix.lat is None
-    assert fix.reason.startswith(f"time budget of 0.5 s spent after {budget['hypotheses_tried']} "
-                                 "of 8 hypotheses"), fix.reason
+    assert fix.reason.startswith(f"time budget of {BUDGET_S:g} s spent after "
+                                 f"{budget['hypotheses_tried']} of 8 hypotheses"), fix.reason
     assert budget["exhausted"] is True and budget["cut"] == ["hypotheses"]
     assert budget["budget_s"] == BUDGET_S and budget["hypotheses_total"] == 8
     assert 2 <= budget["hypotheses_tried"] < 8  # 8 would take ≥ 1.6 s
     assert budget["hypotheses_tried"] == len(fix.diagnostics["hypotheses"]) == len(slow.starts)
-    assert slow.starts[-1] - t0 < BUDGET_S  # the last one started before the deadline
-    assert elapsed < BUDGET_S + HYPOTHESIS_S + SLACK_S  # overshoot: at most one hypothesis
+    # each hypothesis started only where one as long as the one before it ends in time
+    for before, start in itertools.pairwise(slow.starts):
+        assert start + (start - before) < t0 + BUDGET_S
+    assert elapsed < BUDGET_S + SLACK_S  # no overshoot: the hypotheses cost the same
     assert budget["spent_s"] == pytest.approx(elapsed, abs=0.05)
 
 
@@ -232,7 +235,7 @@ def test_an_http_request_waits_a_bounded_time_for_a_slot_and_jobs_wait_on(
         "application/problem+json")
     problem = r.json()
     assert problem["type"] == "urn:irfix:problem:busy" and problem["status"] == 503
-    assert "no inference slot came free within 1 s" in problem["detail"]
+    assert f"no inference slot came free within {2 * BUDGET_S:g} s" in problem["detail"]
     assert ctx.slot_wait_s <= waited < ctx.slot_wait_s + SLACK_S
     assert queued and queued[0]["status"] == "ok"
 
