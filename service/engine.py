@@ -176,10 +176,6 @@ class Budget:
     def spent_s(self) -> float:
         return time.monotonic() - self.start_s
 
-    def over(self) -> bool:
-        """The deadline has passed: start nothing new."""
-        return time.monotonic() >= self.deadline_s
-
 
 @dataclass
 class Progress:

@@ -98,19 +98,26 @@ def brute_force(q: np.ndarray, r: np.ndarray, config: MatchConfig) -> np.ndarray
     return np.stack([idx, order[idx, 0]], axis=1)
 
 
-@pytest.mark.parametrize("chunk", [4096, 37])
-def test_single_pass_equals_brute_force(chunk: int) -> None:
-    rng = np.random.default_rng(4)
-    ref = rng.normal(size=(900, 32)).astype(np.float32)
-    q = ref[rng.choice(900, 300, replace=False)] + rng.normal(0, 0.6, (300, 32))
-    q = np.vstack([q, rng.normal(size=(100, 32))]).astype(np.float32)
+def noisy_copies(seed: int, n_ref: int, n_copies: int, n_other: int,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(queries, references), unit 32-d: noisy copies of some references, then unrelated."""
+    rng = np.random.default_rng(seed)
+    ref = rng.normal(size=(n_ref, 32)).astype(np.float32)
+    q = ref[rng.choice(n_ref, n_copies, replace=False)] + rng.normal(0, 0.6, (n_copies, 32))
+    q = np.vstack([q, rng.normal(size=(n_other, 32))]).astype(np.float32)
     for arr in (ref, q):
         arr /= np.linalg.norm(arr, axis=1, keepdims=True)
+    return q, ref
 
-    def feats(d: np.ndarray) -> Features:
-        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
-                        (10, 10))
 
+def feats(d: np.ndarray) -> Features:
+    """Descriptors only (positions and scores do not take part in matching)."""
+    return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d, (10, 10))
+
+
+@pytest.mark.parametrize("chunk", [4096, 37])
+def test_single_pass_equals_brute_force(chunk: int) -> None:
+    q, ref = noisy_copies(4, 900, 300, 100)
     for config in (MatchConfig(chunk=chunk), MatchConfig(ratio=1.0, chunk=chunk),
                    MatchConfig(ratio=0.8, min_similarity=0.5, chunk=chunk),
                    MatchConfig(mutual=False, chunk=chunk)):
@@ -123,17 +130,7 @@ def test_single_pass_equals_brute_force(chunk: int) -> None:
 def test_a_scan_by_prefixes_equals_brute_force_on_each_prefix() -> None:
     """``MatchScan.matches(k)`` is brute force on the first k query rows; growing k scans
     only the new rows and ends at ``match_features``; shrinking it is refused."""
-    rng = np.random.default_rng(8)
-    ref = rng.normal(size=(700, 32)).astype(np.float32)
-    q = ref[rng.choice(700, 250, replace=False)] + rng.normal(0, 0.6, (250, 32))
-    q = np.vstack([q, rng.normal(size=(80, 32))]).astype(np.float32)
-    for arr in (ref, q):
-        arr /= np.linalg.norm(arr, axis=1, keepdims=True)
-
-    def feats(d: np.ndarray) -> Features:
-        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d,
-                        (10, 10))
-
+    q, ref = noisy_copies(8, 700, 250, 80)
     config = MatchConfig(chunk=37)
     scan = MatchScan(feats(q), feats(ref), config)
     for k in (100, 101, 330):
