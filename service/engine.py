@@ -442,10 +442,17 @@ def _owned(grid: TileGrid, tiles: Sequence[Any], origins: NDArray[np.float64],
     step, size = grid.step_px, grid.tile_px
     col = np.clip(np.floor((xy[:, 0] - size / 2) / step + 0.5), 0, grid.cols - 1).astype(int)
     row = np.clip(np.floor((xy[:, 1] - size / 2) / step + 0.5), 0, grid.rows - 1).astype(int)
-    slot = np.full((grid.rows, grid.cols), -1, np.intp)
-    for i, t in enumerate(tiles):
-        slot[t.key.row, t.key.col] = i
-    nearest = slot[row, col]
+    # a table over the loaded tiles' box (not the whole grid: that would cost every request
+    # what the grid does), with one extra row and column of -1 for points outside the box
+    keys = np.array([[t.key.row, t.key.col] for t in tiles])
+    r0, c0 = keys.min(axis=0)
+    h, w = keys.max(axis=0) - (r0, c0) + 1
+    slot = np.full((h + 1, w + 1), -1, np.intp)
+    slot[keys[:, 0] - r0, keys[:, 1] - c0] = np.arange(len(tiles))
+    ri, ci = row - r0, col - c0
+    outside = (ri < 0) | (ci < 0) | (ri >= h) | (ci >= w)
+    ri[outside], ci[outside] = -1, -1
+    nearest = slot[ri, ci]
     inside = ((xy >= origins[np.maximum(nearest, 0)])
               & (xy < origins[np.maximum(nearest, 0)] + size)).all(axis=1)
     keep = (nearest == owner) & inside
