@@ -4,11 +4,15 @@ Sparse matching fails on night thermal against satellite imagery: too few descri
 right. Structure still agrees *on average* over the whole frame, so the frame's dense map is
 correlated over the window the prior gives:
 
-1. ``structure_map`` — a modality-invariant dense map of each image: channel features of
-   oriented gradients (CFOG, Ye et al., IEEE TGRS 2019: absolute oriented gradients in
-   ``bins`` directions, smoothed in space and across orientation, L2-normalised per pixel).
-   The LLFE network's dense descriptors in its place were less accurate and twice as slow
-   (docs/BENCHMARKS.md, "Night thermal").
+1. ``structure_map`` — a modality-invariant dense map of each image: the modality independent
+   neighbourhood descriptor (MIND, Heinrich et al., Medical Image Analysis 16 (2012) 1423–1435):
+   for each of 8 neighbours at ``mind_radius_px``, the Gaussian-weighted squared difference
+   between the image and itself shifted to that neighbour, divided by its mean over the
+   neighbours and mapped through exp(−·). It describes the local self-similarity, not the
+   intensities, so it is unchanged by any affine change of intensity, a contrast flip included
+   (warm road on cool field by night, dark road on bright field by day). On STGL night thermal
+   it places more frames, with fewer gross errors, than channel features of oriented gradients
+   (CFOG) or the LLFE network's dense descriptors (docs/BENCHMARKS.md, "Night thermal").
 2. ``correlate`` — zero-mean normalised cross-correlation of a masked template over the whole
    window by FFT, all channels summed.
 3. ``register_dense`` — the correlation for a small grid of heading and scale errors around the
@@ -41,12 +45,12 @@ MIN_TEXTURED_FRACTION = 0.05  # of the frame's valid pixels with a visible gradi
 
 @dataclass(frozen=True)
 class DenseConfig:
-    """Knobs of the dense stage (defaults: CFOG maps at half resolution)."""
+    """Knobs of the dense stage (defaults: MIND maps at half resolution)."""
 
     base_stride: int = 2  # images are reduced by this before the maps are computed
     coarse_stride: int = 2  # the hypothesis grid runs on maps reduced by this again
-    cfog_bins: int = 9
-    cfog_sigma_px: float = 0.8  # spatial smoothing of the oriented gradients, map px
+    mind_radius_px: int = 2  # neighbours compared, map px (4 image px at the base stride)
+    mind_sigma_px: float = 1.2  # Gaussian patch weighting of the squared differences, map px
     heading_span_deg: float = 10.0
     heading_step_deg: float = 5.0
     scale_span: float = 0.10
@@ -97,36 +101,42 @@ class DenseResult:
 # maps
 
 
-def structure_map(image01: NDArray[np.float32], bins: int = 9,
-                  sigma_px: float = 0.8) -> NDArray[np.float32]:
-    """CFOG of a normalised (H, W) image → (bins, H, W) float32, each pixel's vector unit-length.
+MIND_OFFSETS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
-    Orientations are taken modulo 180° (absolute values), so a gradient whose sign flips
-    between modalities (warm road on cool field by night, dark road on bright field by day)
-    gives the same channels.
+
+def structure_map(image01: NDArray[np.float32], radius_px: int = 2,
+                  sigma_px: float = 1.2) -> NDArray[np.float32]:
+    """MIND of a normalised (H, W) image → (8, H, W) float32, each pixel's vector unit-length.
+
+    Channel k is exp(−D_k / V): D_k the Gaussian-weighted (``sigma_px``) squared difference
+    between the image and itself shifted by ``radius_px`` × ``MIND_OFFSETS[k]`` (less its
+    minimum over k), V the mean of D over k, floored at its 10th percentile over the image so
+    that flat areas do not turn noise into structure.
     """
     img = np.asarray(image01, np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
-    out = np.empty((bins, *img.shape), np.float32)
-    for k in range(bins):
-        theta = math.pi * k / bins
-        g = np.abs(gx * math.cos(theta) + gy * math.sin(theta))
-        out[k] = cv2.GaussianBlur(g, (0, 0), sigma_px) if sigma_px > 0 else g
-    # smoothing across orientation ([1, 2, 1], circular)
-    out = ((np.roll(out, 1, axis=0) + 2 * out + np.roll(out, -1, axis=0)) / 4).astype(np.float32)
+    h, w = img.shape
+    r = int(radius_px)
+    padded = cv2.copyMakeBorder(img, r, r, r, r, cv2.BORDER_REFLECT)
+    dist = np.empty((len(MIND_OFFSETS), h, w), np.float32)
+    for k, (dx, dy) in enumerate(MIND_OFFSETS):
+        shifted = padded[r + dy * r:r + dy * r + h, r + dx * r:r + dx * r + w]
+        sq = (img - shifted) ** 2
+        dist[k] = cv2.GaussianBlur(sq, (0, 0), sigma_px) if sigma_px > 0 else sq
+    dist -= dist.min(axis=0, keepdims=True)
+    var = dist.mean(axis=0, keepdims=True)
+    var = np.maximum(var, max(float(np.percentile(var, 10)), 1e-6))
+    out = np.exp(-dist / var)
     norm = np.sqrt((out ** 2).sum(axis=0, keepdims=True))
-    floor = max(float(np.percentile(norm, 10)), 1e-6)
-    return (out / np.maximum(norm, floor)).astype(np.float32)
+    return (out / np.maximum(norm, 1e-6)).astype(np.float32)
 
 
-def cfog_pair(config: DenseConfig) -> Callable[[NDArray[np.float32], NDArray[np.float32]],
+def mind_pair(config: DenseConfig) -> Callable[[NDArray[np.float32], NDArray[np.float32]],
                                                tuple[NDArray[np.float32], NDArray[np.float32]]]:
-    """The default pair-map function: CFOG of both images."""
+    """The default pair-map function: MIND of both images."""
     def pair(frame01: NDArray[np.float32], window01: NDArray[np.float32],
              ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        return (structure_map(frame01, config.cfog_bins, config.cfog_sigma_px),
-                structure_map(window01, config.cfog_bins, config.cfog_sigma_px))
+        return (structure_map(frame01, config.mind_radius_px, config.mind_sigma_px),
+                structure_map(window01, config.mind_radius_px, config.mind_sigma_px))
     return pair
 
 
@@ -206,7 +216,10 @@ def correlate(template: NDArray[np.float32], mask: NDArray[np.bool_],
 
 def peak_stats(surface: NDArray[np.float32], radius: int,
                ) -> tuple[int, int, float, float, float]:
-    """(iy, ix, peak, second peak outside ``radius`` cells, PSR) of a correlation surface."""
+    """(iy, ix, peak, second peak outside ``radius`` cells, PSR) of a correlation surface.
+
+    The PSR is 0 when fewer cells lie outside the peak's box than inside it: a surface barely
+    larger than the peak says nothing about how the peak stands out."""
     iy, ix = np.unravel_index(int(np.argmax(surface)), surface.shape)
     rest = np.ones(surface.shape, bool)
     rest[max(0, iy - radius):iy + radius + 1, max(0, ix - radius):ix + radius + 1] = False
@@ -214,6 +227,8 @@ def peak_stats(surface: NDArray[np.float32], radius: int,
     peak = float(surface[iy, ix])
     if others.size < 2:
         return int(iy), int(ix), peak, -1.0, 0.0
+    if others.size < (2 * radius + 1) ** 2:  # too few sidelobe samples for a ratio
+        return int(iy), int(ix), peak, float(others.max()), 0.0
     psr = (peak - float(others.mean())) / max(float(others.std()), 1e-9)
     return int(iy), int(ix), peak, float(others.max()), psr
 
@@ -301,7 +316,15 @@ def _place(f_map: NDArray[np.float32], f_mask: NDArray[np.bool_], window: Window
     warp = _scaling(1.0 / stride) @ warp
     size = (max(1, size[0] // stride), max(1, size[1] // stride))
     template, mask = warp_map(f_map, f_mask, warp, size)
-    if mask.sum() < 16 or size[0] > window.values.shape[1] or size[1] > window.values.shape[2]:
+    if mask.sum() < 16:
+        return None
+    # the template is the box round the frame's pixels, not the turned canvas with its empty
+    # corners: every offset where the frame itself lies inside the window is searched
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    template, mask = template[:, y0:y1, x0:x1], mask[y0:y1, x0:x1]
+    warp = _translation(-float(x0), -float(y0)) @ warp
+    if y1 - y0 > window.values.shape[1] or x1 - x0 > window.values.shape[2]:
         return None
     surface = correlate(template, mask, window)
     iy, ix, peak, second, psr = peak_stats(surface, max(1, round(exclude_px / stride)))
@@ -329,7 +352,7 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
         frame: (h, w[, C]) frame on the window's pixel grid up to the searched errors.
         window: (H, W[, C]) reference window, larger than the frame.
         frame_valid, window_valid: masks of pixels with data (e.g. a rotated frame's corners).
-        maps: pair-map function (``cfog_pair`` by default): (frame, window) normalised images
+        maps: pair-map function (``mind_pair`` by default): (frame, window) normalised images
             at the base stride → their (C, h, w) and (C, H, W) maps.
     """
     if min(frame.shape[:2]) < MIN_FRAME_PX:
@@ -340,7 +363,7 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
     w01, wv = _reduced(window, window_valid, s)
     if textured_fraction(f01, fv) < MIN_TEXTURED_FRACTION:
         return None  # uniform or featureless
-    f_map, w_map = (maps or cfog_pair(config))(f01, w01)
+    f_map, w_map = (maps or mind_pair(config))(f01, w01)
     return register_maps(f_map, fv, w_map, wv, config)
 
 

@@ -10,6 +10,7 @@ import pytest
 from numpy.typing import NDArray
 
 from models.dense import (
+    MIND_OFFSETS,
     DenseConfig,
     correlate,
     register_dense,
@@ -53,13 +54,31 @@ def centre_of(matrix: NDArray[np.float64], size: int) -> NDArray[np.float64]:
     return c[:2] / c[2]
 
 
-def test_structure_map_is_unit_length_and_ignores_contrast_inversion() -> None:
+def test_structure_map_is_unit_length_and_ignores_affine_intensity_changes() -> None:
+    """MIND describes self-similarity: a contrast flip, gain and offset leave it unchanged."""
     img = texture(96, 128).astype(np.float32) / 255
-    a, b = structure_map(img), structure_map(1.0 - img)
-    assert a.shape == (9, 96, 128) and a.dtype == np.float32
+    a = structure_map(img)
+    assert a.shape == (8, 96, 128) and a.dtype == np.float32
     norms = np.sqrt((a ** 2).sum(axis=0))
-    assert np.all(norms <= 1.0 + 1e-5) and np.median(norms) == pytest.approx(1.0, abs=1e-4)
-    np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-5)
+    np.testing.assert_allclose(a, structure_map(1.0 - img), atol=1e-5)
+    np.testing.assert_allclose(a, structure_map(0.4 * img + 0.3), atol=1e-4)
+
+
+def test_structure_map_follows_the_image() -> None:
+    """A shifted image gives the shifted map (away from the border), and an edge makes the
+    neighbours across it dissimilar: the channels pointing across are the smallest there."""
+    img = texture(80, 90, seed=3).astype(np.float32) / 255
+    a, b = structure_map(img), structure_map(np.roll(img, (5, 7), axis=(0, 1)))
+    diff = np.abs(a[:, 10:60, 10:70] - b[:, 15:65, 17:77])
+    # equal but where the floor (a whole-image percentile, which the wrapped border moves) binds
+    assert np.median(diff) < 1e-6 and diff.max() < 0.03
+    step = np.zeros((40, 40), np.float32)
+    step[:, 20:] = 1.0
+    m = structure_map(step)[:, 20, 19]  # just left of a vertical edge
+    across = [k for k, (dx, _) in enumerate(MIND_OFFSETS) if dx > 0]
+    along = [k for k, (dx, _) in enumerate(MIND_OFFSETS) if dx == 0]
+    assert m[across].max() < m[along].min()
 
 
 def test_correlate_finds_a_masked_template_at_its_offset() -> None:

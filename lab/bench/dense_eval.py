@@ -332,11 +332,11 @@ NO_ATTITUDE, NO_HEADING = frozenset({"attitude"}), frozenset({"heading"})
 METHODS: dict[str, tuple[str, str, frozenset[str]]] = {  # → (extractor, dense, omitted)
     "sift": ("sift", "off", frozenset()),
     "llfe-sparse": ("llfe-fast-fr", "off", frozenset()),
-    "dense-cfog": ("llfe-fast-fr", "only", frozenset()),
-    "dense-cfog-no-attitude": ("llfe-fast-fr", "only", NO_ATTITUDE),
-    "dense-cfog-no-heading": ("llfe-fast-fr", "only", NO_HEADING),
+    "dense": ("llfe-fast-fr", "only", frozenset()),
+    "dense-no-attitude": ("llfe-fast-fr", "only", NO_ATTITUDE),
+    "dense-no-heading": ("llfe-fast-fr", "only", NO_HEADING),
 }
-DEFAULT_METHODS = tuple(m for m in METHODS if m != "dense-cfog-no-heading")  # 8× the work
+DEFAULT_METHODS = tuple(m for m in METHODS if m != "dense-no-heading")  # 8× the work
 
 
 Group = tuple[str, NDArray[np.uint8], list[Frame]]
@@ -421,7 +421,7 @@ def srif_groups(data: Path) -> list[Group]:
     return out
 
 
-FLIGHT_METHODS = ("flight: dense-cfog",)
+FLIGHT_METHODS = ("flight: dense",)
 FRAME_INTERVAL_S = 1.0
 
 
@@ -611,7 +611,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", nargs="*", default=list(DEFAULT_METHODS),
                         choices=list(METHODS),
                         help="methods to run frame by frame (default: all but "
-                             "dense-cfog-no-heading, the rotation search without a heading)")
+                             "dense-no-heading, the rotation search without a heading)")
     parser.add_argument("--flight-methods", nargs="*", default=list(FLIGHT_METHODS),
                         choices=list(FLIGHT_METHODS),
                         help="methods to run with each path uploaded as one batch")
