@@ -4,15 +4,21 @@ Sparse matching fails on night thermal against satellite imagery: too few descri
 right. Structure still agrees *on average* over the whole frame, so the frame's dense map is
 correlated over the window the prior gives:
 
-1. ``structure_map`` — a modality-invariant dense map of each image: the modality independent
-   neighbourhood descriptor (MIND, Heinrich et al., Medical Image Analysis 16 (2012) 1423–1435):
-   for each of 8 neighbours at ``mind_radius_px``, the Gaussian-weighted squared difference
-   between the image and itself shifted to that neighbour, divided by its mean over the
-   neighbours and mapped through exp(−·). It describes the local self-similarity, not the
-   intensities, so it is unchanged by any affine change of intensity, a contrast flip included
-   (warm road on cool field by night, dark road on bright field by day). On STGL night thermal
-   it places more frames, with fewer gross errors, than channel features of oriented gradients
-   (CFOG) or the LLFE network's dense descriptors (docs/BENCHMARKS.md, "Night thermal").
+1. Two modality-invariant dense maps of each image, each a second opinion on the other:
+   - ``mind_map``: the modality independent neighbourhood descriptor (MIND, Heinrich et al.,
+     Medical Image Analysis 16 (2012) 1423–1435): for each of 8 neighbours at
+     ``mind_radius_px``, the Gaussian-weighted squared difference between the image and
+     itself shifted to that neighbour, divided by its mean over the neighbours and mapped
+     through exp(−·). It describes local self-similarity, not intensities, so no affine change
+     of intensity alters it, a contrast flip included.
+   - ``cfog_map``: channel features of oriented gradients (CFOG, Ye et al., IEEE TGRS 2019):
+     absolute oriented gradients in ``cfog_bins`` directions, smoothed in space and across
+     orientation, L2-normalised per pixel. Orientations modulo 180° ignore a contrast flip.
+   The search runs on each, and the placement whose peak stands out more from its own surface
+   (the higher peak-to-sidelobe ratio) is kept: MIND places more night-thermal frames, CFOG
+   more optical↔infrared satellite pairs, and the pick keeps most of both
+   (docs/BENCHMARKS.md, "Night thermal"). The LLFE network's dense descriptors were less
+   accurate than either.
 2. ``correlate`` — zero-mean normalised cross-correlation of a masked template over the whole
    window by FFT, all channels summed.
 3. ``register_dense`` — the correlation for a small grid of heading and scale errors around the
@@ -27,6 +33,7 @@ rotated and scaled to the window's pixel grid up to the searched errors.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,12 +52,15 @@ MIN_TEXTURED_FRACTION = 0.05  # of the frame's valid pixels with a visible gradi
 
 @dataclass(frozen=True)
 class DenseConfig:
-    """Knobs of the dense stage (defaults: MIND maps at half resolution)."""
+    """Knobs of the dense stage (defaults: MIND and CFOG maps at half resolution)."""
 
     base_stride: int = 2  # images are reduced by this before the maps are computed
     coarse_stride: int = 2  # the hypothesis grid runs on maps reduced by this again
+    maps: tuple[str, ...] = ("mind", "cfog")  # searched on each; the higher PSR wins
     mind_radius_px: int = 2  # neighbours compared, map px (4 image px at the base stride)
     mind_sigma_px: float = 1.2  # Gaussian patch weighting of the squared differences, map px
+    cfog_bins: int = 9
+    cfog_sigma_px: float = 0.8  # spatial smoothing of the oriented gradients, map px
     heading_span_deg: float = 10.0
     heading_step_deg: float = 5.0
     scale_span: float = 0.10
@@ -78,6 +88,7 @@ class DenseResult:
         subwindows: sub-windows with enough texture to be tried.
         src, dst: (N, 2) sub-window centres that agree, frame px → window px.
         rmse_px: RMS residual of ``src`` → ``dst`` under ``matrix``, window px.
+        map: the map the placement was found on (``MAPS``).
     """
 
     matrix: Matrix
@@ -91,6 +102,7 @@ class DenseResult:
     src: NDArray[np.float64]
     dst: NDArray[np.float64]
     rmse_px: float
+    map: str = "mind"
 
     @property
     def margin(self) -> float:
@@ -104,7 +116,7 @@ class DenseResult:
 MIND_OFFSETS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
 
-def structure_map(image01: NDArray[np.float32], radius_px: int = 2,
+def mind_map(image01: NDArray[np.float32], radius_px: int = 2,
                   sigma_px: float = 1.2) -> NDArray[np.float32]:
     """MIND of a normalised (H, W) image → (8, H, W) float32, each pixel's vector unit-length.
 
@@ -130,14 +142,31 @@ def structure_map(image01: NDArray[np.float32], radius_px: int = 2,
     return (out / np.maximum(norm, 1e-6)).astype(np.float32)
 
 
-def mind_pair(config: DenseConfig) -> Callable[[NDArray[np.float32], NDArray[np.float32]],
-                                               tuple[NDArray[np.float32], NDArray[np.float32]]]:
-    """The default pair-map function: MIND of both images."""
-    def pair(frame01: NDArray[np.float32], window01: NDArray[np.float32],
-             ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        return (structure_map(frame01, config.mind_radius_px, config.mind_sigma_px),
-                structure_map(window01, config.mind_radius_px, config.mind_sigma_px))
-    return pair
+def cfog_map(image01: NDArray[np.float32], bins: int = 9,
+             sigma_px: float = 0.8) -> NDArray[np.float32]:
+    """CFOG of a normalised (H, W) image → (bins, H, W) float32, each pixel's vector unit-length
+    (flat pixels shorter: the norm is floored at its 10th percentile over the image)."""
+    img = np.asarray(image01, np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    out = np.empty((bins, *img.shape), np.float32)
+    for k in range(bins):
+        theta = math.pi * k / bins
+        g = np.abs(gx * math.cos(theta) + gy * math.sin(theta))
+        out[k] = cv2.GaussianBlur(g, (0, 0), sigma_px) if sigma_px > 0 else g
+    # smoothing across orientation ([1, 2, 1], circular)
+    out = ((np.roll(out, 1, axis=0) + 2 * out + np.roll(out, -1, axis=0)) / 4).astype(np.float32)
+    norm = np.sqrt((out ** 2).sum(axis=0, keepdims=True))
+    floor = max(float(np.percentile(norm, 10)), 1e-6)
+    return (out / np.maximum(norm, floor)).astype(np.float32)
+
+
+MapFunction = Callable[[NDArray[np.float32], "DenseConfig"], NDArray[np.float32]]
+MAPS: dict[str, MapFunction] = {
+    "mind": lambda img, c: mind_map(img, c.mind_radius_px, c.mind_sigma_px),
+    "cfog": lambda img, c: cfog_map(img, c.cfog_bins, c.cfog_sigma_px),
+}
+"""Map name → (normalised (H, W) image, config) → (C, H, W) map."""
 
 
 def reduce_map(values: NDArray[np.float32], factor: int) -> NDArray[np.float32]:
@@ -336,15 +365,10 @@ def _place(f_map: NDArray[np.float32], f_mask: NDArray[np.bool_], window: Window
 # the stage
 
 
-PairMaps = Callable[[NDArray[np.float32], NDArray[np.float32]],
-                    tuple[NDArray[np.float32], NDArray[np.float32]]]
-
-
 def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
                    frame_valid: NDArray[np.bool_] | None = None,
                    window_valid: NDArray[np.bool_] | None = None,
-                   config: DenseConfig = DenseConfig(),
-                   maps: PairMaps | None = None) -> DenseResult | None:
+                   config: DenseConfig = DenseConfig()) -> DenseResult | None:
     """Place ``frame`` inside ``window`` (see the module docstring); ``None`` when the frame has
     no structure to correlate (uniform, featureless) or does not fit in the window.
 
@@ -352,19 +376,25 @@ def register_dense(frame: NDArray[np.generic], window: NDArray[np.generic], *,
         frame: (h, w[, C]) frame on the window's pixel grid up to the searched errors.
         window: (H, W[, C]) reference window, larger than the frame.
         frame_valid, window_valid: masks of pixels with data (e.g. a rotated frame's corners).
-        maps: pair-map function (``mind_pair`` by default): (frame, window) normalised images
-            at the base stride → their (C, h, w) and (C, H, W) maps.
+        config: the search; ``config.maps`` names the maps searched (``MAPS``).
     """
     if min(frame.shape[:2]) < MIN_FRAME_PX:
         raise ImageInputError(f"frame {frame.shape[1]}×{frame.shape[0]} px is smaller than "
                               f"{MIN_FRAME_PX} px")
+    unknown = [m for m in config.maps if m not in MAPS]
+    if unknown or not config.maps:
+        raise ValueError(f"unknown dense maps {unknown or config.maps}; known: {sorted(MAPS)}")
     s = config.base_stride
     f01, fv = _reduced(frame, frame_valid, s)
     w01, wv = _reduced(window, window_valid, s)
     if textured_fraction(f01, fv) < MIN_TEXTURED_FRACTION:
         return None  # uniform or featureless
-    f_map, w_map = (maps or mind_pair(config))(f01, w01)
-    return register_maps(f_map, fv, w_map, wv, config)
+    best: DenseResult | None = None
+    for name in config.maps:
+        res = register_maps(MAPS[name](f01, config), fv, MAPS[name](w01, config), wv, config)
+        if res is not None and (best is None or res.psr > best.psr):
+            best = dataclasses.replace(res, map=name)
+    return best
 
 
 def register_maps(f_map: NDArray[np.float32], fv: NDArray[np.bool_],

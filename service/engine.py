@@ -726,13 +726,16 @@ class DenseEstimate:
 
 def dense_rotations(prior: Prior, config: EngineConfig) -> tuple[tuple[float, DenseConfig], ...]:
     """(rotation, dense config) pairs to try: the heading with the configured ±span; without
-    one, every configured rotation hypothesis with a span of half the gap between them."""
+    one, every configured rotation hypothesis with a span of half the gap between them, on the
+    first configured map only."""
     dc = config.dense_config
     if prior.heading_deg is not None:
         return ((prior.heading_deg % 360.0, dc),)
     rotations = rotation_order(prior, config.rotations_deg)
     gap = 360.0 / max(len(rotations), 1)
-    wide = dataclasses.replace(dc, heading_span_deg=gap / 2, heading_step_deg=gap / 4)
+    # 8 rotations × the wider span: one map only (the first), to stay within the frame budget
+    wide = dataclasses.replace(dc, heading_span_deg=gap / 2, heading_step_deg=gap / 4,
+                               maps=dc.maps[:1])
     return tuple((r, wide) for r in rotations)
 
 
@@ -889,7 +892,8 @@ def dense_fix(found: DenseEstimate, reference: Reference, prior: Prior, config: 
     placements as a mixture weighted by their correlation peaks (w₁Σ + w₂Σ + w₁w₂·ddᵀ)."""
     res = found.result
     diagnostics["dense"] = {
-        "peak": round(res.peak, 4), "second": round(res.second, 4), "psr": round(res.psr, 2),
+        "map": res.map, "peak": round(res.peak, 4), "second": round(res.second, 4),
+        "psr": round(res.psr, 2),
         "subwindows_agree": res.subwindows_agree, "subwindows": res.subwindows,
         "rotation_error_deg": res.rotation_deg, "scale_error": round(res.scale, 4),
         "window_px": list(found.window_px), "reference_gsd_m": reference.gsd_m,

@@ -12,9 +12,10 @@ from numpy.typing import NDArray
 from models.dense import (
     MIND_OFFSETS,
     DenseConfig,
+    cfog_map,
     correlate,
+    mind_map,
     register_dense,
-    structure_map,
     subpixel,
     window_spectrum,
 )
@@ -57,32 +58,41 @@ def centre_of(matrix: NDArray[np.float64], size: int) -> NDArray[np.float64]:
 def test_structure_map_is_unit_length_and_ignores_affine_intensity_changes() -> None:
     """MIND describes self-similarity: a contrast flip, gain and offset leave it unchanged."""
     img = texture(96, 128).astype(np.float32) / 255
-    a = structure_map(img)
+    a = mind_map(img)
     assert a.shape == (8, 96, 128) and a.dtype == np.float32
     norms = np.sqrt((a ** 2).sum(axis=0))
     np.testing.assert_allclose(norms, 1.0, atol=1e-5)
-    np.testing.assert_allclose(a, structure_map(1.0 - img), atol=1e-5)
-    np.testing.assert_allclose(a, structure_map(0.4 * img + 0.3), atol=1e-4)
+    np.testing.assert_allclose(a, mind_map(1.0 - img), atol=1e-5)
+    np.testing.assert_allclose(a, mind_map(0.4 * img + 0.3), atol=1e-4)
 
 
 def test_structure_map_follows_the_image() -> None:
     """A shifted image gives the shifted map (away from the border), and an edge makes the
     neighbours across it dissimilar: the channels pointing across are the smallest there."""
     img = texture(80, 90, seed=3).astype(np.float32) / 255
-    a, b = structure_map(img), structure_map(np.roll(img, (5, 7), axis=(0, 1)))
+    a, b = mind_map(img), mind_map(np.roll(img, (5, 7), axis=(0, 1)))
     diff = np.abs(a[:, 10:60, 10:70] - b[:, 15:65, 17:77])
     # equal but where the floor (a whole-image percentile, which the wrapped border moves) binds
     assert np.median(diff) < 1e-6 and diff.max() < 0.03
     step = np.zeros((40, 40), np.float32)
     step[:, 20:] = 1.0
-    m = structure_map(step)[:, 20, 19]  # just left of a vertical edge
+    m = mind_map(step)[:, 20, 19]  # just left of a vertical edge
     across = [k for k, (dx, _) in enumerate(MIND_OFFSETS) if dx > 0]
     along = [k for k, (dx, _) in enumerate(MIND_OFFSETS) if dx == 0]
     assert m[across].max() < m[along].min()
 
 
+def test_cfog_map_is_unit_length_and_ignores_contrast_inversion() -> None:
+    img = texture(96, 128).astype(np.float32) / 255
+    a, b = cfog_map(img), cfog_map(1.0 - img)
+    assert a.shape == (9, 96, 128) and a.dtype == np.float32
+    norms = np.sqrt((a ** 2).sum(axis=0))
+    assert np.all(norms <= 1.0 + 1e-5) and np.median(norms) == pytest.approx(1.0, abs=1e-4)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
 def test_correlate_finds_a_masked_template_at_its_offset() -> None:
-    world = structure_map(texture(160, 200, seed=1).astype(np.float32) / 255)
+    world = mind_map(texture(160, 200, seed=1).astype(np.float32) / 255)
     template = world[:, 40:90, 70:130].copy()
     mask = np.ones(template.shape[1:], bool)
     mask[:10, :10] = False  # a corner without data: must not matter
@@ -98,7 +108,7 @@ def test_correlate_finds_a_masked_template_at_its_offset() -> None:
 def test_correlate_is_the_masked_ncc_at_every_valid_offset() -> None:
     """The FFT surface equals the NCC summed directly over the template's mask, offset by
     offset (so no circular wrap reaches the valid offsets, whatever the FFT size)."""
-    world = structure_map(texture(70, 90, seed=2).astype(np.float32) / 255)
+    world = mind_map(texture(70, 90, seed=2).astype(np.float32) / 255)
     template = world[:, 20:45, 30:62].copy() + 0.05
     mask = np.ones(template.shape[1:], bool)
     mask[:6, -8:] = False
@@ -179,3 +189,21 @@ def test_stgl_night_thermal_frames_are_placed_within_the_pairs_registration() ->
         errors.append(float(np.hypot(got[0] - 512 - cx, got[1] - 512 - cy)))
     assert np.median(errors) < 10.0, errors
     assert sum(e < 15.0 for e in errors) >= 5, errors
+
+
+def test_register_dense_keeps_the_map_whose_peak_stands_out_more() -> None:
+    """Each configured map is searched; the result is the one with the higher PSR, and says
+    which map it came from."""
+    world = texture(400, 400, seed=5)
+    frame, valid = view(world, (210.0, 190.0), 160, 4.0, 1.03)
+    alone = {m: register_dense(frame, world, frame_valid=valid,
+                               config=DenseConfig(maps=(m,))) for m in ("mind", "cfog")}
+    both = register_dense(frame, world, frame_valid=valid)
+    assert all(r is not None for r in alone.values()) and both is not None
+    winner = max(alone, key=lambda m: alone[m].psr)  # type: ignore[union-attr]
+    assert both.map == winner and both.psr == pytest.approx(alone[winner].psr)  # type: ignore[union-attr]
+    for m, r in alone.items():
+        assert r is not None and r.map == m
+        assert np.hypot(*(centre_of(r.matrix, 160) - (210.0, 190.0))) < 2.0, m
+    with pytest.raises(ValueError, match="unknown dense maps"):
+        register_dense(frame, world, config=DenseConfig(maps=("hog",)))
