@@ -231,7 +231,7 @@ def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any]
     assert max(r["track_err"]) < 10.0, r["track_err"]
     for fx, err in zip(r["fixes"], r["fix_err"], strict=True):
         point = next(p for p in r["track"] if p["frame_id"] == fx["frame_id"])
-        assert point["gated"] == (err > 50.0), (fx["frame_id"], err)  # the 182 m placement
+        assert point["gated"] == (err > 50.0), (fx["frame_id"], err)  # the 180 m placement
         assert err > 50.0 or point["source"] == "fix"
     for p, err in zip(r["track"], r["track_err"], strict=True):
         assert err < 3.0 * p["sigma_m"], (p["frame_id"], err, p["sigma_m"])
@@ -241,16 +241,16 @@ def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any]
 
 def test_stgl_thermal_fixes_frame_by_frame(stgl_flight: dict[str, Any]) -> None:
     """The dense stage frame by frame, each frame searched around its own telemetry: most
-    frames within 10 m (measured: 6 of 8; 182, 17.6, 4.4, 4.8, 6.8, 3.6, 9.7, 2.1 m). A
+    frames within 10 m (measured: 6 of 8; 180, 10.4, 6.0, 4.8, 5.5, 5.1, 9.7, 2.1 m). A
     placement alone is ``low_confidence``; the flight confirms the ones that end four
     placements in a row moving as the odometry says (``service.confirmation``; measured:
-    frames 5–7), and every ``ok`` is within 10 m."""
+    frames 4–7), and every ``ok`` is within 10 m."""
     errors, statuses = stgl_flight["fix_err"], stgl_flight["statuses"]
     assert set(statuses) <= {"low_confidence", "ok"}, statuses
     assert statistics.median(errors) < 10.0, errors
     assert sum(e < 10.0 for e in errors) > len(errors) / 2, errors
-    assert statuses[:4] == ["low_confidence"] * 4  # frames 0 and 1 are 182 and 18 m off
-    assert statuses.count("ok") >= 3, statuses
+    assert statuses[:4] == ["low_confidence"] * 4  # frame 0 is 180 m off: no run ends before 4
+    assert statuses.count("ok") >= 4, statuses
     assert all(e < 10.0 for e, s in zip(errors, statuses, strict=True) if s == "ok"), (
         errors, statuses)
     assert all("confirmation" in fx["diagnostics"] for fx in stgl_flight["fixes"]
