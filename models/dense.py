@@ -117,7 +117,7 @@ MIND_OFFSETS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1
 
 
 def mind_map(image01: NDArray[np.float32], radius_px: int = 2,
-                  sigma_px: float = 1.2) -> NDArray[np.float32]:
+             sigma_px: float = 1.2) -> NDArray[np.float32]:
     """MIND of a normalised (H, W) image → (8, H, W) float32, each pixel's vector unit-length.
 
     Channel k is exp(−D_k / V): D_k the Gaussian-weighted (``sigma_px``) squared difference
