@@ -1215,7 +1215,9 @@ def _without_keypoints(image: NDArray[Any], prior: Prior, near: Near, config: En
 def _dense_fallback(image: NDArray[Any], prior: Prior, near: Near, config: EngineConfig,
                     diag: dict[str, Any], progress: Progress | None = None,
                     ) -> tuple[Fix | None, str]:
-    """The dense stage over the covering references: the best placement's fix, or why none."""
+    """The dense stage over the covering references: the fix of the placement that stands out
+    most from its own surface (PSR: peaks of different maps are not on one scale), or why
+    none."""
     best: tuple[DenseEstimate, Reference] | None = None
     reasons = []
     for ref, radius, _ in near:
@@ -1226,7 +1228,7 @@ def _dense_fallback(image: NDArray[Any], prior: Prior, near: Near, config: Engin
         found = dense_estimate(image, prior, ref, radius, config, progress)
         if isinstance(found, str):
             reasons.append(found)
-        elif best is None or found.result.peak > best[0].result.peak:
+        elif best is None or found.result.psr > best[0].result.psr:  # as register_dense ranks
             best = (found, ref)
     diag["frame_size"] = list(image.shape[:2][::-1])
     if best is None:

@@ -196,3 +196,25 @@ def test_a_window_without_room_for_the_frame_over_data_is_ruled_out() -> None:
     speckle[::4, ::4] = True  # data on 1 pixel in 16: no footprint can be 80 % covered
     assert not coverable(speckle, frame)
     assert coverable(np.ones((50, 70), bool), frame)  # a window barely larger than the frame
+
+
+def test_overlapping_references_keep_the_placement_with_the_higher_psr(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Across references the dense fallback ranks placements as ``register_dense`` ranks its
+    maps, by PSR, not by the raw peak (a MIND peak and a CFOG peak are not on one scale)."""
+    import service.engine as engine
+
+    def estimate(peak: float, psr: float) -> Any:
+        result = engine.DenseResult(np.eye(3), 0.0, 1.0, peak, 0.0, psr, 0, 0, np.zeros((0, 2)),
+                                    np.zeros((0, 2)), math.nan)
+        return engine.DenseEstimate(None, None, result, (10, 10))  # type: ignore[arg-type]
+
+    found = {"high-peak": estimate(0.20, 4.0), "high-psr": estimate(0.08, 9.0)}
+    monkeypatch.setattr(engine, "dense_estimate",
+                        lambda image, prior, ref, radius, config, progress=None: found[ref])
+    monkeypatch.setattr(engine, "dense_fix",
+                        lambda est, ref, prior, config, diag: ref)
+    near: list[Any] = [("high-peak", 100.0, []), ("high-psr", 100.0, [])]
+    picked, why = engine._dense_fallback(np.zeros((8, 8)), Prior(0.0, 0.0), near,
+                                         EngineConfig(), {})
+    assert (picked, why) == ("high-psr", "")
