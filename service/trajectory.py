@@ -50,6 +50,7 @@ DUPLICATE_DT_S = 1.0  # frames sharing a timestamp: the motion between them is t
 MAX_ITERATIONS = 60
 PREDICT_WINDOW = 20  # frames of the recent past that predict the next one
 WEIGHT_TOLERANCE = 0.005  # IRLS stops when no weight moves more than this
+DENSE_MAX_STATES = 32  # up to this many states the smoother solves one dense system
 Cov2 = tuple[tuple[float, float], tuple[float, float]]
 Source = Literal["fix", "odometry", "prior", "predicted"]
 Format = Literal["json", "geojson", "gpx", "csv"]
@@ -248,8 +249,13 @@ def normal_equations(p: Problem, w: Weights) -> tuple[NDArray[np.float64], NDArr
 def solve_tridiagonal(diag: NDArray[np.float64], upper: NDArray[np.float64],
                       rhs: NDArray[np.float64]) -> Solution:
     """Solve the symmetric block-tridiagonal system and return the blocks of its inverse on and
-    next to the diagonal (the marginal and consecutive cross covariances)."""
+    next to the diagonal (the marginal and consecutive cross covariances).
+
+    Up to ``DENSE_MAX_STATES`` states (a prediction window) as one dense inverse, which costs
+    less than the block recursion's Python loop there; beyond it the recursion, linear in n."""
     n = diag.shape[0]
+    if n <= DENSE_MAX_STATES:
+        return _solve_dense(diag, upper, rhs)
     s_inv = np.zeros_like(diag)
     y = np.zeros_like(rhs)
     s = diag[0]
@@ -273,6 +279,24 @@ def solve_tridiagonal(diag: NDArray[np.float64], upper: NDArray[np.float64],
         c = s_inv[k] + a @ cov[k + 1] @ a.T
         cov[k] = 0.5 * (c + c.T)
     return Solution(x, cov, cross)
+
+
+def _solve_dense(diag: NDArray[np.float64], upper: NDArray[np.float64],
+                 rhs: NDArray[np.float64]) -> Solution:
+    """``solve_tridiagonal`` through the dense (4n, 4n) inverse."""
+    n = diag.shape[0]
+    full = np.zeros((n, 4, n, 4))
+    k = np.arange(n)
+    full[k, :, k, :] = diag
+    full[k[:-1], :, k[1:], :] = upper
+    full[k[1:], :, k[:-1], :] = np.swapaxes(upper, 1, 2)
+    a = full.reshape(4 * n, 4 * n)
+    inv = np.linalg.inv(0.5 * (a + a.T))
+    x = (inv @ rhs.reshape(-1)).reshape(n, 4)
+    blocks = inv.reshape(n, 4, n, 4)
+    cov = blocks[k, :, k, :]
+    cross = np.asarray(blocks[k[:-1], :, k[1:], :], np.float64)
+    return Solution(x, 0.5 * (cov + np.swapaxes(cov, 1, 2)), cross)
 
 
 def huber(d2: NDArray[np.float64], k: float) -> NDArray[np.float64]:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from service.trajectory import (
+    DENSE_MAX_STATES,
     Observation,
     Step,
     TrackPoint,
@@ -270,9 +271,10 @@ def test_duplicate_timestamps_and_a_kilometre_jump_do_not_corrupt_the_track() ->
                for i, (t, p) in enumerate(zip(truth, track.points, strict=True)) if i != 7)
 
 
-def test_block_tridiagonal_solve_matches_the_dense_inverse() -> None:
-    rng = np.random.default_rng(0)
-    n = 6
+@pytest.mark.parametrize("n", [1, 2, 6, DENSE_MAX_STATES, DENSE_MAX_STATES + 1, 70])
+def test_block_tridiagonal_solve_matches_the_dense_inverse(n: int) -> None:
+    """Either path (the dense inverse up to DENSE_MAX_STATES, the block recursion beyond)."""
+    rng = np.random.default_rng(n)
     diag = np.zeros((n, 4, 4))
     upper = rng.normal(0, 0.3, (n - 1, 4, 4))
     dense = np.zeros((4 * n, 4 * n))
