@@ -791,6 +791,12 @@ components:
             - type: "null"
           title: "Roll Deg"
           description: "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
+        heading_offset_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Heading Offset Deg"
+          description: "the camera's boresight: degrees clockwise from the telemetry heading to the frame's top edge, added to every frame's heading_deg (a flight with GNSS shows it: GET /trajectory's heading_offset)"
         replace:
           type: "boolean"
           title: "Replace"
@@ -969,6 +975,30 @@ components:
         - "status"
       title: "FixOut"
       description: "One frame's localization."
+    HeadingOffsetOut:
+      properties:
+        deg:
+          type: "number"
+          title: "Deg"
+          description: "degrees clockwise from the telemetry heading to the frame's top edge: upload the next flight with heading_offset_deg set to it"
+        sigma_deg:
+          type: "number"
+          title: "Sigma Deg"
+        steps:
+          type: "integer"
+          title: "Steps"
+          description: "odometry steps with GNSS at both ends"
+        baseline_m:
+          type: "number"
+          title: "Baseline M"
+          description: "GNSS distance over those steps"
+      type: "object"
+      required:
+        - "deg"
+        - "sigma_deg"
+        - "steps"
+        - "baseline_m"
+      title: "HeadingOffsetOut"
     Health:
       properties:
         status:
@@ -1246,6 +1276,11 @@ components:
             "$ref": "#/components/schemas/TrackPointOut"
           type: "array"
           title: "Track"
+        heading_offset:
+          anyOf:
+            - "$ref": "#/components/schemas/HeadingOffsetOut"
+            - type: "null"
+          description: "the camera's heading offset that the flight's GNSS-grade telemetry shows against its odometry (service.calibration); null without 3 such steps over 30 m"
       type: "object"
       required:
         - "flight_id"

@@ -60,6 +60,7 @@ class Geometry:
     heading_sigma_deg: float
     gsd_m: float
     gsd_rel_sigma: float
+    heading_source: str = "telemetry"  # or "fix": the verified homography's
 
 
 @dataclass(frozen=True)
@@ -169,9 +170,11 @@ def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None, width_px: 
     search (±10°, ±10 %) and are not used."""
     heading = gsd = None
     h_sigma = g_sigma = 0.0
+    source = "telemetry"
     if fix.get("status") == "ok":
         if fix.get("heading_deg") is not None:
             heading, h_sigma = float(fix["heading_deg"]), FIX_HEADING_SIGMA_DEG
+            source = "fix"
         if fix.get("frame_gsd_m"):
             gsd, g_sigma = float(fix["frame_gsd_m"]), FIX_GSD_REL_SIGMA
     p = prior or {}
@@ -186,7 +189,7 @@ def frame_geometry(fix: dict[str, Any], prior: dict[str, Any] | None, width_px: 
             gsd, g_sigma = fused
     if heading is None or gsd is None or not (math.isfinite(heading) and math.isfinite(gsd)):
         return None
-    return Geometry(heading % 360.0, h_sigma, gsd, g_sigma)
+    return Geometry(heading % 360.0, h_sigma, gsd, g_sigma, source)
 
 
 def odometry_step(previous: SequenceFrame, image: NDArray[Any],
@@ -251,7 +254,8 @@ def _record(previous: SequenceFrame, motion: FrameMotion | str,
     cov = np.asarray(step.cov_m2, np.float64)
     return {**record, "d_east_m": round(step.d_east_m, 4), "d_north_m": round(step.d_north_m, 4),
             "cov_m2": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
-            "heading_deg": round(geo.heading_deg, 3), "gsd_m": round(geo.gsd_m, 5)}
+            "heading_deg": round(geo.heading_deg, 3), "heading_source": geo.heading_source,
+            "gsd_m": round(geo.gsd_m, 5)}
 
 
 def extrapolated_motion(previous: SequenceFrame, t: float) -> dict[str, Any] | None:

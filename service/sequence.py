@@ -84,8 +84,9 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
 
     (None, reason) when there is no position at all. ``carried``: heading, altitude and field
     of view the flight's previous frame gives this one (``FlightSequence``), used where
-    neither the frame nor the upload gives them. Still without a heading, the heading of the
-    flight's last fix is tried first (``Prior.heading_hint_deg``).
+    neither the frame nor the upload gives them. The upload's ``heading_offset_deg`` is added
+    to a telemetry heading (not to a carried one, which already has it). Still without a
+    heading, the heading of the flight's last fix is tried first (``Prior.heading_hint_deg``).
     """
     merged = {k: v for k, v in defaults.items() if k in PRIOR_FIELDS and v is not None}
     own = {k: v for k, v in (frame_prior or {}).items() if k in PRIOR_FIELDS and v is not None}
@@ -105,7 +106,7 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
         source = "upload_defaults"
     else:
         return None, "no prior position: no telemetry, no earlier fix, no flight default"
-    merged.update(own)
+    merged = with_heading_offset({**merged, **own}, defaults)
     for k, v in (carried or {}).items():
         if merged.get(k) is None:
             merged[k] = v
@@ -121,6 +122,15 @@ def resolve_prior(frame_prior: dict[str, Any] | None, defaults: dict[str, Any],
                  hfov_deg=_opt(merged.get("hfov_deg")), heading_hint_deg=hint,
                  pitch_deg=_opt(merged.get("pitch_deg")),
                  roll_deg=_opt(merged.get("roll_deg")), own_position=own_position), source
+
+
+def with_heading_offset(fields: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """``fields`` with the upload's ``heading_offset_deg`` (the camera's boresight,
+    ``service.calibration``) added to their telemetry ``heading_deg``."""
+    offset = defaults.get("heading_offset_deg")
+    if offset is None or fields.get("heading_deg") is None:
+        return fields
+    return {**fields, "heading_deg": (float(fields["heading_deg"]) + float(offset)) % 360.0}
 
 
 def _carried(predicted: tuple[float, float, float]) -> dict[str, float]:
@@ -188,7 +198,8 @@ class FlightSequence:
         if record is not None:
             fix["odometry"] = record
         if image is not None:
-            telemetry = fix.get("prior") or {**defaults, **(frame.prior or {})}
+            telemetry = fix.get("prior") or with_heading_offset(
+                {**defaults, **(frame.prior or {})}, defaults)
             self.previous = SequenceFrame.of(frame.frame_id, image, fix, telemetry, features,
                                              t=frame.t, previous=previous,
                                              range_measured=_has_range(frame, defaults))

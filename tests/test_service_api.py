@@ -200,6 +200,7 @@ def test_batch_upload_zip_and_telemetry(client: TestClient, world: dict[str, Any
     for fx, (_, lat, lon, _) in zip(traj["fixes"], frames, strict=True):
         assert haversine_m(lat, lon, fx["lat"], fx["lon"]) < 1.0
     assert len(traj["track"]) == len(frames) and "velocity_mps" in traj["track"][0]
+    assert traj["heading_offset"] is None  # positions of σ 40 m calibrate nothing
     gj = client.get("/trajectory/f1?format=geojson")
     assert gj.headers["content-type"].startswith("application/geo+json")
     assert [f["geometry"]["type"] for f in gj.json()["features"]] == ["LineString"]
@@ -227,6 +228,9 @@ def test_batch_upload_errors_write_nothing(client: TestClient, world: dict[str, 
     is_problem(client.post("/flights/bad%20id/frames", files=files), 422, "flight id")
     is_problem(client.post("/flights/f2/frames", data={"lat": str(lat), "lon": str(lon)}),
                422, "no frame")
+    is_problem(client.post("/flights/f2/frames", files=files,
+                           data={"lat": str(lat), "lon": str(lon), "heading_offset_deg": "200"}),
+               422, "heading_offset_deg")
     is_problem(client.get("/trajectory/f2"), 404)  # nothing half-written
     ok = client.post("/flights/f2/frames", files=files,
                      data={"lat": str(lat), "lon": str(lon), "prior_sigma_m": "60"})

@@ -40,46 +40,70 @@ DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 8.4 %
                "odometry)")
 
 
+def _upload(client: TestClient, flight: str, rows: list[dict[str, str]], *, gnss_all: bool,
+            form: dict[str, str]) -> dict[str, Any]:
+    """The frames of ``rows`` and their DJI telemetry as one batch upload, every position
+    removed but the first (``gnss_all``: none removed, σ 3 m); the flight's trajectory."""
+    tele = io.StringIO()
+    writer = csv.writer(tele)
+    writer.writerow(["file", "datetime", "GpsLatitude", "GpsLongitude", "prior_sigma_m",
+                     "GimbalYawDegree", "LRFTargetDistance"])
+    for i, r in enumerate(rows):
+        gnss = gnss_all or i == 0
+        writer.writerow([r["file"], r["datetime"], r["GpsLatitude"] if gnss else "",
+                         r["GpsLongitude"] if gnss else "", 3.0 if gnss else "",
+                         r["GimbalYawDegree"], r["LRFTargetDistance"]])
+    files = [("files", (r["file"], (SEQUENCE / r["file"]).read_bytes(), "image/jpeg"))
+             for r in rows]
+    files.append(("telemetry", ("telemetry.csv", tele.getvalue().encode(), "text/csv")))
+    r = client.post(f"/flights/{flight}/frames", files=files,
+                    data={"hfov_deg": str(HFOV_DEG), **form})
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + 300
+    while (job := client.get(r.json()["status_url"]).json())["state"] not in ("done", "failed"):
+        assert time.monotonic() < deadline, job
+        time.sleep(0.2)
+    assert job["state"] == "done", job
+    return dict(client.get(f"/trajectory/{flight}").json())
+
+
+def _errors(rows: list[dict[str, str]], traj: dict[str, Any]) -> tuple[list[float], np.ndarray]:
+    """Each track point's distance to its GNSS fix, and the distance flown (GNSS path)."""
+    gnss = [(float(r["GpsLatitude"]), float(r["GpsLongitude"])) for r in rows]
+    flown = np.concatenate([[0.0], np.cumsum([haversine_m(*a, *b)
+                                              for a, b in itertools.pairwise(gnss)])])
+    errors = [haversine_m(*g, p["lat"], p["lon"]) for g, p in zip(gnss, traj["track"],
+                                                                   strict=True)]
+    return errors, flown
+
+
 @pytest.fixture(scope="module")
-def denied_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def client(tmp_path_factory: pytest.TempPathFactory) -> Any:
     if not (SEQUENCE / "trajectory_from_xmp.csv").exists():
         pytest.skip(f"real data not present: {SEQUENCE}")
     tmp = tmp_path_factory.mktemp("h20t")
-    rows = list(csv.DictReader((SEQUENCE / "trajectory_from_xmp.csv").open(newline="")))
+    rows = _rows()
     lat0, lon0 = float(rows[0]["GpsLatitude"]), float(rows[0]["GpsLongitude"])
     crs = pyproj.CRS.from_epsg(32633)
     x0, y0 = lonlat_to_map(crs, lon0, lat0)
     ref = write_geotiff(tmp / "ref.tif", textured(400, 400, 3, "uint8", 3), crs="EPSG:32633",
                         transform=Affine(1.0, 0, x0 - 200.0, 0, -1.0, y0 + 270.0))
     build_index(ref, tmp / "cache", SiftExtractor(), IndexSettings(tile_px=256, overlap_px=32))
-    tele = io.StringIO()
-    writer = csv.writer(tele)
-    writer.writerow(["file", "datetime", "GpsLatitude", "GpsLongitude", "prior_sigma_m",
-                     "GimbalYawDegree", "LRFTargetDistance"])
-    for i, r in enumerate(rows):
-        writer.writerow([r["file"], r["datetime"], r["GpsLatitude"] if i == 0 else "",
-                         r["GpsLongitude"] if i == 0 else "", 3.0 if i == 0 else "",
-                         r["GimbalYawDegree"], r["LRFTargetDistance"]])
-    files = [("files", (r["file"], (SEQUENCE / r["file"]).read_bytes(), "image/jpeg"))
-             for r in rows]
-    files.append(("telemetry", ("telemetry.csv", tele.getvalue().encode(), "text/csv")))
     settings = Settings(caches=(tmp / "cache",), db=tmp / "db.sqlite", model="sift",
                         dense="off")
-    with TestClient(create_app(settings)) as client:
-        r = client.post("/flights/h20t/frames", files=files, data={"hfov_deg": str(HFOV_DEG)})
-        assert r.status_code == 202, r.text
-        deadline = time.monotonic() + 300
-        while (job := client.get(r.json()["status_url"]).json())["state"] not in ("done",
-                                                                                 "failed"):
-            assert time.monotonic() < deadline, job
-            time.sleep(0.2)
-        assert job["state"] == "done", job
-        traj = client.get("/trajectory/h20t").json()
-    gnss = [(float(r["GpsLatitude"]), float(r["GpsLongitude"])) for r in rows]
-    flown = np.concatenate([[0.0], np.cumsum([haversine_m(*a, *b)
-                                              for a, b in itertools.pairwise(gnss)])])
-    errors = [haversine_m(*g, p["lat"], p["lon"]) for g, p in zip(gnss, traj["track"],
-                                                                   strict=True)]
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def _rows() -> list[dict[str, str]]:
+    return list(csv.DictReader((SEQUENCE / "trajectory_from_xmp.csv").open(newline="")))
+
+
+@pytest.fixture(scope="module")
+def denied_flight(client: TestClient) -> dict[str, Any]:
+    rows = _rows()
+    traj = _upload(client, "h20t", rows, gnss_all=False, form={})
+    errors, flown = _errors(rows, traj)
     return {"traj": traj, "errors": errors, "flown": flown}
 
 
@@ -105,3 +129,22 @@ def test_odometry_drift_within_3_percent_of_the_distance_flown(
     drift = [e / f for e, f in zip(denied_flight["errors"][1:], denied_flight["flown"][1:],
                                    strict=True)]
     assert max(drift) <= 0.03, [round(100 * d, 1) for d in drift]
+
+
+def test_a_boresight_calibrated_on_one_half_reduces_the_drift_of_the_other(
+        client: TestClient) -> None:
+    """Frames 12–23 flown with GNSS give the camera's heading offset (the image's top edge
+    faces ~3.4° clockwise of GimbalYawDegree); frames 0–11, denied after the first, uploaded
+    with it as heading_offset_deg drift 1.9 % by their end instead of 5.5 %."""
+    rows = _rows()
+    calibration = _upload(client, "h20t-gnss", rows[12:], gnss_all=True, form={})
+    offset = calibration["heading_offset"]
+    assert offset is not None and offset["steps"] == 11, offset
+    assert offset["deg"] == pytest.approx(3.4, abs=0.3) and offset["sigma_deg"] < 0.3
+    plain, flown = _errors(rows[:12], _upload(client, "h20t-a", rows[:12], gnss_all=False,
+                                              form={}))
+    fixed, _ = _errors(rows[:12], _upload(client, "h20t-a-cal", rows[:12], gnss_all=False,
+                                          form={"heading_offset_deg": str(offset["deg"])}))
+    assert plain[-1] > 0.05 * flown[-1]
+    assert fixed[-1] < 0.03 * flown[-1]
+    assert sum(fixed[1:]) < 0.6 * sum(plain[1:])

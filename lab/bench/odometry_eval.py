@@ -18,6 +18,10 @@ yaw; for a nadir gimbal the image's top edge faces it); range to ground =
 matched); HFOV = 2·atan(640 · 12 µm / 2 / 13.5 mm) = 31.76°. Variant rows swap in
 ``FlightYawDegree`` or ``RelativeAltitude`` (height above take-off, i.e. to the forest floor).
 
+* boresight, cross-validated: each half of the flight uploaded with every frame's GNSS fix
+  gives ``GET /trajectory``'s ``heading_offset`` (``service.calibration``); the other half,
+  denied after its first frame, is uploaded without and with it as ``heading_offset_deg``.
+
 Per frame: distance flown (GNSS path length), error vs GNSS (m), drift = error / distance
 flown, per-step error |estimated step − GNSS step|. Summary: max and final drift, median/p95
 step error, NEES of the chained positions (mean eᵀP⁻¹e over frames 1…; 2 when honest), ms per
@@ -301,11 +305,12 @@ SERVICE = "service: one batch upload (GimbalYawDegree, LRFTargetDistance)"
 GNSS_SIGMA_M = 3.0  # the last GNSS fix before denial, as the first frame's prior
 
 
-def service_track(data: Path, seq: Sequence_) -> Track:
-    """The product's path: the flight as one batch job (``service.jobs.JobRunner``, the frames'
-    R-JPEG bytes, the first frame's GNSS fix as its prior, every frame its heading, range and
-    FOV), no reference (every frame out of coverage), then ``flight_track``: the positions the
-    service serves, placed by the odometry alone."""
+def service_fixes(data: Path, seq: Sequence_, frames: Sequence[int], *, gnss_all: bool = False,
+                  defaults: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The product's path: ``frames`` as one batch job (``service.jobs.JobRunner``, the
+    R-JPEG bytes, every frame its heading, range and FOV, the first frame's GNSS fix as its
+    prior, or every frame's with ``gnss_all``; ``defaults``: the upload's fields), no reference
+    (every frame out of coverage): the stored fixes."""
     import tempfile
 
     from service.engine import fix_to_dict as to_dict
@@ -313,38 +318,75 @@ def service_track(data: Path, seq: Sequence_) -> Track:
     from service.imageio import decode_image
     from service.jobs import JobRunner
     from service.store import NewFrame, Store
-    from service.trajectory import flight_track
     from tiles.extract import SiftExtractor
 
     base = data / SEQUENCE
-    frames = []
-    for k, row in enumerate(seq.telemetry):
+    jobs = []
+    for k in frames:
+        row = seq.telemetry[k]
         prior: dict[str, Any] = {"heading_deg": field(row, HEADLINE[0]),
                                  "altitude_m": field(row, HEADLINE[1]), "hfov_deg": HFOV_DEG}
-        if k == 0:
+        if gnss_all or k == frames[0]:
             prior |= {"lat": float(row["GpsLatitude"]), "lon": float(row["GpsLongitude"]),
                       "prior_sigma_m": GNSS_SIGMA_M}
-        frames.append(NewFrame(row["file"], 1.6 * k, prior, (base / row["file"]).read_bytes()))
+        jobs.append(NewFrame(row["file"], 1.6 * k, prior, (base / row["file"]).read_bytes()))
     extractor = SiftExtractor()
 
     def engine(blob: bytes, name: str, prior: Any, extra: dict[str, Any]) -> dict[str, Any]:
         image = decode_image(blob, name)[0]
         return {**to_dict(localize(image, prior, [], extractor)), **extra}
 
-    ms: list[float] = []
     with tempfile.TemporaryDirectory() as tmp, Store(Path(tmp) / "s.sqlite") as store:
-        store.create_job("h20t", "h20t", frames, {})
+        store.create_job("h20t", "h20t", jobs, defaults or {})
         JobRunner(store, engine, decode=lambda b, n: decode_image(b, n)[0]).run_job("h20t")
-        fixes = store.fixes("h20t")
+        return store.fixes("h20t")
+
+
+def service_track(data: Path, seq: Sequence_, frames: Sequence[int] | None = None,
+                  name: str = "", defaults: dict[str, Any] | None = None) -> Track:
+    """``service_fixes`` of ``frames`` (default all) denied after the first, through
+    ``flight_track``: the positions the service serves, placed by the odometry alone, east/north
+    of the first frame's GNSS fix."""
+    from service.trajectory import flight_track
+
+    frames = list(frames if frames is not None else range(len(seq.telemetry)))
+    fixes = service_fixes(data, seq, frames, defaults=defaults)
     ms = [float(f["odometry"]["ms"]) for f in fixes if f.get("odometry")]
     track = flight_track(fixes)
-    lat0, lon0 = float(seq.telemetry[0]["GpsLatitude"]), float(seq.telemetry[0]["GpsLongitude"])
+    first = seq.telemetry[frames[0]]
+    lat0, lon0 = float(first["GpsLatitude"]), float(first["GpsLongitude"])
     m_per_deg = math.pi / 180 * EARTH_M
     en = np.array([[(p.lon - lon0) * m_per_deg * math.cos(math.radians(lat0)),
                     (p.lat - lat0) * m_per_deg] for p in track.points])
     cov = np.array([p.position_cov_m2 for p in track.points])
     failures = sum(1 for f in fixes[1:] if "d_east_m" not in (f.get("odometry") or {}))
-    return Track(SERVICE, en, cov, statistics.median(ms) if ms else math.nan, failures)
+    return Track(name or SERVICE, en, cov, statistics.median(ms) if ms else math.nan, failures)
+
+
+def calibrated_halves(data: Path, seq: Sequence_) -> list[tuple[Track, NDArray[np.float64]]]:
+    """The boresight cross-validated: each half of the flight uploaded with every frame's GNSS
+    fix gives ``GET /trajectory``'s ``heading_offset``; the other half, denied after its first
+    frame, is uploaded without it and with it as ``heading_offset_deg``. Each track with its
+    half's GNSS east/north (m, from the half's first frame)."""
+    from service.calibration import heading_offset
+
+    n = len(seq.telemetry)
+    halves = (list(range(n // 2)), list(range(n // 2, n)))
+    out = []
+    for calib, denied in ((halves[0], halves[1]), (halves[1], halves[0])):
+        found = heading_offset(service_fixes(data, seq, calib, gnss_all=True))
+        span = f"frames {denied[0]}–{denied[-1]}"
+        gnss = seq.gnss_en_m[denied] - seq.gnss_en_m[denied[0]]
+        out.append((service_track(data, seq, denied, f"service, {span}: telemetry heading"),
+                    gnss))
+        if found is None:
+            log.warning("frames %d–%d: no heading offset", calib[0], calib[-1])
+            continue
+        label = (f"service, {span}: heading_offset_deg {found['deg']:+.2f} (σ "
+                 f"{found['sigma_deg']:.2f}) from frames {calib[0]}–{calib[-1]}' GNSS")
+        out.append((service_track(data, seq, denied, label,
+                                  {"heading_offset_deg": found["deg"]}), gnss))
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -374,6 +416,9 @@ def run_command(args: argparse.Namespace) -> int:
         return 2
     tables = [per_frame(t, seq.gnss_en_m) for t in tracks]
     summary = [summarize(t, f) for t, f in zip(tracks, tables, strict=True)]
+    halves = calibrated_halves(args.data, seq)
+    half_tables = [per_frame(t, gnss) for t, gnss in halves]
+    half_summary = [summarize(t, f) for (t, _), f in zip(halves, half_tables, strict=True)]
     headline = _label(args.features[0], HEADLINE)
     shown = [i for i, t in enumerate(tracks) if t.name in (SERVICE, PLAIN_JPEG, headline)]
     text = (f"HFOV {HFOV_DEG:.2f}°; σ heading {args.heading_sigma:g}°, σ GSD "
@@ -381,11 +426,16 @@ def run_command(args: argparse.Namespace) -> int:
             f"image motion agrees with the GNSS track for a top-edge heading of {implied:.1f}° "
             f"(median over pairs)\n\n"
             + summary_markdown(summary) + "\n\n"
-            + frames_markdown([tracks[i].name for i in shown], [tables[i] for i in shown]))
+            + frames_markdown([tracks[i].name for i in shown], [tables[i] for i in shown])
+            + "\n\nBoresight cross-validated (each half's heading offset from the other half's "
+              "GNSS):\n\n" + summary_markdown(half_summary) + "\n\n"
+            + frames_markdown([t.name for t, _ in halves[:2]], half_tables[:2]) + "\n\n"
+            + frames_markdown([t.name for t, _ in halves[2:]], half_tables[2:]))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "odometry.md").write_text(text + "\n", encoding="utf-8")
     (args.out / "odometry.json").write_text(json.dumps(
         {"summary": summary, "frames": dict(zip([t.name for t in tracks], tables, strict=True)),
+         "calibrated_halves": half_summary,
          "hfov_deg": HFOV_DEG, "config": dataclasses.asdict(config)}, indent=1, default=str),
         encoding="utf-8")
     sys.stdout.write(text + "\n")

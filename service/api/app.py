@@ -51,6 +51,7 @@ from service.api.uploads import (
     split_telemetry,
 )
 from service.api.viewer import install_viewer
+from service.calibration import heading_offset
 from service.engine import Prior
 from service.errors import (
     FrameExistsError,
@@ -87,6 +88,9 @@ FLIGHT_HELP = ("record the fix in this flight; the flight's frames run as a sequ
 PITCH_HELP = ("camera tilt off nadir toward the frame's top edge (deg; 0 = straight down); with "
               "hfov_deg the frame is rectified to a nadir view")
 ROLL_HELP = "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
+HEADING_OFFSET_HELP = ("the camera's boresight: degrees clockwise from the telemetry heading to "
+                       "the frame's top edge, added to every frame's heading_deg (a flight "
+                       "with GNSS shows it: GET /trajectory's heading_offset)")
 
 log = logging.getLogger(__name__)
 
@@ -349,7 +353,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         if format == "csv":
             return PlainTextResponse(to_csv(track, fixes), media_type="text/csv")
         return JSONResponse({"flight_id": flight, "crs": track.crs, "fixes": fixes,
-                             "track": [point_dict(p) for p in track.points]})
+                             "track": [point_dict(p) for p in track.points],
+                             "heading_offset": heading_offset(fixes)})
 
     @app.get("/flights/{flight}/events", tags=["flights"],
              responses={404: ERRORS[404], 422: ERRORS[422], 200: {
@@ -404,6 +409,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         hfov_deg: Annotated[float | None, Form()] = None,
         pitch_deg: Annotated[float | None, Form(description=PITCH_HELP)] = None,
         roll_deg: Annotated[float | None, Form(description=ROLL_HELP)] = None,
+        heading_offset_deg: Annotated[float | None, Form(description=HEADING_OFFSET_HELP)]
+        = None,
         replace: Annotated[bool, Form(description="replace fixes of frame ids the flight "
                                                   "already has (else 409)")] = False,
     ) -> dict[str, Any]:
@@ -416,7 +423,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         defaults = {k: _finite(k, v) for k, v in (
             ("lat", lat), ("lon", lon), ("prior_sigma_m", prior_sigma_m),
             ("altitude_m", altitude_m), ("heading_deg", heading_deg), ("hfov_deg", hfov_deg),
-            ("pitch_deg", pitch_deg), ("roll_deg", roll_deg))
+            ("pitch_deg", pitch_deg), ("roll_deg", roll_deg),
+            ("heading_offset_deg", heading_offset_deg))
             if v is not None}
         if ("lat" in defaults) != ("lon" in defaults):
             raise InvalidParameterError("give both lat and lon, or neither")

@@ -84,11 +84,24 @@ class TrackPointOut(BaseModel):
                     "neighbours; only its telemetry position; only the motion model")
 
 
+class HeadingOffsetOut(BaseModel):
+    deg: float = Field(description="degrees clockwise from the telemetry heading to the "
+                                   "frame's top edge: upload the next flight with "
+                                   "heading_offset_deg set to it")
+    sigma_deg: float
+    steps: int = Field(description="odometry steps with GNSS at both ends")
+    baseline_m: float = Field(description="GNSS distance over those steps")
+
+
 class TrajectoryOut(BaseModel):
     flight_id: str
     crs: str | None = Field(None, description="local metric frame the filter ran in")
     fixes: list[FixOut]
     track: list[TrackPointOut]
+    heading_offset: HeadingOffsetOut | None = Field(
+        None, description="the camera's heading offset that the flight's GNSS-grade "
+                          "telemetry shows against its odometry (service.calibration); null "
+                          "without 3 such steps over 30 m")
 
 
 class JobOut(BaseModel):

@@ -261,6 +261,10 @@ def check_prior_fields(prior: Mapping[str, float | None], where: str) -> None:
         v = prior.get(key)
         if v is not None and not math.isfinite(v):
             raise InvalidParameterError(f"{where}: {key} must be finite")
+    offset = prior.get("heading_offset_deg")
+    if offset is not None and not -180.0 <= offset <= 180.0:
+        raise InvalidParameterError(f"{where}: heading_offset_deg {offset} must be in "
+                                    f"[-180, 180]")
     tilt = tilt_problem(prior.get("pitch_deg"), prior.get("roll_deg"))
     if tilt:
         raise InvalidParameterError(f"{where}: {tilt}")
