@@ -698,6 +698,12 @@ components:
             - type: "null"
           title: "Roll Deg"
           description: "camera tilt off nadir toward the frame's right edge (deg; 0 = straight down)"
+        heading_offset_deg:
+          anyOf:
+            - type: "number"
+            - type: "null"
+          title: "Heading Offset Deg"
+          description: "the camera's boresight: degrees clockwise from the telemetry heading to the frame's top edge, added to every frame's heading_deg (a flight with GNSS shows it: GET /trajectory's heading_offset)"
         flight_id:
           anyOf:
             - type: "string"

@@ -295,3 +295,17 @@ def test_serve_command_fails_fast_and_writes_openapi(tmp_path: Path) -> None:
     out = tmp_path / "spec.yaml"
     assert main(["serve", "--write-openapi", str(out)]) == 0
     assert out.read_text(encoding="utf-8") == openapi_yaml()
+
+
+def test_localize_turns_the_telemetry_heading_by_the_heading_offset(
+        client: TestClient, world: dict[str, Any]) -> None:
+    name, lat, lon, data = path_frames(world, 1)[0]
+    form = {"lat": str(lat), "lon": str(lon), "heading_deg": "350", "flight_id": "boresight",
+            "heading_offset_deg": "15"}
+    fix = client.post("/localize", files={"frame": (name, data)}, data=form)
+    assert fix.status_code == 200, fix.text
+    assert fix.json()["prior"]["heading_deg"] == pytest.approx(5.0)
+    assert fix.json()["status"] == "ok"
+    is_problem(client.post("/localize", files={"frame": (name, data)},
+                           data={**form, "heading_offset_deg": "-181", "frame_id": "x"}),
+               422, "heading_offset_deg")

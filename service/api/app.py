@@ -67,7 +67,7 @@ from service.errors import (
     problem_type,
 )
 from service.imageio import decode_image
-from service.sequence import resolve_prior
+from service.sequence import resolve_prior, with_heading_offset
 from service.settings import Settings
 from service.store import NewFrame, PendingFrame, ServiceStore, scoped, unscoped
 from service.trajectory import (
@@ -273,6 +273,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         hfov_deg: Annotated[float | None, Form(description="horizontal field of view")] = None,
         pitch_deg: Annotated[float | None, Form(description=PITCH_HELP)] = None,
         roll_deg: Annotated[float | None, Form(description=ROLL_HELP)] = None,
+        heading_offset_deg: Annotated[float | None, Form(description=HEADING_OFFSET_HELP)]
+        = None,
         flight_id: Annotated[str | None, Form(description=FLIGHT_HELP,
                                               json_schema_extra=FLIGHT_ID_SCHEMA)]
         = None,
@@ -291,7 +293,9 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                   "hfov_deg": _finite("hfov_deg", hfov_deg),
                   "pitch_deg": _finite("pitch_deg", pitch_deg),
                   "roll_deg": _finite("roll_deg", roll_deg)}
-        check_prior_fields(fields, "request")
+        offset = {"heading_offset_deg": _finite("heading_offset_deg", heading_offset_deg)} \
+            if heading_offset_deg is not None else {}
+        check_prior_fields({**fields, **offset}, "request")
         owner = current_owner()
         if flight_id is not None:
             check_flight_id(flight_id)
@@ -302,7 +306,8 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
         t = parse_timestamp(timestamp, "timestamp") if timestamp else time.time()
         data = _read_upload(frame, settings.max_upload_bytes, "frame")
         name = check_name(frame.filename or "frame", "frame file name")
-        prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading_deg, hfov_deg,
+        heading = with_heading_offset({"heading_deg": heading_deg}, offset)["heading_deg"]
+        prior = Prior(lat, lon, prior_sigma_m, altitude_m, heading, hfov_deg,
                       pitch_deg=pitch_deg, roll_deg=roll_deg)
         if not ctx.covered(prior):
             raise OutOfCoverageError(f"prior ({lat:.6f}, {lon:.6f}) is outside every loaded "
@@ -313,7 +318,7 @@ def create_app(settings: Settings | None = None, *, extractor: Any = None) -> Fa
                                                           "flight_id": flight_id})
         frame_in = PendingFrame(0, fid, t, fields, data)
         return ctx.localize_in_flight(scoped(flight_id, owner), frame_in, name,
-                                      {"flight_id": flight_id}, owner)
+                                      {"flight_id": flight_id}, owner, defaults=offset)
 
     # --- flights -------------------------------------------------------------------------
 

@@ -156,17 +156,19 @@ class ServiceContext:
             return self.localize_bytes(data, name, prior, extra)
 
     def localize_in_flight(self, flight: str, frame: PendingFrame, name: str,
-                           extra: dict[str, Any], owner: str | None = None) -> dict[str, Any]:
+                           extra: dict[str, Any], owner: str | None = None,
+                           defaults: dict[str, Any] | None = None) -> dict[str, Any]:
         """One frame sent on its own as the next of its live flight's sequence (``flight``:
-        the stored flight id; ``frame.prior``: the request's prior fields), its fix stored
-        while the flight is held so that the next frame's track includes it."""
+        the stored flight id; ``frame.prior``: the request's prior fields; ``defaults``: the
+        request's flight-wide fields, ``heading_offset_deg``), its fix stored while the flight
+        is held so that the next frame's track includes it."""
         _, store = self.require_ready()
         if self.live is None:
             raise NotReadyError("the service context is not open")
         with self.live.hold(flight, self.slot_wait_s) as sequence:
             history = observations(store.recent_fixes(flight, frame.t))
-            out = sequence.localize(self.localize_sequenced, frame, {}, history, name=name,
-                                    extra=extra)
+            out = sequence.localize(self.localize_sequenced, frame, defaults or {}, history,
+                                    name=name, extra=extra)
             store.put_fix(flight, frame.frame_id, frame.t, out, owner=owner)
         return out
 
