@@ -7,7 +7,11 @@ is not the image's — every step is turned by the same angle, and the track dri
 by sin(angle) of the distance flown. Over frames whose telemetry also has GNSS-grade
 positions, the odometry's steps and the GNSS steps between the same frames show that angle.
 ``GET /trajectory`` reports it (``heading_offset``); a flight uploaded with
-``heading_offset_deg`` adds it to every telemetry heading.
+``heading_offset_deg`` adds it to every telemetry heading. Without one, a flight uses its own
+once it is known to ``AUTO_OFFSET_MAX_SIGMA_DEG`` (``flight_offset``): later frames' headings
+get it (``service.sequence``), and the track turns the steps measured before by it
+(``turned_step``), so a flight that loses GNSS does not drift by the offset. An upload's
+``heading_offset_deg`` (0 included) is used as it is, throughout.
 """
 
 from __future__ import annotations
@@ -19,8 +23,8 @@ from typing import Any
 import numpy as np
 import pyproj
 
-from service.trajectory import GNSS_GRADE_SIGMA_M
-
+GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good is GNSS (and always enters the track)
+AUTO_OFFSET_MAX_SIGMA_DEG = 1.0  # a flight's own offset is used once this certain
 MIN_CALIBRATION_STEPS = 3
 MIN_CALIBRATION_BASELINE_M = 30.0
 _GEOD = pyproj.Geod(ellps="WGS84")
@@ -30,14 +34,16 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
                    gnss_sigma_m: float = GNSS_GRADE_SIGMA_M) -> dict[str, Any] | None:
     """The camera's heading offset a flight shows: the angle (deg, clockwise) that turns its
     odometry steps onto the steps of its GNSS-grade telemetry (σ ≤ ``gnss_sigma_m``) between
-    the same frames, over steps measured with a telemetry heading (not a fix's).
+    the same frames, over steps measured with a telemetry heading (not a fix's). A step whose
+    heading already had an offset added (its ``heading_offset_deg``) counts with it, so the
+    result is always the offset from the raw telemetry heading.
 
     The offset, added to the telemetry's heading (``heading_offset_deg``), is the heading of the
     frame's top edge: a camera's yaw misalignment, or a gimbal yaw that is not the image's.
     ``fixes`` are a flight's stored fix dictionaries in time order. None with fewer than
     ``MIN_CALIBRATION_STEPS`` such steps or under ``MIN_CALIBRATION_BASELINE_M`` of them."""
     by_id = {str(f.get("frame_id")): f for f in fixes}
-    cross = dot = baseline = 0.0
+    baseline = 0.0
     angles, weights = [], []
     for f in fixes:
         step = f.get("odometry") or {}
@@ -51,17 +57,18 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
         azimuth, _, dist = _GEOD.inv(a[1], a[0], b[1], b[0])
         g = np.array([math.sin(math.radians(azimuth)), math.cos(math.radians(azimuth))]) * dist
         o = np.array([float(step["d_east_m"]), float(step["d_north_m"])])
-        c, d = float(o[0] * g[1] - o[1] * g[0]), float(o @ g)
-        cross, dot, baseline = cross + c, dot + d, baseline + dist
-        angles.append(math.atan2(c, d))
+        turn = math.atan2(float(o[0] * g[1] - o[1] * g[0]), float(o @ g))  # ccw, odometry → GNSS
+        # the step's heading already had an offset added: the telemetry's is that much further
+        angles.append(math.radians(float(step.get("heading_offset_deg") or 0.0)) - turn)
         weights.append(float(np.linalg.norm(o)) * dist)
+        baseline += dist
     if len(angles) < MIN_CALIBRATION_STEPS or baseline < MIN_CALIBRATION_BASELINE_M:
         return None
-    theta = math.atan2(cross, dot)  # counter-clockwise, odometry → GNSS
-    w = np.array(weights) / sum(weights)
-    spread = float(np.sqrt(w @ (np.array(angles) - theta) ** 2))
+    turns, w = np.array(angles), np.array(weights) / sum(weights)
+    mean = math.atan2(float(w @ np.sin(turns)), float(w @ np.cos(turns)))
+    spread = float(np.sqrt(w @ np.angle(np.exp(1j * (turns - mean))) ** 2))
     n_eff = 1.0 / float(w @ w)
-    return {"deg": round(-math.degrees(theta), 3),
+    return {"deg": round(math.degrees(mean), 3),
             "sigma_deg": round(math.degrees(spread / math.sqrt(max(n_eff - 1.0, 1.0))), 3),
             "steps": len(angles), "baseline_m": round(baseline, 1)}
 
@@ -73,3 +80,32 @@ def _gnss(fix: dict[str, Any], sigma_m: float) -> tuple[float, float] | None:
     if tel.get("lat") is None or tel.get("lon") is None or sigma is None or sigma > sigma_m:
         return None
     return float(tel["lat"]), float(tel["lon"])
+
+
+def flight_offset(fixes: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """``heading_offset`` of the flight when its σ is at most ``AUTO_OFFSET_MAX_SIGMA_DEG``."""
+    found = heading_offset(fixes)
+    if found is None or found["sigma_deg"] > AUTO_OFFSET_MAX_SIGMA_DEG:
+        return None
+    return found
+
+
+def turned_step(step: dict[str, Any], offset_deg: float) -> dict[str, Any]:
+    """An odometry record as if its telemetry heading had got ``offset_deg`` (it got its own
+    ``heading_offset_deg``, else none): the step and its covariance turned clockwise by the
+    difference. A step measured with a fix's heading is returned as it is."""
+    if step.get("heading_source") != "telemetry" or step.get("d_east_m") is None:
+        return step
+    turn = offset_deg - float(step.get("heading_offset_deg") or 0.0)
+    if abs(turn) < 1e-9:
+        return step
+    c, s = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+    rot = np.array([[c, s], [-s, c]])  # clockwise in (east, north)
+    d = rot @ np.array([float(step["d_east_m"]), float(step["d_north_m"])])
+    out = {**step, "d_east_m": float(d[0]), "d_north_m": float(d[1]),
+           "heading_offset_deg": offset_deg}
+    if step.get("cov_m2") is not None:
+        out["cov_m2"] = (rot @ np.array(step["cov_m2"], np.float64) @ rot.T).tolist()
+    if step.get("heading_deg") is not None:
+        out["heading_deg"] = (float(step["heading_deg"]) + turn) % 360.0
+    return out

@@ -33,6 +33,7 @@ from typing import Any
 from numpy.typing import NDArray
 
 from models.odometry import FrameFeatures, OdometryConfig, Stretch
+from service.calibration import flight_offset
 from service.confirmation import (
     DEFAULT_CONFIRMATION,
     ConfirmConfig,
@@ -64,6 +65,7 @@ DecodeFn = Callable[[bytes, str], NDArray[Any]]
 
 PRIOR_FIELDS = ("lat", "lon", "prior_sigma_m", "altitude_m", "heading_deg", "hfov_deg",
                 "pitch_deg", "roll_deg")
+CALIBRATION_MEMORY = 256  # frames whose steps the flight's heading offset is measured on
 MIN_CARRIED_SIGMA_M = 10.0
 MAX_CARRIED_SIGMA_M = 500.0
 DEFAULT_TELEMETRY_SIGMA_M = 60.0
@@ -168,6 +170,8 @@ class FlightSequence:
         self.previous: SequenceFrame | None = None
         self.confirmation = confirmation
         self.chain: list[Placement] = []  # the latest placements in a row (confirmation)
+        self.calibration: list[dict[str, Any]] = []  # what shows the heading offset
+        self.offset_deg = 0.0  # the heading offset the latest frame's telemetry got
 
     def localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
                  history: list[Observation], name: str | None = None,
@@ -176,12 +180,18 @@ class FlightSequence:
         the pair registers). ``history``: the flight's stored fixes before it
         (``trajectory.observations``); ``name``: the file name its bytes decode by (default
         its frame id). A frame not later than the latest one is localized on its own prior
-        and leaves the sequence as it was."""
+        and leaves the sequence as it was.
+
+        Without the upload's ``heading_offset_deg``, the offset the flight's GNSS stretch
+        shows so far (``service.calibration.flight_offset``) is added to
+        the telemetry heading, so odometry after a loss of GNSS does not drift by it; the fix's
+        ``heading_offset`` says which offset its heading got."""
         previous = self.previous
         if previous is not None and previous.t is not None and frame.t <= previous.t:
             fix = self._localize(localize, frame, defaults, history, name, extra)
             fix.pop(FEATURES_KEY, None)
             return fix
+        defaults, offset = self._offset(defaults)
         image = self._decode(frame, name)
         guide = self._extrapolated(previous, image, frame.t)  # then registered after
         record, features = (None, None) if guide else self._sift(image, previous)
@@ -196,7 +206,13 @@ class FlightSequence:
         if guide is not None and previous is not None and image is not None:
             record, features = self._after(previous, image, features)
         if record is not None:
+            if record.get("heading_source") == "telemetry" and self.offset_deg:
+                record["heading_offset_deg"] = self.offset_deg  # the previous frame's
             fix["odometry"] = record
+        if offset is not None:
+            fix["heading_offset"] = offset
+        self.offset_deg = float(offset["deg"]) if offset is not None else 0.0
+        self._note(fix)
         if image is not None:
             telemetry = fix.get("prior") or with_heading_offset(
                 {**defaults, **(frame.prior or {})}, defaults)
@@ -205,6 +221,22 @@ class FlightSequence:
                                              range_measured=_has_range(frame, defaults))
         self._confirm(fix)
         return fix
+
+    def _offset(self, defaults: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+        """The defaults with the heading offset to add, and the fix's record of it."""
+        if defaults.get("heading_offset_deg") is not None:
+            return defaults, {"deg": float(defaults["heading_offset_deg"]), "source": "upload"}
+        found = flight_offset(self.calibration)
+        if found is None:
+            return defaults, None
+        return ({**defaults, "heading_offset_deg": found["deg"]},
+                {**found, "source": "flight"})
+
+    def _note(self, fix: dict[str, Any]) -> None:
+        """Keep what the frame adds to the heading calibration (its telemetry, its step)."""
+        kept: dict[str, Any] = {k: fix[k] for k in ("frame_id", "telemetry", "odometry")
+                                if k in fix}
+        self.calibration = [*self.calibration[-(CALIBRATION_MEMORY - 1):], kept]
 
     def _confirm(self, fix: dict[str, Any]) -> None:
         """Extend the chain of placements with ``fix`` and make a dense placement ``ok``

@@ -34,6 +34,7 @@ import numpy as np
 import pyproj
 from numpy.typing import NDArray
 
+from service.calibration import GNSS_GRADE_SIGMA_M, flight_offset, turned_step
 from tiles.geodesy import ground_to_map, lonlat_to_map, map_to_lonlat, utm_epsg
 
 REJECT_CHI2_2DOF = 13.82  # χ²(2 dof) at 0.999: a leave-one-out residual beyond this is rejected
@@ -45,7 +46,6 @@ LOW_CONFIDENCE_INFLATION = 4.0
 MIN_POSITION_SIGMA_M = 0.5
 INITIAL_SPEED_SIGMA_MPS = 20.0
 DEFAULT_PRIOR_SIGMA_M = 60.0
-GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good always enters the track
 DUPLICATE_DT_S = 1.0  # frames sharing a timestamp: the motion between them is that of ≤ 1 s
 MAX_ITERATIONS = 60
 PREDICT_WINDOW = 20  # frames of the recent past that predict the next one
@@ -556,14 +556,21 @@ def _prior(fix: dict[str, Any]) -> tuple[float, float, float] | None:
 
 
 def observations(fixes: Sequence[dict[str, Any]]) -> list[Observation]:
-    """Stored fix dictionaries (``Store.fixes``) → smoother observations."""
+    """Stored fix dictionaries (``Store.fixes``) → smoother observations; the odometry steps
+    measured with a telemetry heading are turned by the flight's own heading offset once its
+    GNSS shows it (``service.calibration.flight_offset``), unless the upload gave one."""
+    given = any((f.get("heading_offset") or {}).get("source") == "upload" for f in fixes)
+    offset = None if given else flight_offset(fixes)
     out = []
     for f in fixes:
         heading = f.get("heading_deg")
+        step = f.get("odometry")
+        if offset is not None and isinstance(step, dict):
+            step = turned_step(step, float(offset["deg"]))
         out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
                                f.get("lon"), _cov(f.get("covariance_m")),
                                None if heading is None else float(heading),
-                               step_of(f.get("odometry")), _prior(f)))
+                               step_of(step), _prior(f)))
     return out
 
 

@@ -18,7 +18,7 @@ import pyproj
 import pytest
 
 from lab.bench.synthetic import texture
-from service.calibration import heading_offset
+from service.calibration import heading_offset, turned_step
 from service.engine import Prior
 from service.imageio import decode_image
 from service.jobs import JobRunner
@@ -34,6 +34,7 @@ GSD_M, WIDTH, HEIGHT = 0.5, 320, 256
 HFOV_DEG = math.degrees(2 * math.atan(WIDTH * GSD_M / 2 / 100.0))  # at 100 m altitude
 T0 = 1_700_000_000.0
 HEADING_DEG, BORESIGHT_DEG, STEP_M, FRAMES = 30.0, 4.0, 8.0, 16
+GNSS_FRAMES = 8  # "stretch": GNSS on the first 8 frames, then lost
 
 
 def _latlon(e: float, n: float) -> tuple[float, float]:
@@ -69,19 +70,19 @@ def _fly(tmp_path: Path, ground: np.ndarray, *, gnss: str,
          defaults: dict[str, Any]) -> list[dict[str, Any]]:
     """The flight as one batch job: every frame's telemetry heading is HEADING_DEG while its
     top edge faces HEADING_DEG + BORESIGHT_DEG; GNSS positions (σ 3 m, 0.3 m noise) on
-    ``gnss`` = "all" frames or the "first" only."""
+    ``gnss`` = "all" frames, the "first" only, or a "stretch" of the first GNSS_FRAMES."""
     rng = np.random.default_rng(2)
     frames = []
     for k in range(FRAMES):
         e, n = _truth(k)
         prior: dict[str, Any] = {"altitude_m": 100.0, "hfov_deg": HFOV_DEG,
                                  "heading_deg": HEADING_DEG}
-        if gnss == "all" or k == 0:
+        if gnss == "all" or k == 0 or (gnss == "stretch" and k < GNSS_FRAMES):
             lat, lon = _latlon(e + rng.normal(0, 0.3), n + rng.normal(0, 0.3))
             prior |= {"lat": lat, "lon": lon, "prior_sigma_m": 3.0}
         frames.append(NewFrame(f"f{k:02d}", T0 + k, prior,
                                _frame(ground, e, n, HEADING_DEG + BORESIGHT_DEG)))
-    db = tmp_path / f"{gnss}-{len(defaults)}.sqlite"
+    db = tmp_path / f"{gnss}-{sorted(defaults.items())}.sqlite"
     with Store(db) as store:
         store.create_job("j", "fl", frames, defaults)
         JobRunner(store, _no_reference,
@@ -120,6 +121,28 @@ def test_the_offset_removes_the_drift_of_a_denied_flight(tmp_path: Path,
     assert {s["heading_deg"] for s in steps} == {HEADING_DEG + calibrated["deg"]}
     # without GNSS after the first frame there is nothing to calibrate against
     assert heading_offset(fixed) is None
+
+
+def test_a_flight_that_loses_gnss_keeps_the_offset_its_gnss_stretch_showed(
+        tmp_path: Path, ground: np.ndarray) -> None:
+    fixes = _fly(tmp_path, ground, gnss="stretch", defaults={})
+    used = [f.get("heading_offset") for f in fixes]
+    assert used[:4] == [None] * 4  # fewer than 3 steps over 30 m: nothing to go by yet
+    late = used[GNSS_FRAMES:]
+    assert all(u is not None and u["source"] == "flight" for u in late), late
+    assert all(u["deg"] == pytest.approx(BORESIGHT_DEG, abs=1.0) for u in late)  # type: ignore[index]
+    # the offset measured from the raw telemetry heading, whatever the steps already had
+    assert heading_offset(fixes)["deg"] == pytest.approx(BORESIGHT_DEG, abs=1.0)  # type: ignore[index]
+    flown_denied = (FRAMES - GNSS_FRAMES) * STEP_M
+    off = _fly(tmp_path, ground, gnss="stretch", defaults={"heading_offset_deg": 0.0})
+    assert {f["heading_offset"]["source"] for f in off} == {"upload"}  # an upload's value wins
+    known = _fly(tmp_path, ground, gnss="stretch",
+                 defaults={"heading_offset_deg": BORESIGHT_DEG})
+    # the track turns the steps measured before the offset was known by the offset the flight
+    # shows: as good as knowing it from the start; an upload's 0 is kept, and drifts
+    assert _final_error_m(fixes) < _final_error_m(known) + 0.3
+    assert _final_error_m(off) > 0.05 * flown_denied  # sin 4° of the 64 m flown without GNSS
+    assert _final_error_m(fixes) < _final_error_m(off) / 3
 
 
 def _fix(frame_id: str, lat: float, lon: float, sigma_m: float | None,
@@ -173,3 +196,15 @@ def test_the_upload_offset_turns_telemetry_headings_not_carried_ones() -> None:
     assert carried is not None and carried.heading_deg == pytest.approx(20.0)
     plain, _ = resolve_prior({"lat": LAT0, "lon": LON0, "heading_deg": 10.0}, {}, [], T0, 1.5)
     assert plain is not None and plain.heading_deg == pytest.approx(10.0)
+
+
+def test_turned_step_turns_a_telemetry_step_and_its_covariance_clockwise() -> None:
+    step = {"from_frame": "a", "d_east_m": 0.0, "d_north_m": 10.0, "heading_deg": 350.0,
+            "cov_m2": [[4.0, 0.0], [0.0, 1.0]], "heading_source": "telemetry",
+            "heading_offset_deg": 1.0}
+    out = turned_step(step, 91.0)  # 90° more than it had
+    assert out["d_east_m"] == pytest.approx(10.0) and out["d_north_m"] == pytest.approx(0.0)
+    assert np.array(out["cov_m2"]) == pytest.approx(np.array([[1.0, 0.0], [0.0, 4.0]]))
+    assert out["heading_deg"] == pytest.approx(80.0) and out["heading_offset_deg"] == 91.0
+    assert turned_step({**step, "heading_source": "fix"}, 91.0)["d_north_m"] == 10.0
+    assert turned_step(step, 1.0) is step

@@ -21,6 +21,8 @@ matched); HFOV = 2·atan(640 · 12 µm / 2 / 13.5 mm) = 31.76°. Variant rows sw
 * boresight, cross-validated: each half of the flight uploaded with every frame's GNSS fix
   gives ``GET /trajectory``'s ``heading_offset`` (``service.calibration``); the other half,
   denied after its first frame, is uploaded without and with it as ``heading_offset_deg``.
+* GNSS lost mid-flight: the whole flight with the GNSS fixes of frames 0–11 only, the
+  flight's own heading offset applied after the loss; errors from frame 11 on.
 
 Per frame: distance flown (GNSS path length), error vs GNSS (m), drift = error / distance
 flown, per-step error |estimated step − GNSS step|. Summary: max and final drift, median/p95
@@ -305,12 +307,13 @@ SERVICE = "service: one batch upload (GimbalYawDegree, LRFTargetDistance)"
 GNSS_SIGMA_M = 3.0  # the last GNSS fix before denial, as the first frame's prior
 
 
-def service_fixes(data: Path, seq: Sequence_, frames: Sequence[int], *, gnss_all: bool = False,
+def service_fixes(data: Path, seq: Sequence_, frames: Sequence[int],
+                  gnss: Sequence[int] | None = None,
                   defaults: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """The product's path: ``frames`` as one batch job (``service.jobs.JobRunner``, the
-    R-JPEG bytes, every frame its heading, range and FOV, the first frame's GNSS fix as its
-    prior, or every frame's with ``gnss_all``; ``defaults``: the upload's fields), no reference
-    (every frame out of coverage): the stored fixes."""
+    R-JPEG bytes, every frame its heading, range and FOV, the GNSS fix of the frames in
+    ``gnss`` as their prior (default the first frame's); ``defaults``: the upload's fields),
+    no reference (every frame out of coverage): the stored fixes."""
     import tempfile
 
     from service.engine import fix_to_dict as to_dict
@@ -321,12 +324,13 @@ def service_fixes(data: Path, seq: Sequence_, frames: Sequence[int], *, gnss_all
     from tiles.extract import SiftExtractor
 
     base = data / SEQUENCE
+    with_gnss = set(gnss if gnss is not None else frames[:1])
     jobs = []
     for k in frames:
         row = seq.telemetry[k]
         prior: dict[str, Any] = {"heading_deg": field(row, HEADLINE[0]),
                                  "altitude_m": field(row, HEADLINE[1]), "hfov_deg": HFOV_DEG}
-        if gnss_all or k == frames[0]:
+        if k in with_gnss:
             prior |= {"lat": float(row["GpsLatitude"]), "lon": float(row["GpsLongitude"]),
                       "prior_sigma_m": GNSS_SIGMA_M}
         jobs.append(NewFrame(row["file"], 1.6 * k, prior, (base / row["file"]).read_bytes()))
@@ -343,14 +347,15 @@ def service_fixes(data: Path, seq: Sequence_, frames: Sequence[int], *, gnss_all
 
 
 def service_track(data: Path, seq: Sequence_, frames: Sequence[int] | None = None,
-                  name: str = "", defaults: dict[str, Any] | None = None) -> Track:
-    """``service_fixes`` of ``frames`` (default all) denied after the first, through
-    ``flight_track``: the positions the service serves, placed by the odometry alone, east/north
-    of the first frame's GNSS fix."""
+                  name: str = "", defaults: dict[str, Any] | None = None,
+                  gnss: Sequence[int] | None = None) -> Track:
+    """``service_fixes`` of ``frames`` (default all), denied after the first (or after
+    ``gnss``), through ``flight_track``: the positions the service serves, east/north of the
+    first frame's GNSS fix."""
     from service.trajectory import flight_track
 
     frames = list(frames if frames is not None else range(len(seq.telemetry)))
-    fixes = service_fixes(data, seq, frames, defaults=defaults)
+    fixes = service_fixes(data, seq, frames, gnss, defaults)
     ms = [float(f["odometry"]["ms"]) for f in fixes if f.get("odometry")]
     track = flight_track(fixes)
     first = seq.telemetry[frames[0]]
@@ -374,7 +379,7 @@ def calibrated_halves(data: Path, seq: Sequence_) -> list[tuple[Track, NDArray[n
     halves = (list(range(n // 2)), list(range(n // 2, n)))
     out = []
     for calib, denied in ((halves[0], halves[1]), (halves[1], halves[0])):
-        found = heading_offset(service_fixes(data, seq, calib, gnss_all=True))
+        found = heading_offset(service_fixes(data, seq, calib, calib))
         span = f"frames {denied[0]}–{denied[-1]}"
         gnss = seq.gnss_en_m[denied] - seq.gnss_en_m[denied[0]]
         out.append((service_track(data, seq, denied, f"service, {span}: telemetry heading"),
@@ -386,6 +391,25 @@ def calibrated_halves(data: Path, seq: Sequence_) -> list[tuple[Track, NDArray[n
                  f"{found['sigma_deg']:.2f}) from frames {calib[0]}–{calib[-1]}' GNSS")
         out.append((service_track(data, seq, denied, label,
                                   {"heading_offset_deg": found["deg"]}), gnss))
+    return out
+
+
+def lost_mid_flight(data: Path, seq: Sequence_) -> list[tuple[Track, NDArray[np.float64]]]:
+    """GNSS lost mid-flight: one upload of the whole flight with the GNSS fixes of frames
+    0–11 only: the flight's own heading offset (``service.calibration.flight_offset``) or,
+    for comparison, an upload's ``heading_offset_deg`` of 0, which turns nothing. Each track
+    from frame 11 on, with the GNSS east/north of the same frames."""
+    n = len(seq.telemetry)
+    lost = n // 2 - 1
+    out = []
+    for label, defaults in (("the flight's own heading offset", {}),
+                            ("heading_offset_deg 0 (no calibration)", {"heading_offset_deg": 0.0})):
+        track = service_track(data, seq, None, f"service, GNSS until frame {lost}: {label}",
+                              defaults, gnss=range(lost + 1))
+        out.append((dataclasses.replace(track, en_m=track.en_m[lost:],
+                                        cov_m2=None if track.cov_m2 is None
+                                        else track.cov_m2[lost:]),
+                    seq.gnss_en_m[lost:]))
     return out
 
 
@@ -416,7 +440,7 @@ def run_command(args: argparse.Namespace) -> int:
         return 2
     tables = [per_frame(t, seq.gnss_en_m) for t in tracks]
     summary = [summarize(t, f) for t, f in zip(tracks, tables, strict=True)]
-    halves = calibrated_halves(args.data, seq)
+    halves = calibrated_halves(args.data, seq) + lost_mid_flight(args.data, seq)
     half_tables = [per_frame(t, gnss) for t, gnss in halves]
     half_summary = [summarize(t, f) for (t, _), f in zip(halves, half_tables, strict=True)]
     headline = _label(args.features[0], HEADLINE)
@@ -430,7 +454,8 @@ def run_command(args: argparse.Namespace) -> int:
             + "\n\nBoresight cross-validated (each half's heading offset from the other half's "
               "GNSS):\n\n" + summary_markdown(half_summary) + "\n\n"
             + frames_markdown([t.name for t, _ in halves[:2]], half_tables[:2]) + "\n\n"
-            + frames_markdown([t.name for t, _ in halves[2:]], half_tables[2:]))
+            + frames_markdown([t.name for t, _ in halves[2:4]], half_tables[2:4]) + "\n\n"
+            + frames_markdown([t.name for t, _ in halves[4:]], half_tables[4:]))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "odometry.md").write_text(text + "\n", encoding="utf-8")
     (args.out / "odometry.json").write_text(json.dumps(
