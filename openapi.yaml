@@ -965,6 +965,13 @@ components:
             - type: "number"
             - type: "null"
           title: "Prior Distance M"
+        heading_offset:
+          anyOf:
+            - additionalProperties: true
+              type: "object"
+            - type: "null"
+          title: "Heading Offset"
+          description: "the heading offset added to this frame's telemetry heading: deg, and source 'upload' (heading_offset_deg) or 'flight' (measured on the flight's GNSS stretch, with sigma_deg, steps, baseline_m)"
         diagnostics:
           additionalProperties: true
           type: "object"

@@ -183,8 +183,8 @@ class FlightSequence:
         and leaves the sequence as it was.
 
         Without the upload's ``heading_offset_deg``, the offset the flight's GNSS stretch
-        shows so far (``service.calibration.flight_offset``) is added to
-        the telemetry heading, so odometry after a loss of GNSS does not drift by it; the fix's
+        shows so far (``service.calibration.flight_offset``) is added to the telemetry
+        heading, so odometry after a loss of GNSS does not drift by it; the fix's
         ``heading_offset`` says which offset its heading got."""
         previous = self.previous
         if previous is not None and previous.t is not None and frame.t <= previous.t:

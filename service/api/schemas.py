@@ -61,6 +61,10 @@ class FixOut(BaseModel):
         None, description="2×2 position covariance (east, north) in m²")
     sigma_m: float | None = Field(None, description="1-σ of the major axis of covariance_m")
     prior_distance_m: float | None = None
+    heading_offset: dict[str, Any] | None = Field(
+        None, description="the heading offset added to this frame's telemetry heading: deg, and "
+                          "source 'upload' (heading_offset_deg) or 'flight' (measured on the "
+                          "flight's GNSS stretch, with sigma_deg, steps, baseline_m)")
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     timings_ms: dict[str, float] = Field(default_factory=dict)
 
