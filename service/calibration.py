@@ -43,8 +43,7 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
     ``fixes`` are a flight's stored fix dictionaries in time order. None with fewer than
     ``MIN_CALIBRATION_STEPS`` such steps or under ``MIN_CALIBRATION_BASELINE_M`` of them."""
     by_id = {str(f.get("frame_id")): f for f in fixes}
-    baseline = 0.0
-    angles, weights = [], []
+    ends, steps = [], []
     for f in fixes:
         step = f.get("odometry") or {}
         before = by_id.get(str(step.get("from_frame")))
@@ -52,25 +51,31 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
                 or before is None):
             continue
         a, b = _gnss(before, gnss_sigma_m), _gnss(f, gnss_sigma_m)
-        if a is None or b is None:
-            continue
-        azimuth, _, dist = _GEOD.inv(a[1], a[0], b[1], b[0])
-        g = np.array([math.sin(math.radians(azimuth)), math.cos(math.radians(azimuth))]) * dist
-        o = np.array([float(step["d_east_m"]), float(step["d_north_m"])])
-        turn = math.atan2(float(o[0] * g[1] - o[1] * g[0]), float(o @ g))  # ccw, odometry → GNSS
-        # the step's heading already had an offset added: the telemetry's is that much further
-        angles.append(math.radians(float(step.get("heading_offset_deg") or 0.0)) - turn)
-        weights.append(float(np.linalg.norm(o)) * dist)
-        baseline += dist
-    if len(angles) < MIN_CALIBRATION_STEPS or baseline < MIN_CALIBRATION_BASELINE_M:
+        if a is not None and b is not None:
+            ends.append((*a, *b))
+            steps.append(step)
+    if len(steps) < MIN_CALIBRATION_STEPS:
         return None
-    turns, w = np.array(angles), np.array(weights) / sum(weights)
-    mean = math.atan2(float(w @ np.sin(turns)), float(w @ np.cos(turns)))
-    spread = float(np.sqrt(w @ np.angle(np.exp(1j * (turns - mean))) ** 2))
+    lat0, lon0, lat1, lon1 = np.array(ends, np.float64).T
+    azimuth, _, dist = _GEOD.inv(lon0, lat0, lon1, lat1)
+    az = np.radians(np.asarray(azimuth, np.float64))
+    g = np.stack([np.sin(az), np.cos(az)], axis=1) * np.asarray(dist, np.float64)[:, None]
+    o = np.array([[float(s["d_east_m"]), float(s["d_north_m"])] for s in steps], np.float64)
+    turn = np.arctan2(o[:, 0] * g[:, 1] - o[:, 1] * g[:, 0], (o * g).sum(axis=1))  # ccw, o → g
+    # a step whose heading already had an offset added: the telemetry's is that much further
+    applied = np.radians([float(s.get("heading_offset_deg") or 0.0) for s in steps])
+    angles = applied - turn
+    weights = np.linalg.norm(o, axis=1) * np.asarray(dist, np.float64)
+    baseline = float(np.sum(dist))
+    if baseline < MIN_CALIBRATION_BASELINE_M or weights.sum() <= 0:
+        return None
+    w = weights / weights.sum()
+    mean = math.atan2(float(w @ np.sin(angles)), float(w @ np.cos(angles)))
+    spread = float(np.sqrt(w @ np.angle(np.exp(1j * (angles - mean))) ** 2))
     n_eff = 1.0 / float(w @ w)
     return {"deg": round(math.degrees(mean), 3),
             "sigma_deg": round(math.degrees(spread / math.sqrt(max(n_eff - 1.0, 1.0))), 3),
-            "steps": len(angles), "baseline_m": round(baseline, 1)}
+            "steps": len(steps), "baseline_m": round(baseline, 1)}
 
 
 def _gnss(fix: dict[str, Any], sigma_m: float) -> tuple[float, float] | None:
