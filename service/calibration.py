@@ -22,11 +22,13 @@ from typing import Any
 
 import numpy as np
 import pyproj
+from numpy.typing import NDArray
 
 GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good is GNSS (and always enters the track)
 AUTO_OFFSET_MAX_SIGMA_DEG = 1.0  # a flight's own offset is used once this certain
 MIN_CALIBRATION_STEPS = 3
 MIN_CALIBRATION_BASELINE_M = 30.0
+OUTLIER_DEG = 10.0  # a step this far from the others' median angle is left out
 _GEOD = pyproj.Geod(ellps="WGS84")
 
 
@@ -40,8 +42,9 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
 
     The offset, added to the telemetry's heading (``heading_offset_deg``), is the heading of the
     frame's top edge: a camera's yaw misalignment, or a gimbal yaw that is not the image's.
-    ``fixes`` are a flight's stored fix dictionaries in time order. None with fewer than
-    ``MIN_CALIBRATION_STEPS`` such steps or under ``MIN_CALIBRATION_BASELINE_M`` of them."""
+    ``fixes`` are a flight's stored fix dictionaries in time order. Steps far from the others
+    are left out (``_consistent``). None with fewer than ``MIN_CALIBRATION_STEPS`` such steps
+    or under ``MIN_CALIBRATION_BASELINE_M`` of them."""
     by_id = {str(f.get("frame_id")): f for f in fixes}
     ends, steps = [], []
     for f in fixes:
@@ -64,9 +67,13 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
     turn = np.arctan2(o[:, 0] * g[:, 1] - o[:, 1] * g[:, 0], (o * g).sum(axis=1))  # ccw, o → g
     # a step whose heading already had an offset added: the telemetry's is that much further
     applied = np.radians([float(s.get("heading_offset_deg") or 0.0) for s in steps])
-    angles = applied - turn
-    weights = np.linalg.norm(o, axis=1) * np.asarray(dist, np.float64)
+    angles = np.angle(np.exp(1j * (applied - turn)))
+    keep = _consistent(angles)
+    angles, dist = angles[keep], np.asarray(dist, np.float64)[keep]
+    weights = np.linalg.norm(o[keep], axis=1) * dist
     baseline = float(np.sum(dist))
+    if len(angles) < MIN_CALIBRATION_STEPS:
+        return None
     if baseline < MIN_CALIBRATION_BASELINE_M or weights.sum() <= 0:
         return None
     w = weights / weights.sum()
@@ -75,7 +82,17 @@ def heading_offset(fixes: Sequence[dict[str, Any]],
     n_eff = 1.0 / float(w @ w)
     return {"deg": round(math.degrees(mean), 3),
             "sigma_deg": round(math.degrees(spread / math.sqrt(max(n_eff - 1.0, 1.0))), 3),
-            "steps": len(steps), "baseline_m": round(baseline, 1)}
+            "steps": len(angles), "baseline_m": round(baseline, 1)}
+
+
+def _consistent(angles: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """The steps whose angle is within ``OUTLIER_DEG`` or 4 robust σ (MAD) of the median: a
+    GNSS jump or a mismatched pair turns one step by tens of degrees."""
+    med = float(np.median(angles))
+    dev = np.abs(np.angle(np.exp(1j * (angles - med))))
+    limit = max(math.radians(OUTLIER_DEG), 4 * 1.4826 * float(np.median(dev)))
+    out: NDArray[np.bool_] = dev <= limit
+    return out
 
 
 def _gnss(fix: dict[str, Any], sigma_m: float) -> tuple[float, float] | None:

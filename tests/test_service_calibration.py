@@ -208,3 +208,12 @@ def test_turned_step_turns_a_telemetry_step_and_its_covariance_clockwise() -> No
     assert out["heading_deg"] == pytest.approx(80.0) and out["heading_offset_deg"] == 91.0
     assert turned_step({**step, "heading_source": "fix"}, 91.0)["d_north_m"] == 10.0
     assert turned_step(step, 1.0) is step
+
+
+def test_a_gnss_jump_is_left_out_of_the_offset() -> None:
+    fixes = _steps(3.0, n=10)
+    jumped = fixes[5]["telemetry"]
+    fixes[5]["telemetry"] = {**jumped, "lat": jumped["lat"] + 4e-5}  # 4.5 m north
+    found = heading_offset(fixes)
+    assert found is not None and found["steps"] == 7  # the two steps at the jump are out
+    assert found["deg"] == pytest.approx(3.0, abs=0.01)
