@@ -192,5 +192,8 @@ class JobRunner:
             if not self.store.complete_frame(job_id, flight, frame, fix):
                 log.warning("job %s: frame %s was already done; fix discarded", job_id,
                             frame.frame_id)
+            upgraded = sequence.take_upgraded()
+            if upgraded:
+                self.store.update_fixes(flight, upgraded)
         self.store.set_job_state(job_id, "done")
         log.info("job %s done (%d frames)", job_id, job["total"])

@@ -272,6 +272,24 @@ class PgStore(SqlReads):
             self._ensure_flight(db, flight_id, owner)
             self._events(db, [self._insert_fix(db, flight_id, frame_id, t, fix, job_id)])
 
+    def update_fixes(self, flight_id: str, fixes: Sequence[dict[str, Any]]) -> None:
+        """Rewrite stored fixes (by their ``frame_id``) with what the flight now knows of them
+        (a confirmation after the fact), keeping when they were received; an event each."""
+        with self._tx() as db:
+            events: list[tuple[str, EventKind, dict[str, Any]]] = []
+            for fix in fixes:
+                row = db.execute("UPDATE fixes SET status=%s, lat=%s, lon=%s, result=%s "
+                                 "WHERE flight_id=%s AND frame_id=%s RETURNING t, received_utc, "
+                                 "job_id", (fix["status"], fix.get("lat"), fix.get("lon"),
+                                            json.dumps(fix, allow_nan=False), flight_id,
+                                            str(fix["frame_id"]))).fetchone()
+                if row is not None:
+                    events.append((flight_id, "fix", {**fix, "t": row[0],
+                                                      "received_utc": row[1],
+                                                      "job_id": row[2]}))
+            if events:
+                self._events(db, events)
+
     @staticmethod
     def _insert_fix(db: Any, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
                     job_id: str | None) -> tuple[str, EventKind, dict[str, Any]]:

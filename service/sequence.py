@@ -170,6 +170,8 @@ class FlightSequence:
         self.previous: SequenceFrame | None = None
         self.confirmation = confirmation
         self.chain: list[Placement] = []  # the latest placements in a row (confirmation)
+        self.chain_fixes: list[dict[str, Any]] = []  # their fixes
+        self.upgraded: list[dict[str, Any]] = []  # earlier fixes a confirmation made ok
         self.calibration: list[dict[str, Any]] = []  # what shows the heading offset
         self.offset_deg = 0.0  # the heading offset the latest frame's telemetry got
 
@@ -240,21 +242,35 @@ class FlightSequence:
 
     def _confirm(self, fix: dict[str, Any]) -> None:
         """Extend the chain of placements with ``fix`` and make a dense placement ``ok``
-        when the flight confirms it (``service.confirmation``)."""
+        when the flight confirms it (``service.confirmation``), with the earlier placements of
+        the run that confirmed it (``take_upgraded``)."""
         placement = placement_of(fix, self.confirmation) if _independent(fix) else None
         if placement is None:
-            self.chain = []
+            self.chain, self.chain_fixes = [], []
             return
         linked = (self.chain and (fix.get("odometry") or {}).get("from_frame")
                   == self.chain[-1].frame_id and placement.step_m is not None)
-        self.chain = [*self.chain[-(self.confirmation.frames - 1):], placement] if linked \
-            else [placement]
+        keep = self.confirmation.frames - 1
+        self.chain = [*self.chain[-keep:], placement] if linked else [placement]
+        self.chain_fixes = [*self.chain_fixes[-keep:], fix] if linked else [fix]
         confirmed = confirm(self.chain, self.confirmation)
         if confirmed is None:
             return
-        fix["status"] = "ok"
-        fix["reason"] = ""  # an ok fix has none; diagnostics.confirmation says why it is ok
-        fix.setdefault("diagnostics", {})["confirmation"] = confirmed
+        for confirmed_fix in self.chain_fixes:
+            if confirmed_fix is not fix and confirmed_fix.get("status") == "ok":
+                continue  # a keypoint fix, or confirmed before
+            confirmed_fix["status"] = "ok"
+            confirmed_fix["reason"] = ""  # an ok fix has none; diagnostics.confirmation says why
+            confirmed_fix.setdefault("diagnostics", {})["confirmation"] = {
+                **confirmed, "by_frame": fix.get("frame_id")}
+            if confirmed_fix is not fix:
+                self.upgraded.append(confirmed_fix)
+
+    def take_upgraded(self) -> list[dict[str, Any]]:
+        """The earlier fixes of the flight that a confirmation made ``ok`` since the last call
+        (the run of placements that confirmed the latest frame), to store again."""
+        out, self.upgraded = self.upgraded, []
+        return out
 
     def _extrapolated(self, previous: SequenceFrame | None, image: NDArray[Any] | None,
                       t: float) -> dict[str, Any] | None:

@@ -197,6 +197,7 @@ class ServiceStore(Protocol):
     def flights(self) -> list[str]: ...
     def put_fix(self, flight_id: str, frame_id: str, t: float, fix: dict[str, Any],
                 job_id: str | None = None, owner: str | None = None) -> None: ...
+    def update_fixes(self, flight_id: str, fixes: Sequence[dict[str, Any]]) -> None: ...
     def existing_frames(self, flight_id: str, frame_ids: Sequence[str]) -> list[str]: ...
     def fixes(self, flight_id: str) -> list[dict[str, Any]]: ...
     def recent_fixes(self, flight_id: str, before_t: float, limit: int = 50,
@@ -391,6 +392,20 @@ class Store(SqlReads):
         with self._tx() as db:
             self._ensure_flight(db, flight_id, owner)
             self._insert_fix(db, flight_id, frame_id, t, fix, job_id)
+
+    def update_fixes(self, flight_id: str, fixes: Sequence[dict[str, Any]]) -> None:
+        """Rewrite stored fixes (by their ``frame_id``) with what the flight now knows of them
+        (a confirmation after the fact), keeping when they were received; an event each."""
+        with self._tx() as db:
+            for fix in fixes:
+                row = db.execute("UPDATE fixes SET status=?, lat=?, lon=?, result=? "
+                                 "WHERE flight_id=? AND frame_id=? RETURNING t, received_utc, "
+                                 "job_id", (fix["status"], fix.get("lat"), fix.get("lon"),
+                                            json.dumps(fix, allow_nan=False), flight_id,
+                                            str(fix["frame_id"]))).fetchone()
+                if row is not None:
+                    self._event(db, flight_id, "fix", {**fix, "t": row[0],
+                                                       "received_utc": row[1], "job_id": row[2]})
 
     @classmethod
     def _insert_fix(cls, db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,

@@ -145,9 +145,11 @@ def test_frames_without_a_placement_or_a_step_do_not_place() -> None:
     assert confirm(runs, CONFIG) is None
 
 
-def run_sequence(fixes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def run_sequence(fixes: list[dict[str, Any]],
+                 upgraded: list[list[str]] | None = None) -> list[dict[str, Any]]:
     """The fixes through one flight's sequence (no decoder: no odometry of its own, so each
-    fix's ``odometry`` record is the one given)."""
+    fix's ``odometry`` record is the one given), as the flight leaves them; ``upgraded``
+    collects, after each frame, the earlier frames a confirmation made ok."""
     seq = FlightSequence(None, None, accel_sigma=3.0)
     out = []
     for k, fx in enumerate(fixes):
@@ -159,6 +161,8 @@ def run_sequence(fixes: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     "diagnostics": dict(fx["diagnostics"])}
 
         out.append(seq.localize(localize, frame, {}, []))
+        if upgraded is not None:
+            upgraded.append([f["frame_id"] for f in seq.take_upgraded()])
     return out
 
 
@@ -168,12 +172,19 @@ def truth_fixes(n: int, source: str = "telemetry") -> list[dict[str, Any]]:
                       + rng.normal(0, 1.5), source=source) for k in range(n)]
 
 
-def test_a_flight_makes_its_fourth_agreeing_placement_ok() -> None:
-    out = run_sequence(truth_fixes(6))
-    assert [f["status"] for f in out] == ["low_confidence"] * 3 + ["ok"] * 3
-    assert out[3]["reason"] == "" and "dense" in out[3]["diagnostics"]
+def test_a_flight_makes_its_agreeing_run_of_placements_ok() -> None:
+    """The fourth agreeing placement is ok when it arrives, and the three before it with it
+    (handed back once, to be stored again)."""
+    upgraded: list[list[str]] = []
+    out = run_sequence(truth_fixes(6), upgraded)
+    assert [f["status"] for f in out] == ["ok"] * 6
+    assert upgraded == [[], [], [], ["f0", "f1", "f2"], [], []]
+    for f in out:
+        assert f["reason"] == "" and "dense" in f["diagnostics"]
+        assert f["covariance_m"] == [[64.0, 0.0], [0.0, 64.0]]  # its σ stays the dense one
     assert out[3]["diagnostics"]["confirmation"]["frames"] == ["f0", "f1", "f2", "f3"]
-    assert out[3]["covariance_m"] == [[64.0, 0.0], [0.0, 64.0]]  # its σ stays the dense one
+    assert [out[k]["diagnostics"]["confirmation"]["by_frame"] for k in range(6)] == \
+        ["f3"] * 4 + ["f4", "f5"]
 
 
 def test_placements_searched_around_the_track_confirm_nothing() -> None:
@@ -184,7 +195,7 @@ def test_placements_searched_around_the_track_confirm_nothing() -> None:
     tracked = truth_fixes(6, source="track")
     for f in tracked:
         f["diagnostics"]["dense_window"] = "own_position"
-    assert [f["status"] for f in run_sequence(tracked)][3:] == ["ok"] * 3
+    assert [f["status"] for f in run_sequence(tracked)] == ["ok"] * 6
 
 
 def test_a_gap_restarts_the_chain() -> None:
@@ -193,4 +204,4 @@ def test_a_gap_restarts_the_chain() -> None:
                 "odometry": fixes[3]["odometry"]}
     statuses = [f["status"] for f in run_sequence(fixes)]
     assert statuses[:4] == ["low_confidence"] * 3 + ["no_match"]
-    assert statuses[4:7] == ["low_confidence"] * 3 and statuses[7] == "ok"
+    assert statuses[4:] == ["ok"] * 4  # the run after the gap, once its fourth agrees

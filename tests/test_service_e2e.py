@@ -242,16 +242,15 @@ def test_stgl_thermal_flight_track_against_satellite(stgl_flight: dict[str, Any]
 def test_stgl_thermal_fixes_frame_by_frame(stgl_flight: dict[str, Any]) -> None:
     """The dense stage frame by frame, each frame searched around its own telemetry: most
     frames within 10 m (measured: 6 of 8; 180, 10.4, 6.0, 4.8, 5.5, 5.1, 9.7, 2.1 m). A
-    placement alone is ``low_confidence``; the flight confirms the ones that end four
-    placements in a row moving as the odometry says (``service.confirmation``; measured:
-    frames 4–7), and every ``ok`` is within 10 m."""
+    placement alone is ``low_confidence``; the flight confirms a run of four placements that
+    moved as the odometry says (``service.confirmation``): frames 1–4 when frame 4 arrives,
+    then each later one. Frame 0, 180 m off, stays ``low_confidence``; no ``ok`` is wrong
+    (> 20 m, the ±8 px truth included), and all but frame 1 (10.4 m) are within 10 m."""
     errors, statuses = stgl_flight["fix_err"], stgl_flight["statuses"]
-    assert set(statuses) <= {"low_confidence", "ok"}, statuses
     assert statistics.median(errors) < 10.0, errors
     assert sum(e < 10.0 for e in errors) > len(errors) / 2, errors
-    assert statuses[:4] == ["low_confidence"] * 4  # frame 0 is 180 m off: no run ends before 4
-    assert statuses.count("ok") >= 4, statuses
-    assert all(e < 10.0 for e, s in zip(errors, statuses, strict=True) if s == "ok"), (
-        errors, statuses)
+    assert statuses == ["low_confidence"] + ["ok"] * 7, statuses
+    ok = [e for e, s in zip(errors, statuses, strict=True) if s == "ok"]
+    assert max(ok) < 20.0 and sum(e < 10.0 for e in ok) >= 6, (errors, statuses)
     assert all("confirmation" in fx["diagnostics"] for fx in stgl_flight["fixes"]
                if fx["status"] == "ok")

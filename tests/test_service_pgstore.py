@@ -56,6 +56,14 @@ def test_fixes_jobs_and_restart_as_with_sqlite(pg_url: str) -> None:
         assert store.complete_frame("j1", "fl", pending[0], {"status": "ok", "lat": 1.0,
                                                              "lon": 2.0})
         assert not store.complete_frame("j1", "fl", pending[0], {"status": "ok"})
+        before = store.fixes("f1")[0]
+        seq = store.last_seq()
+        store.update_fixes("f1", [{"frame_id": "a", "status": "ok", "lat": 1.0, "lon": 2.0},
+                                  {"frame_id": "never", "status": "ok"}])
+        assert store.fixes("f1")[0]["status"] == "ok"
+        assert store.fixes("f1")[0]["received_utc"] == before["received_utc"]
+        assert [(e.data["frame_id"], e.data["status"]) for e in store.events("f1", seq)] == \
+            [("a", "ok")]
     with PgStore(pg_url) as store:  # "crash" and restart
         assert store.unfinished_jobs() == ["j1"]
         job = store.job("j1")

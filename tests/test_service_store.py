@@ -76,3 +76,18 @@ def test_a_flight_carries_its_last_heading_as_a_hint(tmp_path: Path) -> None:
     assert told is not None and told.heading_deg == 10.0 and told.heading_hint_deg is None
     first, _ = resolve_prior({"lat": 1.0, "lon": 2.0}, {}, [], 12.0, 1.5)
     assert first is not None and first.heading_hint_deg is None
+
+
+def test_update_fixes_rewrites_a_fix_and_keeps_when_it_arrived(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        store.put_fix("f1", "a", 10.0, {"status": "low_confidence", "lat": 1.0, "lon": 2.0})
+        before = store.fixes("f1")[0]
+        after_seq = store.last_seq()
+        store.update_fixes("f1", [{"frame_id": "a", "status": "ok", "lat": 1.0, "lon": 2.0,
+                                   "reason": ""}, {"frame_id": "never", "status": "ok"}])
+        (fix,) = store.fixes("f1")
+        assert fix["status"] == "ok" and fix["received_utc"] == before["received_utc"]
+        events = store.events("f1", after_seq)
+        assert [(e.kind, e.data["frame_id"], e.data["status"]) for e in events] == \
+            [("fix", "a", "ok")]  # none for a frame the flight does not have
+        assert events[0].data["t"] == 10.0

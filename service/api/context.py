@@ -170,6 +170,9 @@ class ServiceContext:
             out = sequence.localize(self.localize_sequenced, frame, defaults or {}, history,
                                     name=name, extra=extra)
             store.put_fix(flight, frame.frame_id, frame.t, out, owner=owner)
+            upgraded = sequence.take_upgraded()
+            if upgraded:
+                store.update_fixes(flight, upgraded)
         return out
 
     def _localize(self, data: bytes, name: str, prior: Prior, extra: dict[str, Any],
