@@ -965,13 +965,6 @@ components:
             - type: "number"
             - type: "null"
           title: "Prior Distance M"
-        heading_offset:
-          anyOf:
-            - additionalProperties: true
-              type: "object"
-            - type: "null"
-          title: "Heading Offset"
-          description: "the heading offset added to this frame's telemetry heading: deg, and source 'upload' (heading_offset_deg) or 'flight' (measured on the flight's GNSS stretch, with sigma_deg, steps, baseline_m)"
         diagnostics:
           additionalProperties: true
           type: "object"
@@ -987,7 +980,7 @@ components:
         - "frame_id"
         - "status"
       title: "FixOut"
-      description: "One frame's localization."
+      description: "One frame's localization. A frame of a flight also carries ``odometry`` (its step from\nthe frame before) and, when its telemetry heading got one, ``heading_offset`` (``deg``;\n``source`` \"upload\" for ``heading_offset_deg``, or \"flight\": measured on the flight's GNSS\nstretch, with ``sigma_deg``, ``steps``, ``baseline_m``)."
     HeadingOffsetOut:
       properties:
         deg:

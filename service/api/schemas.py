@@ -28,7 +28,10 @@ class Problem(BaseModel):
 
 
 class FixOut(BaseModel):
-    """One frame's localization."""
+    """One frame's localization. A frame of a flight also carries ``odometry`` (its step from
+    the frame before) and, when its telemetry heading got one, ``heading_offset`` (``deg``;
+    ``source`` "upload" for ``heading_offset_deg``, or "flight": measured on the flight's GNSS
+    stretch, with ``sigma_deg``, ``steps``, ``baseline_m``)."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -61,10 +64,6 @@ class FixOut(BaseModel):
         None, description="2×2 position covariance (east, north) in m²")
     sigma_m: float | None = Field(None, description="1-σ of the major axis of covariance_m")
     prior_distance_m: float | None = None
-    heading_offset: dict[str, Any] | None = Field(
-        None, description="the heading offset added to this frame's telemetry heading: deg, and "
-                          "source 'upload' (heading_offset_deg) or 'flight' (measured on the "
-                          "flight's GNSS stretch, with sigma_deg, steps, baseline_m)")
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     timings_ms: dict[str, float] = Field(default_factory=dict)
 
