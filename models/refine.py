@@ -49,8 +49,7 @@ class RefineConfig:
     """Refinement settings.
 
     Attributes:
-        margin_px: reference keypoints this far (px) outside the warped footprint's bounding
-            box are matched too (the first homography's error); the warp canvas is the box.
+        margin_px: reference pixels added around the warped footprint's bounding box.
         max_canvas_px: largest side of the warp canvas (a footprint beyond it is not refined).
         min_gain: accept a pass when its inliers ≥ ``min_gain`` × the previous estimate's.
         passes: at most this many passes, each warping with the previous accepted one.
@@ -214,15 +213,14 @@ def _refine_once(extract: MaskedExtract, image: NDArray[np.generic], reference: 
     if first.matrix is None:
         return refused("no first homography to refine")
     h, w = image.shape[:2]
-    box = footprint_box(first.matrix, (w, h), 0)
+    box = footprint_box(first.matrix, (w, h), config.margin_px)
     if box is None:
         return refused("the footprint crosses the horizon")
     if max(box[2] - box[0], box[3] - box[1]) > config.max_canvas_px:
         return refused(f"footprint larger than {config.max_canvas_px} px")
     warped = warp_to_reference(image, first.matrix, box, valid)
     feats = extract(warped.image, warped.valid)
-    pad = config.margin_px
-    ref = _within(reference, (box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad))
+    ref = _within(reference, box)
     if len(feats) == 0 or len(ref) == 0:
         return refused("no keypoints to refine with")
     back = np.asarray(np.linalg.inv(warped.to_canvas), np.float64)
