@@ -276,17 +276,9 @@ class PgStore(SqlReads):
         """Rewrite stored fixes (by their ``frame_id``) with what the flight now knows of them
         (a confirmation after the fact), keeping when they were received; an event each."""
         with self._tx() as db:
-            events: list[tuple[str, EventKind, dict[str, Any]]] = []
-            for fix in fixes:
-                row = db.execute("UPDATE fixes SET status=%s, lat=%s, lon=%s, result=%s "
-                                 "WHERE flight_id=%s AND frame_id=%s RETURNING t, received_utc, "
-                                 "job_id", (fix["status"], fix.get("lat"), fix.get("lon"),
-                                            json.dumps(fix, allow_nan=False), flight_id,
-                                            str(fix["frame_id"]))).fetchone()
-                if row is not None:
-                    events.append((flight_id, "fix", {**fix, "t": row[0],
-                                                      "received_utc": row[1],
-                                                      "job_id": row[2]}))
+            rewritten = [self._rewrite_fix(db, flight_id, fix) for fix in fixes]
+            events: list[tuple[str, EventKind, dict[str, Any]]] = [
+                (flight_id, "fix", data) for data in rewritten if data is not None]
             if events:
                 self._events(db, events)
 

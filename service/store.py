@@ -233,6 +233,21 @@ class SqlReads:
     def _query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         raise NotImplementedError
 
+    def _rewrite_fix(self, db: Any, flight_id: str, fix: dict[str, Any],
+                     ) -> dict[str, Any] | None:
+        """``update_fixes``' statement for one fix on connection ``db``: the fix's event data
+        (its arrival time kept), or None when the flight has no such frame."""
+        q = self.PARAM
+        row = db.execute(f"UPDATE fixes SET status={q}, lat={q}, lon={q}, result={q} "
+                         f"WHERE flight_id={q} AND frame_id={q} "
+                         f"RETURNING t, received_utc, job_id",
+                         (fix["status"], fix.get("lat"), fix.get("lon"),
+                          json.dumps(fix, allow_nan=False), flight_id,
+                          str(fix["frame_id"]))).fetchone()
+        if row is None:
+            return None
+        return {**fix, "t": row[0], "received_utc": row[1], "job_id": row[2]}
+
     def close(self) -> None:
         raise NotImplementedError
 
@@ -398,14 +413,9 @@ class Store(SqlReads):
         (a confirmation after the fact), keeping when they were received; an event each."""
         with self._tx() as db:
             for fix in fixes:
-                row = db.execute("UPDATE fixes SET status=?, lat=?, lon=?, result=? "
-                                 "WHERE flight_id=? AND frame_id=? RETURNING t, received_utc, "
-                                 "job_id", (fix["status"], fix.get("lat"), fix.get("lon"),
-                                            json.dumps(fix, allow_nan=False), flight_id,
-                                            str(fix["frame_id"]))).fetchone()
-                if row is not None:
-                    self._event(db, flight_id, "fix", {**fix, "t": row[0],
-                                                       "received_utc": row[1], "job_id": row[2]})
+                data = self._rewrite_fix(db, flight_id, fix)
+                if data is not None:
+                    self._event(db, flight_id, "fix", data)
 
     @classmethod
     def _insert_fix(cls, db: sqlite3.Connection, flight_id: str, frame_id: str, t: float,

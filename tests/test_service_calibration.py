@@ -82,7 +82,7 @@ def _fly(tmp_path: Path, ground: np.ndarray, *, gnss: str,
             prior |= {"lat": lat, "lon": lon, "prior_sigma_m": 3.0}
         frames.append(NewFrame(f"f{k:02d}", T0 + k, prior,
                                _frame(ground, e, n, HEADING_DEG + BORESIGHT_DEG)))
-    db = tmp_path / f"{gnss}-{sorted(defaults.items())}.sqlite"
+    db = tmp_path / f"flight-{len(list(tmp_path.glob('*.sqlite')))}.sqlite"
     with Store(db) as store:
         store.create_job("j", "fl", frames, defaults)
         JobRunner(store, _no_reference,
