@@ -165,6 +165,8 @@ class Row:
     reason: str
     dense: dict[str, Any] | None = None  # diagnostics.dense (and .confirmation) of the fix
     track_error_m: float | None = None  # flights: the smoothed track's point (GET /trajectory)
+    track_error_en_m: tuple[float, float] | None = None  # its east, north parts
+    track_cov_m2: tuple[tuple[float, float], tuple[float, float]] | None = None  # its covariance
 
 
 def _dense_diagnostics(diagnostics: Any) -> dict[str, Any] | None:
@@ -502,11 +504,15 @@ def _flight(scene: Scene, method: str, picked: Sequence[tuple[Frame, Prior]],
                   covariance_m=fx.get("covariance_m"))
         err, en, nees = error_and_nees(scene, fix, f)
         point = points.get(name)
-        lon, lat = to_lonlat(scene, *f.centre_px)
-        track_err = None if point is None else haversine_m(lat, lon, point.lat, point.lon)
+        track_err, track_en, track_cov = None, None, None
+        if point is not None:
+            track_cov = point.position_cov_m2
+            track_err, track_en, _ = error_and_nees(
+                scene, Fix("ok", "", lat=point.lat, lon=point.lon), f)
         out.append(Row(method, offset, negative, f.path, f.index, fx["status"], err, en, nees,
                        engine.latency_ms.get(name, float("nan")), fx.get("reason", ""),
-                       _dense_diagnostics(fx.get("diagnostics")), track_err))
+                       _dense_diagnostics(fx.get("diagnostics")), track_err, track_en,
+                       track_cov))
     return out
 
 
@@ -530,10 +536,8 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
         pos = [r for r in rows if (r.method, r.offset_m) == (method, offset) and not r.negative]
         neg = [r for r in rows if (r.method, r.offset_m) == (method, offset) and r.negative]
         errs = [r.error_m for r in pos if r.error_m is not None]
-        shifted = [] if shift is None else [  # image y is south
-            math.hypot(r.error_en_m[0] - shift[0] * scene.gsd_m,
-                       r.error_en_m[1] + shift[1] * scene.gsd_m)
-            for r in pos if r.error_en_m is not None]
+        shifted = _shifted(scene, [r.error_en_m for r in pos])
+        track_shifted = _shifted(scene, [r.track_error_en_m for r in pos])
         nees = [r.nees for r in pos if r.nees is not None]
         wrong_pos = sum(r.status == "ok" and (r.error_m or 0) > scene.wrong_ok_m for r in pos)
         wrong_neg = sum(r.status == "ok" for r in neg)
@@ -548,6 +552,11 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
                                         if r.track_error_m is not None),
             "track_within_far": _share(r.track_error_m <= far for r in pos
                                        if r.track_error_m is not None),
+            "track_within_near_shifted_gt": (_share(e <= near for e in track_shifted)
+                                             if shift is not None else None),
+            "track_nees": _mean_nees([(r.track_error_en_m, r.track_cov_m2) for r in pos]),
+            "track_nees_shifted_gt": _mean_nees(
+                [(_shift_en(scene, r.track_error_en_m), r.track_cov_m2) for r in pos]),
             "ok": sum(r.status == "ok" for r in pos),
             "ok_within_near": sum(r.status == "ok" and r.error_m is not None
                                   and r.error_m <= near for r in pos),
@@ -560,6 +569,28 @@ def summarize(scene: Scene, rows: Sequence[Row]) -> list[dict[str, Any]]:
             "p50_ms": statistics.median(r.latency_ms for r in pos) if pos else None,
         })
     return out
+
+
+def _shift_en(scene: Scene, error_en_m: tuple[float, float] | None,
+              ) -> tuple[float, float] | None:
+    """An error (east, north, m) against the truth moved by ``scene.gt_shift_px`` (image y
+    is south); None without one."""
+    shift = scene.gt_shift_px
+    if shift is None or error_en_m is None:
+        return None
+    return error_en_m[0] - shift[0] * scene.gsd_m, error_en_m[1] + shift[1] * scene.gsd_m
+
+
+def _shifted(scene: Scene, errors_en_m: Sequence[tuple[float, float] | None]) -> list[float]:
+    """The error lengths against the shifted truth (``_shift_en``)."""
+    return [math.hypot(*e) for e in (_shift_en(scene, x) for x in errors_en_m) if e is not None]
+
+
+def _mean_nees(pairs: Sequence[tuple[tuple[float, float] | None, Any]]) -> float | None:
+    """The mean NEES of (error east/north, its 2×2 covariance) pairs with both."""
+    values = [float(np.asarray(e) @ np.linalg.solve(np.asarray(c, np.float64), np.asarray(e)))
+              for e, c in pairs if e is not None and c is not None]
+    return statistics.mean(values) if values else None
 
 
 def _share(flags: Any) -> float | None:
@@ -579,15 +610,17 @@ def markdown(scene: Scene, summary: Sequence[dict[str, Any]]) -> str:
     shift = ("" if scene.gt_shift_px is None else
              f"within {near:g} m of GT + ({scene.gt_shift_px[0]:g}, {scene.gt_shift_px[1]:g}) px")
     lines = [f"| prior off | method | within {near:g} m | within {far:g} m | {shift} "
-             f"| median error | track within {near:g} / {far:g} m | ok / low_conf "
+             f"| median error | track within {near:g} / {far:g} m "
+             f"| track {shift or '(no shifted truth)'} | track NEES (shifted) | ok / low_conf "
              f"| ok within {near:g} m, max | wrong ok (pos; neg) | NEES | p50 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(
             f"| {s['prior_offset_m']:g} m | {s['method']} | {pct(s['within_near'])} | "
             f"{pct(s['within_far'])} | {pct(s['within_near_shifted_gt'])} | "
             f"{num(s['median_error_m'])} m | {pct(s['track_within_near'])} / "
-            f"{pct(s['track_within_far'])} | {s['ok']} / "
+            f"{pct(s['track_within_far'])} | {pct(s['track_within_near_shifted_gt'])} | "
+            f"{num(s['track_nees'])} ({num(s['track_nees_shifted_gt'])}) | {s['ok']} / "
             f"{s['low_confidence']} of {s['frames']} | {s['ok_within_near']} of {s['ok']}, "
             f"{num(s['ok_max_error_m'])} m | {s['wrong_ok']}; "
             f"{s['wrong_ok_negatives']} of {s['negatives']} | {num(s['nees'])} | "
