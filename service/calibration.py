@@ -24,6 +24,8 @@ import numpy as np
 import pyproj
 from numpy.typing import NDArray
 
+from service.headings import turn
+
 GNSS_GRADE_SIGMA_M = 10.0  # a telemetry position this good is GNSS (and always enters the track)
 AUTO_OFFSET_MAX_SIGMA_DEG = 1.0  # a flight's own offset is used once this certain
 MIN_CALIBRATION_STEPS = 3
@@ -118,16 +120,7 @@ def turned_step(step: dict[str, Any], offset_deg: float) -> dict[str, Any]:
     difference. A step measured with a fix's heading is returned as it is."""
     if step.get("heading_source") != "telemetry" or step.get("d_east_m") is None:
         return step
-    turn = offset_deg - float(step.get("heading_offset_deg") or 0.0)
-    if abs(turn) < 1e-9:
+    angle = offset_deg - float(step.get("heading_offset_deg") or 0.0)
+    if abs(angle) < 1e-9:
         return step
-    c, s = math.cos(math.radians(turn)), math.sin(math.radians(turn))
-    rot = np.array([[c, s], [-s, c]])  # clockwise in (east, north)
-    d = rot @ np.array([float(step["d_east_m"]), float(step["d_north_m"])])
-    out = {**step, "d_east_m": float(d[0]), "d_north_m": float(d[1]),
-           "heading_offset_deg": offset_deg}
-    if step.get("cov_m2") is not None:
-        out["cov_m2"] = (rot @ np.array(step["cov_m2"], np.float64) @ rot.T).tolist()
-    if step.get("heading_deg") is not None:
-        out["heading_deg"] = (float(step["heading_deg"]) + turn) % 360.0
-    return out
+    return {**turn(step, angle), "heading_offset_deg": offset_deg}

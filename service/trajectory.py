@@ -35,6 +35,7 @@ import pyproj
 from numpy.typing import NDArray
 
 from service.calibration import GNSS_GRADE_SIGMA_M, flight_offset, turned_step
+from service.headings import reheaded_step, smoothed_headings
 from tiles.geodesy import ground_to_map, lonlat_to_map, map_to_lonlat, utm_epsg
 
 REJECT_CHI2_2DOF = 13.82  # χ²(2 dof) at 0.999: a leave-one-out residual beyond this is rejected
@@ -556,17 +557,23 @@ def _prior(fix: dict[str, Any]) -> tuple[float, float, float] | None:
 
 
 def observations(fixes: Sequence[dict[str, Any]]) -> list[Observation]:
-    """Stored fix dictionaries (``Store.fixes``) → smoother observations; the odometry steps
+    """Stored fix dictionaries (``Store.fixes``) → smoother observations. The odometry steps
     measured with a telemetry heading are turned by the flight's own heading offset once its
-    GNSS shows it (``service.calibration.flight_offset``), unless the upload gave one."""
+    GNSS shows it (``service.calibration.flight_offset``), unless the upload gave one, and
+    then by their heading smoothed along the flight (``service.headings``)."""
     given = any((f.get("heading_offset") or {}).get("source") == "upload" for f in fixes)
     offset = None if given else flight_offset(fixes)
+    if offset is not None:
+        fixes = [{**f, "odometry": turned_step(f["odometry"], float(offset["deg"]))}
+                 if isinstance(f.get("odometry"), dict) else f for f in fixes]
+    smoothed = smoothed_headings(fixes)
     out = []
     for f in fixes:
         heading = f.get("heading_deg")
         step = f.get("odometry")
-        if offset is not None and isinstance(step, dict):
-            step = turned_step(step, float(offset["deg"]))
+        found = smoothed.get(str(f.get("frame_id")))
+        if found is not None and isinstance(step, dict):
+            step = reheaded_step(step, found)
         out.append(Observation(str(f["frame_id"]), float(f["t"]), str(f["status"]), f.get("lat"),
                                f.get("lon"), _cov(f.get("covariance_m")),
                                None if heading is None else float(heading),

@@ -33,8 +33,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.realdata]
 SEQUENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "uav_thermal" / \
     "h20t_leipzig"
 HFOV_DEG = math.degrees(2 * math.atan(640 * 12e-3 / 2 / 13.5))  # 13.5 mm lens, 12 µm pitch
-DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 8.4 % at most "
-               "(frame 3, 1.5 m after 17.7 m), 5.5 % at the end (7.5 m after 135.6 m); the "
+DRIFT_XFAIL = ("odometry alone drifts more than 3 % of the distance flown: 8.7 % at most "
+               "(frame 3, 1.5 m after 17.7 m), 5.6 % at the end (7.6 m after 135.6 m); the "
                "image's top edge faces ~9.4° while GimbalYawDegree says 6.0°, a 3.4° offset "
                "that alone is 6 % of every step (see docs/BENCHMARKS.md, frame-to-frame "
                "odometry)")

@@ -313,3 +313,60 @@ def test_a_laser_range_through_a_canopy_gap_does_not_lengthen_the_step(
         true_step = np.subtract(path[k][:2], path[k - 1][:2])
         assert math.hypot(odo["d_east_m"] - true_step[0],
                           odo["d_north_m"] - true_step[1]) < 0.6, (k, odo)
+
+
+def _dense_engine(truth: dict[str, tuple[float, float, float]], noise_m: float) -> Any:
+    """Stand-in for the dense stage: every frame placed ``noise_m`` (1-σ) from the truth,
+    ``low_confidence`` (σ 8 m), with the heading and GSD its search measured (±2°, ±2 %)."""
+    rng = np.random.default_rng(11)
+
+    def localize(data: bytes, name: str, prior: Prior, extra: dict[str, Any]) -> dict[str, Any]:
+        e, n, heading = truth[name]
+        lat, lon = _latlon(e + rng.normal(0, noise_m), n + rng.normal(0, noise_m))
+        return {**extra, "status": "low_confidence", "lat": lat, "lon": lon,
+                "heading_deg": heading + rng.normal(0, 2.0),
+                "frame_gsd_m": GSD_M * (1 + rng.normal(0, 0.02)),
+                "covariance_m": [[64.0, 0.0], [0.0, 64.0]], "diagnostics": {"dense": {}}}
+    return localize
+
+
+def _rough_flight(tmp_path: Path, ground: np.ndarray, seed: int) -> list[dict[str, Any]]:
+    """16 frames through a 90° turn, telemetry heading ±10° and range ±10 % off on every
+    frame, dense placements 4 m off: the stored fixes."""
+    path = _path(16)
+    truth = {f"f{i:02d}": p for i, p in enumerate(path)}
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i, (e, nn, heading) in enumerate(path):
+        lat, lon = _latlon(e + 20.0, nn - 15.0)
+        frames.append(NewFrame(f"f{i:02d}", T0 + i, {
+            "lat": lat, "lon": lon, "prior_sigma_m": 25.0, "hfov_deg": HFOV_DEG,
+            "altitude_m": 100.0 * float(rng.uniform(0.9, 1.1)),
+            "heading_deg": heading + float(rng.uniform(-10, 10))},
+            _frame(ground, e, nn, heading)))
+    with Store(tmp_path / f"s{seed}.sqlite") as store:
+        store.create_job("j", "fl", frames, {})
+        JobRunner(store, _dense_engine(truth, 4.0), decode=_decode).run_job("j")
+        return store.fixes("fl")
+
+
+def test_the_track_smooths_rough_telemetry_headings(tmp_path: Path, ground: np.ndarray,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over four such flights, the track with the steps' heading smoothed along the flight
+    (``service.headings``) is closer to the truth than with the steps as measured (RMS
+    1.0–1.5 m against 1.2–2.8 m; one of the four gains nothing)."""
+    import service.trajectory as trajectory
+
+    truth = {f"f{i:02d}": p for i, p in enumerate(_path(16))}
+    flights = [_rough_flight(tmp_path, ground, seed) for seed in (12, 13, 14, 15)]
+    assert all(f["odometry"]["heading_source"] == "telemetry" for fl in flights for f in fl[1:])
+
+    def track_rms() -> float:
+        errors = [haversine_m(*_latlon(*truth[p.frame_id][:2]), p.lat, p.lon)
+                  for fixes in flights for p in flight_track(fixes).points]
+        return float(np.sqrt(np.mean(np.square(errors))))
+
+    smoothed = track_rms()
+    monkeypatch.setattr(trajectory, "smoothed_headings", lambda _: {})
+    measured = track_rms()
+    assert smoothed < 0.8 * measured, (smoothed, measured)
