@@ -140,8 +140,7 @@ def reheaded_step(step: dict[str, Any], fix: HeadingFix) -> dict[str, Any]:
                      - math.radians(TELEMETRY_HEADING_SIGMA_DEG) ** 2, 0.0)
         out["cov_m2"] = (np.array(out["cov_m2"], np.float64) + change * np.outer(perp, perp)
                          ).tolist()
-    return {**out, "smoothed_heading": {"turn_deg": fix.turn_deg, "sigma_deg": fix.sigma_deg,
-                                        "measurements": fix.measurements}}
+    return out
 
 
 def turn(step: dict[str, Any], turn_deg: float) -> dict[str, Any]:

@@ -23,30 +23,26 @@ STEP_M = 20.0
 
 def _fixes(true_heading: list[float], telemetry: list[float], *,
            source: str = "telemetry", broken: set[int] | None = None,
-           gsd: list[float] | None = None, dense: dict[int, tuple[float, float]] | None = None,
-           ) -> list[dict[str, Any]]:
+           dense: dict[int, float] | None = None) -> list[dict[str, Any]]:
     """Frames 0..n-1 whose step k (held by frame k) starts from frame k-1 with
-    ``telemetry[k-1]`` as its heading and ``gsd[k-1]`` (default 0.5 m, the truth) as its GSD;
-    the odometry measures each true rotation and no change of scale. The step in metres is
-    what they give a 20 m move straight along the true heading. ``dense``: frame k's dense
-    placement measured (heading, GSD)."""
-    gsd = gsd or [0.5] * len(true_heading)
+    ``telemetry[k-1]`` as its heading; the odometry measures each true rotation. The step in
+    metres is what that heading gives a 20 m move straight along the true heading.
+    ``dense``: the heading frame k's dense placement measured."""
     out: list[dict[str, Any]] = [{"frame_id": "f00", "t": 0.0, "status": "no_match"}]
     for k in range(1, len(true_heading)):
         used = telemetry[k - 1]
         err = math.radians(used - true_heading[k - 1])
         h = math.radians(true_heading[k - 1]) + err
-        length = STEP_M * gsd[k - 1] / 0.5
         step = {"from_frame": "x" if k in (broken or set()) else f"f{k - 1:02d}",
                 "matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
                 "rotation_deg": true_heading[k] - true_heading[k - 1], "scale": 1.0,
-                "d_east_m": length * math.sin(h), "d_north_m": length * math.cos(h),
+                "d_east_m": STEP_M * math.sin(h), "d_north_m": STEP_M * math.cos(h),
                 "cov_m2": [[0.04, 0.0], [0.0, 0.04]], "heading_deg": used % 360.0,
-                "heading_source": source, "gsd_m": gsd[k - 1]}
+                "heading_source": source, "gsd_m": 0.5}
         out.append({"frame_id": f"f{k:02d}", "t": float(k), "status": "no_match",
                     "odometry": step})
-    for k, (heading, frame_gsd) in (dense or {}).items():
-        out[k].update(status="low_confidence", heading_deg=heading, frame_gsd_m=frame_gsd,
+    for k, heading in (dense or {}).items():
+        out[k].update(status="low_confidence", heading_deg=heading, frame_gsd_m=0.5,
                       diagnostics={"dense": {}},
                       prior={"heading_deg": telemetry[k], "altitude_m": 100.0,
                              "hfov_deg": 50.0})
@@ -127,7 +123,6 @@ def test_reheaded_step_turns_the_step_and_widens_the_heading_share_of_its_covari
     cov = np.array(reheaded_step(step, HeadingFix(-10.0, 1.0, 9))["cov_m2"])
     assert across @ cov @ across == pytest.approx(0.04 + heading_var)
     assert out["heading_deg"] == pytest.approx(0.0)
-    assert out["smoothed_heading"]["measurements"] == 9
     assert np.allclose(d, [step["d_east_m"], step["d_north_m"]])  # the input is not changed
 
 
@@ -149,8 +144,8 @@ def test_dense_placements_add_their_headings() -> None:
     rng = np.random.default_rng(7)
     truth = [0.0] * 14
     noisy = [float(rng.uniform(-10, 10)) for _ in truth]
-    dense = {k: (float(rng.normal(0, 2)), 0.5) for k in range(14)}
-    dense[6] = (25.0, 0.5)
+    dense = {k: float(rng.normal(0, 2)) for k in range(14)}
+    dense[6] = 25.0
     found = smoothed_headings(_fixes(truth, noisy, dense=dense))
     for k in range(1, 14):
         assert abs(noisy[k - 1] + found[f"f{k:02d}"].turn_deg) < 2.5, (k, found[f"f{k:02d}"])
