@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from models.errors import ImageInputError, ModelIntegrityError, ModelNotFoundError
 from models.keypoints import DetectorConfig, detect
@@ -149,6 +150,17 @@ class LLFEModel:
                         np.concatenate([p.descriptors for p in parts])[order], (width, height))
 
 
+def limit_blas_threads() -> None:
+    """Limit numpy's BLAS to one thread, process-wide.
+
+    After each matrix product (descriptor matching, the smoother's solves) OpenBLAS keeps its
+    worker threads spinning for a while; on a small machine they take the cores onnxruntime
+    (or OpenCV) runs on next, and an extraction takes up to twice as long. The products
+    here are small, so one BLAS thread costs nothing (docs/BENCHMARKS.md, "Speed").
+    """
+    threadpool_limits(1, user_api="blas")
+
+
 def _session(path: Path, threads: int | None) -> ort.InferenceSession:
     options = ort.SessionOptions()
     n = threads or int(os.environ.get("IRFIX_THREADS", "0") or 0)
@@ -165,7 +177,8 @@ def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None
     """Load a shipped model by name, or an ONNX file by path, after checking its sha256.
 
     A registry name is checked against the registry's sha256; a path is checked against
-    ``expected_sha256`` when given.
+    ``expected_sha256`` when given. Loading limits numpy's BLAS to one thread
+    (``limit_blas_threads``).
     """
     if name_or_path in MODELS:
         spec = MODELS[name_or_path]
@@ -186,4 +199,5 @@ def load_model(name_or_path: str = DEFAULT_MODEL, *, expected_sha256: str | None
             f"sha256 of {path} is {digest}, expected {expected}: the file is corrupt or "
             "was replaced")
     log.info("loading %s (%s) sha256=%s", name, path, digest[:12])
+    limit_blas_threads()
     return LLFEModel(_session(path, threads), name, digest, detector)

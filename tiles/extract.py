@@ -146,10 +146,13 @@ class SiftExtractor:
 
 def load_extractor(name: str, threads: int = 0) -> FeatureExtractor:
     """``sift`` → the OpenCV baseline; anything else → ``models.runtime.load_model(name)``
-    with ``threads`` (0: all cores)."""
+    with ``threads`` (0: all cores). Either way numpy's BLAS gets one thread
+    (``models.runtime.limit_blas_threads``)."""
+    from models.runtime import limit_blas_threads, load_model
+
     if name.lower() == "sift":
+        limit_blas_threads()
         return SiftExtractor()
-    from models.runtime import load_model
 
     model: FeatureExtractor = load_model(name, threads=threads or None)
     return model
