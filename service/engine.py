@@ -102,7 +102,9 @@ class Prior:
     ``predicted_px`` (with ``predicted_reference``): where the flight's track puts the frame,
     a 3×3 homography from the frame's pixels to that reference's working-frame pixels (the
     previous frame's fix composed with the frame-to-frame motion). The frame is then matched
-    once, warped by it, before any hypothesis search (``track_estimate``).
+    once, warped by it, before any hypothesis search (``track_estimate``);
+    ``predicted_inliers``, the previous frame's inliers, sizes the part of the frame that is
+    matched first.
 
     ``own_position`` (lat, lon, σ m): the frame's own telemetry position when ``lat``/``lon``
     are the flight's track prediction. Keypoints are searched around the prediction; the dense
@@ -122,6 +124,7 @@ class Prior:
     roll_deg: float | None = None
     predicted_px: tuple[tuple[float, ...], ...] | None = None
     predicted_reference: str | None = None
+    predicted_inliers: int | None = None
     own_position: tuple[float, float, float] | None = None
 
 
@@ -1026,11 +1029,54 @@ def _reference_union(ref: Reference, prior: Prior, radius_m: float, keys: list[T
     return feats
 
 
+TRACK_WINDOW_MIN_SHARE = 0.35  # the tracked window's least share of the frame's area
+
+
+def tracked_window(frame: PreparedFrame, inliers: int | None,
+                   config: EngineConfig) -> PreparedFrame | None:
+    """The middle of a tracked ``frame`` that is matched first: at the previous frame's
+    inlier density (``inliers`` over a whole frame) a window of this area holds twice the
+    ``early_accept_inliers``, and it is at least ``TRACK_WINDOW_MIN_SHARE`` of the frame.
+    None without a count, or when the window would be (nearly) the whole frame."""
+    if not inliers or inliers <= 0:
+        return None
+    share = max(2.0 * config.early_accept_inliers / inliers, TRACK_WINDOW_MIN_SHARE)
+    if share >= 0.9:
+        return None
+    side = math.sqrt(share)
+    h, w = frame.image.shape[:2]
+    ow, oh = frame.original_size
+    c = frame.from_original @ np.array([ow / 2, oh / 2, 1.0])
+    cw, ch = max(round(w * side), 32), max(round(h * side), 32)
+    x0 = int(min(max(round(c[0] / c[2] - cw / 2), 0), max(w - cw, 0)))
+    y0 = int(min(max(round(c[1] / c[2] - ch / 2), 0), max(h - ch, 0)))
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+    return dataclasses.replace(
+        frame, image=frame.image[y0:y0 + ch, x0:x0 + cw],
+        valid=None if frame.valid is None else frame.valid[y0:y0 + ch, x0:x0 + cw],
+        from_original=shift @ frame.from_original)
+
+
+def _tracked_match(extractor: FeatureExtractor, frame: PreparedFrame, h_px: Matrix,
+                   ref_feats: ReferenceFeatures, config: EngineConfig,
+                   ) -> tuple[Estimate, dict[str, Any]]:
+    """``frame`` warped onto the reference by the prediction ``h_px`` (original px →
+    working px), extracted and matched once."""
+    first = Estimate(ref_feats.reference, frame.rotation_deg,
+                     h_px @ np.linalg.inv(frame.from_original), np.zeros((0, 2)),
+                     np.zeros((0, 2)), 0, 0)
+    return refine_estimate(extractor, frame, first, ref_feats, config, True, always=True)
+
+
 def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: FeatureExtractor,
                    config: EngineConfig, progress: Progress, diag: dict[str, Any],
                    timings: dict[str, float]) -> Best | None:
     """The frame matched once, warped onto the reference by the track's prediction
-    (``prior.predicted_px``); the estimate when it verifies, else None (the search runs)."""
+    (``prior.predicted_px``); the estimate when it verifies, else None (the search runs).
+
+    Where the previous frame's inliers (``prior.predicted_inliers``) say a part of the frame
+    is enough, only its middle (``tracked_window``) is extracted; the whole frame follows
+    when that part gives fewer than ``early_accept_inliers``."""
     found = next(((ref, radius, keys) for ref, radius, keys in near
                   if ref.name == prior.predicted_reference), None)
     if prior.predicted_px is None or found is None or not progress.allows("hypotheses"):
@@ -1051,13 +1097,22 @@ def track_estimate(image: NDArray[Any], prior: Prior, near: Near, extractor: Fea
     unscaled = dataclasses.replace(prior, altitude_m=None, hfov_deg=None)
     prepared = prepare_frame(image, unscaled, ref.gsd_m, heading, config.max_prepared_side_px,
                              scale)
-    first = Estimate(ref.name, heading, h_px @ np.linalg.inv(prepared.from_original),
-                     np.zeros((0, 2)), np.zeros((0, 2)), 0, 0)
-    est, refined = refine_estimate(extractor, prepared, first, ref_feats, config, True,
-                                   always=True)
+    tracked: dict[str, Any] = {"heading_deg": round(heading, 2), "scale": round(scale, 4)}
+    window = tracked_window(prepared, prior.predicted_inliers, config)
+    found_est: tuple[Estimate, dict[str, Any]] | None = None
+    if window is not None:
+        est, refined = _tracked_match(extractor, window, h_px, ref_feats, config)
+        area = window.image.shape[0] * window.image.shape[1]
+        used = ((refined["accepted"] and est.inliers >= config.early_accept_inliers)
+                or not progress.allows("hypotheses"))
+        tracked["window"] = {
+            "share": round(area / (prepared.image.shape[0] * prepared.image.shape[1]), 3),
+            "inliers": est.inliers if refined["accepted"] else 0, "used": used}
+        if used:
+            found_est, prepared = (est, refined), window
+    est, refined = found_est or _tracked_match(extractor, prepared, h_px, ref_feats, config)
     _lap(timings, "track", t)
-    diag["tracked"] = {"accepted": refined["accepted"], "inliers": est.inliers,
-                       "heading_deg": round(heading, 2), "scale": round(scale, 4),
+    diag["tracked"] = {"accepted": refined["accepted"], "inliers": est.inliers, **tracked,
                        **({"reason": refined["reason"]} if "reason" in refined else {})}
     if not refined["accepted"] or est.inliers < config.min_inliers:
         return None

@@ -79,6 +79,7 @@ class SequenceFrame:
     step_dt_s: float | None = None  # the time that step spans, s
     hfov_deg: float | None = None  # the camera's horizontal field of view (its telemetry)
     telemetry_gsd_m: float | None = None  # the GSD its own range telemetry gives
+    inliers: int | None = None  # its verified fix's keypoint inliers
 
     @classmethod
     def of(cls, frame_id: str, image: NDArray[Any], fix: dict[str, Any],
@@ -101,7 +102,18 @@ class SequenceFrame:
                    None if h_px is None else np.array(h_px, np.float64), fix.get("reference"),
                    features, t, record if dt is not None else None, dt,
                    _positive(telemetry.get("hfov_deg")),
-                   telemetry_gsd(telemetry, int(image.shape[1])) if range_measured else None)
+                   telemetry_gsd(telemetry, int(image.shape[1])) if range_measured else None,
+                   frame_inliers(fix) if h_px is not None else None)
+
+
+def frame_inliers(fix: dict[str, Any]) -> int | None:
+    """The keypoint inliers of ``fix`` over its whole frame: a fix from the middle of a
+    tracked frame (``diagnostics.tracked.window``) counts at its share of the frame."""
+    if not fix.get("inliers"):
+        return None
+    window = ((fix.get("diagnostics") or {}).get("tracked") or {}).get("window") or {}
+    share = float(window["share"]) if window.get("used") and window.get("share") else 1.0
+    return round(int(fix["inliers"]) / share)
 
 
 def _positive(v: Any) -> float | None:

@@ -313,13 +313,14 @@ class FlightSequence:
 
     def _localize(self, localize: LocalizeFn, frame: PendingFrame, defaults: dict[str, Any],
                   history: list[Observation], name: str | None, extra: dict[str, Any] | None,
-                  predicted: tuple[str, tuple[tuple[float, ...], ...]] | None = None,
+                  predicted: tuple[str, tuple[tuple[float, ...], ...], int | None] | None = None,
                   carried: dict[str, float] | None = None) -> dict[str, Any]:
         prior, source = resolve_prior(frame.prior, defaults, history, frame.t, self.accel_sigma,
                                       carried=carried)
         if prior is not None and predicted is not None:
             prior = dataclasses.replace(prior, predicted_reference=predicted[0],
-                                        predicted_px=predicted[1])
+                                        predicted_px=predicted[1],
+                                        predicted_inliers=predicted[2])
         out: dict[str, Any] = {"frame_id": frame.frame_id, "t": frame.t, **(extra or {}),
                                "prior_source": source}
         own = frame.prior or {}
@@ -337,13 +338,15 @@ class FlightSequence:
 
 
 def _prediction(previous: SequenceFrame | None, motion: dict[str, Any] | None,
-                ) -> tuple[str, tuple[tuple[float, ...], ...]] | None:
+                ) -> tuple[str, tuple[tuple[float, ...], ...], int | None] | None:
     """The predicted homography of the new frame from ``previous`` and the motion to it
-    (measured or extrapolated); None without them. (Its heading is carried as the frame's
-    ``heading_deg`` when it has none: ``_carried_telemetry``.)"""
+    (measured or extrapolated), with the previous fix's inliers; None without them. (Its
+    heading is carried as the frame's ``heading_deg`` when it has none:
+    ``_carried_telemetry``.)"""
     if previous is None or motion is None or "matrix" not in motion:
         return None
-    return predicted_homography(previous, motion)
+    found = predicted_homography(previous, motion)
+    return None if found is None else (*found, previous.inliers)
 
 
 def _has_range(frame: PendingFrame, defaults: dict[str, Any]) -> bool:

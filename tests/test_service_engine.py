@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from collections.abc import Iterator, Mapping
@@ -16,6 +17,7 @@ from numpy.typing import NDArray
 from models.rotation import ROTATIONS_45, camera_tilt, rotate_image
 from models.types import Features
 from service.engine import (
+    TRACK_WINDOW_MIN_SHARE,
     EngineConfig,
     Prior,
     Reference,
@@ -26,6 +28,7 @@ from service.engine import (
     placement_covariance,
     prepare_frame,
     rotation_order,
+    tracked_window,
     validate_prior,
 )
 from tests.conftest_tiles import utm_geotiff
@@ -486,3 +489,52 @@ def test_a_predicted_homography_is_matched_once_and_a_wrong_one_falls_back(
                   predicted_reference="not-loaded")
     assert "tracked" not in localize(frame, other, [world["ref"]],
                                      world["extractor"]).diagnostics
+
+
+def test_a_tracked_frame_is_matched_in_its_middle_when_the_last_frame_had_inliers_to_spare(
+        world: dict[str, Any]) -> None:
+    """With the previous frame's inliers (over its whole frame) well above what accepts a
+    fix, only the middle of the frame is extracted and the fix is as good; where that middle
+    gives fewer than ``early_accept_inliers`` the whole frame is matched after it."""
+    store = world["store"]
+    col, row = 600, 400
+    frame = np.ascontiguousarray(world["pixels"][row - 150:row + 150, col - 150:col + 150])
+    lat, lon = truth(store, col, row)
+    exact = np.array([[1.0, 0.0, col - 150], [0.0, 1.0, row - 150], [0, 0, 1]])
+    prior = Prior(lat, lon, 10.0, predicted_px=tuple(map(tuple, exact)),
+                  predicted_reference="synthetic", predicted_inliers=2000)
+    fix = localize(frame, prior, [world["ref"]], world["extractor"])
+    window = fix.diagnostics["tracked"]["window"]
+    assert fix.status == "ok" and window["used"] is True
+    assert window["share"] == pytest.approx(TRACK_WINDOW_MIN_SHARE, abs=0.02)
+    assert haversine_m(lat, lon, fix.lat or 0.0, fix.lon or 0.0) < 0.5
+    whole = localize(frame, dataclasses.replace(prior, predicted_inliers=None),
+                     [world["ref"]], world["extractor"])
+    assert "window" not in whole.diagnostics["tracked"]
+    # the footprint is the whole frame's, not the window's: corners within ~0.2 m
+    assert np.array(fix.footprint) == pytest.approx(np.array(whole.footprint), abs=2e-6)
+    strict = EngineConfig(early_accept_inliers=10_000)  # no middle is ever enough
+    fallback = localize(frame, dataclasses.replace(prior, predicted_inliers=10 ** 6),
+                        [world["ref"]], world["extractor"], strict)
+    assert fallback.diagnostics["tracked"]["window"]["used"] is False
+    assert fallback.status == "ok" and fallback.inliers > window["inliers"]
+
+
+def test_the_tracked_window_is_the_frames_middle_and_keeps_its_pixel_mapping() -> None:
+    image = np.arange(200 * 300, dtype=np.float32).reshape(200, 300)
+    frame = prepare_frame(image, Prior(0.0, 0.0), 1.0, 0.0)
+    config = EngineConfig(early_accept_inliers=60)
+    assert tracked_window(frame, None, config) is None
+    assert tracked_window(frame, 130, config) is None  # the window would be the whole frame
+    win = tracked_window(frame, 240, config)  # 2 × 60 / 240: half the frame
+    assert win is not None
+    h, w = win.image.shape
+    assert h * w / (200 * 300) == pytest.approx(0.5, abs=0.01)
+    least = tracked_window(frame, 10_000, config)
+    assert least is not None
+    assert least.image.size / (200 * 300) == pytest.approx(TRACK_WINDOW_MIN_SHARE, abs=0.01)
+    centre = win.from_original @ np.array([150.0, 100.0, 1.0])
+    assert centre[:2] / centre[2] == pytest.approx((w / 2, h / 2), abs=1.0)
+    x0, y0 = 150 - w // 2, 100 - h // 2
+    assert np.array_equal(win.image, image[y0:y0 + h, x0:x0 + w])
+    assert win.original_size == frame.original_size

@@ -370,3 +370,14 @@ def test_the_track_smooths_rough_telemetry_headings(tmp_path: Path, ground: np.n
     monkeypatch.setattr(trajectory, "smoothed_headings", lambda _: {})
     measured = track_rms()
     assert smoothed < 0.8 * measured, (smoothed, measured)
+
+
+def test_a_windowed_fix_counts_its_inliers_over_the_whole_frame() -> None:
+    from service.odometry import frame_inliers
+
+    assert frame_inliers({"inliers": 120}) == 120
+    assert frame_inliers({"inliers": 0}) is None and frame_inliers({}) is None
+    window = {"tracked": {"window": {"share": 0.5, "inliers": 120, "used": True}}}
+    assert frame_inliers({"inliers": 120, "diagnostics": window}) == 240
+    window["tracked"]["window"]["used"] = False  # the whole frame was matched after it
+    assert frame_inliers({"inliers": 300, "diagnostics": window}) == 300
