@@ -25,6 +25,7 @@ from lab.bench.flightsim import (
     frame_to_reference,
     hole_px,
     in_hole,
+    inside,
     render,
     sample_path,
     write_with_hole,
@@ -212,6 +213,9 @@ def test_summary_of_rows() -> None:
     live = dataclasses.replace(s, mode="live", ms_mean=1.25 * (s.ms_mean or 0.0))
     goals = fb.goals_markdown([s, cold, live]).splitlines()
     assert goals[2].startswith("| sift | f | 7.0 m (≤ 10 in gap) ✓ | ✗ | 2.50× ✓ | 2.00× |")
+    night = [dataclasses.replace(r, flight="thermal-uturn-10mps-1s", gap_track_error_m=None)
+             for r in (s, cold)]
+    assert "(no goal: thermal fixes are metres off) | ✗ | 2.50× ✓" in fb.goals_markdown(night)
 
 
 def test_budget_read_from_the_fix_diagnostics() -> None:
@@ -255,18 +259,38 @@ def test_default_flights_fit_their_references(tmp_path: Path) -> None:
     data = real_file("geotiff/rasterio/cogeo.tif").parents[2]
     real_file("cross_modal/stgl_boson/satellite_1536.png")
     refs = {name: fb.reference_for(name, data, tmp_path) for name in ("cogeo", "stgl")}
+    world, on_map = fb.thermal_world(refs["stgl"], data)
     speeds, intervals = set(), set()
     for name in fb.DEFAULT_FLIGHTS:
         p = fb.FLIGHTS[name]
-        frames = fly(refs[p.reference], p)
-        assert fits(refs[p.reference], frames), name
         speeds.add(p.speed_mps)
         intervals.add(p.interval_s)
+        if p.imagery is not None:  # rendered from the thermal map: on the map, not beside it
+            frames = fly(world, p)
+            assert all(inside(f.footprint_px, on_map) for f in frames), name
+            assert min(float(f.image.mean()) for f in frames) > 20  # thermal, not the zeros
+            continue
+        frames = fly(refs[p.reference], p)
+        assert fits(refs[p.reference], frames), name
         if p.gap is not None:
             box = hole_px(frames[p.gap[0]:p.gap[0] + p.gap[1]])
-            inside = in_hole(frames, box)  # the hole is a box: across a turn it holds more
-            assert set(range(p.gap[0], p.gap[0] + p.gap[1])) <= set(inside)
-    assert speeds == {5.0, 15.0, 25.0} and intervals == {0.5, 1.0, 2.0}
+            held = in_hole(frames, box)  # the hole is a box: across a turn it holds more
+            assert set(range(p.gap[0], p.gap[0] + p.gap[1])) <= set(held)
+    assert speeds == {5.0, 10.0, 15.0, 25.0} and intervals == {0.5, 1.0, 2.0}
+
+
+@pytest.mark.realdata
+def test_the_thermal_map_lies_where_the_data_readme_aligns_it(tmp_path: Path) -> None:
+    """GT.json's thermal == satellite[512:1024, 512:1024], moved 6 px east and 1 px south."""
+    import cv2
+
+    thermal_png = real_file("cross_modal/stgl_boson/thermal_512.png")
+    data = thermal_png.parents[2]
+    world, box = fb.thermal_world(fb.reference_for("stgl", data, tmp_path), data)
+    assert box == (518, 513, 1030, 1025)
+    thermal = cv2.imread(str(thermal_png), cv2.IMREAD_GRAYSCALE)
+    assert np.array_equal(world.pixels[513:1025, 518:1030, 0], thermal)
+    assert not world.pixels[:513].any() and not world.pixels[:, 1030:].any()
 
 
 def test_command_registered_and_refuses_missing_data(tmp_path: Path,

@@ -91,3 +91,13 @@ def test_odd_sides_do_not_shift_keypoints(crop: tuple[int, int]) -> None:
     d = np.linalg.norm(a.xy[inner][:, None] - b.xy[None], axis=2)
     nearest = d.min(axis=1)
     assert (nearest < 0.02).mean() > 0.95, np.percentile(nearest, [50, 90])
+
+
+def test_loading_a_model_leaves_numpy_one_blas_thread() -> None:
+    """OpenBLAS threads that spin after a product would take onnxruntime's cores."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    with threadpool_limits(2, user_api="blas"):  # as a fresh process on 2 cores has it
+        load_model("llfe-fast")
+        blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
+        assert blas and all(p["num_threads"] == 1 for p in blas)

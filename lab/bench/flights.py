@@ -20,6 +20,14 @@ own index of the same references) and flight, two runs:
 The gap flight's reference is a copy of the STGL GeoTIFF with a nodata hole over ten frames'
 footprints (the frames themselves come from the original imagery).
 
+The ``thermal-*`` flights are rendered from the real STGL night-thermal map
+(``cross_modal/stgl_boson/thermal_512.png``, FLIR Boson, 512 m across) placed on the satellite's
+grid where the data README's alignment puts it (``GT.json``'s 512 px plus 6 px east and 1 px
+south, ``lab.bench.dense_eval.STGL``), against the satellite as the reference: the product's
+case, with fix errors of metres (the truth itself is ±8 px by the README) instead of the
+centimetres of frames rendered from the reference. 256×204 frames at 220 m (205 × 163 m,
+0.8 m/px), so that a turn stays on the map.
+
 Reported: share of frames placed; fix and smoothed-track error (median, p95, max, m); the
 smoothed error inside the gap; NEES of the smoothed track (mean of eᵀP⁻¹e with P the point's
 ``position_cov_m2``; 2 when honest, with the χ²(2N)/N 95 % band) and the share beyond 3σ
@@ -47,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from lab.bench.dense_eval import STGL, scene_images
 from lab.bench.flightsim import (
     Camera,
     FlightPlan,
@@ -57,6 +66,7 @@ from lab.bench.flightsim import (
     fly,
     hole_px,
     in_hole,
+    inside,
     load_reference,
     write_png_reference,
     write_with_hole,
@@ -86,6 +96,8 @@ STGL_CRS, STGL_WEST, STGL_NORTH = "EPSG:32640", 300_000.0, 2_700_000.0
 
 COGEO_CAM = Camera(size_px=(320, 256), hfov_deg=50.0, altitude_m=120.0)
 STGL_CAM = Camera(size_px=(320, 256), hfov_deg=50.0, altitude_m=250.0)
+THERMAL_CAM = Camera(size_px=(256, 204), hfov_deg=50.0, altitude_m=220.0)
+THERMAL = "stgl-thermal"
 FLIGHTS: dict[str, FlightPlan] = {p.name: p for p in (
     # 5 m/s every 2 s: 150 m east, a 90° left turn at 10 °/s (9 s, radius 29 m), 150 m north
     FlightPlan("turn90-5mps-2s", "cogeo", 5.0, 2.0, (-120.0, -100.0), 90.0,
@@ -100,6 +112,13 @@ FLIGHTS: dict[str, FlightPlan] = {p.name: p for p in (
     # south; frames 10–19, through the turn, over a nodata hole in the reference
     FlightPlan("gap-turn-15mps-1s", "stgl", 15.0, 1.0, (-450.0, -150.0), 90.0,
                (Leg(12.0), Leg(10.0, 9.0), Leg(18.0)), STGL_CAM, gap=(10, 10), seed=4),
+    # night thermal over the satellite: 10 m/s every 1 s, 80 m east, a U-turn left at 15 °/s
+    # (12 s, radius 38 m), 80 m west; 70 m east, a 90° left turn at 12 °/s (radius 48 m), 80 m
+    # north
+    FlightPlan("thermal-uturn-10mps-1s", "stgl", 10.0, 1.0, (-80.0, -60.0), 90.0,
+               (Leg(8.0), Leg(12.0, -15.0), Leg(8.0)), THERMAL_CAM, imagery=THERMAL, seed=7),
+    FlightPlan("thermal-turn90-10mps-1s", "stgl", 10.0, 1.0, (-90.0, -70.0), 90.0,
+               (Leg(7.0), Leg(7.5, -12.0), Leg(8.0)), THERMAL_CAM, imagery=THERMAL, seed=8),
     # more (not in the default set): a slow U-turn, a fast straight line on the COG
     FlightPlan("uturn-5mps-1s", "cogeo", 5.0, 1.0, (-110.0, 60.0), 90.0,
                (Leg(24.0), Leg(12.0, 15.0), Leg(24.0)), COGEO_CAM, seed=5),
@@ -107,7 +126,7 @@ FLIGHTS: dict[str, FlightPlan] = {p.name: p for p in (
                (Leg(20.0),), COGEO_CAM, seed=6),
 )}
 DEFAULT_FLIGHTS = ("turn90-5mps-2s", "uturn-25mps-1s", "turn90-15mps-0.5s",
-                   "gap-turn-15mps-1s")
+                   "gap-turn-15mps-1s", "thermal-uturn-10mps-1s", "thermal-turn90-10mps-1s")
 
 
 @dataclass(frozen=True)
@@ -229,6 +248,20 @@ def reference_for(name: str, data: Path, work: Path) -> RefImage:
     tif = write_png_reference(rgb, work / "refs" / "stgl-satellite.tif", STGL_CRS, STGL_WEST,
                               STGL_NORTH, 1.0)
     return load_reference(name, tif)
+
+
+def thermal_world(ref: RefImage, data: Path,
+                  ) -> tuple[RefImage, tuple[float, float, float, float]]:
+    """The STGL night-thermal map on the satellite reference's grid, placed by the data
+    README's alignment (frames are rendered from it; the service indexes the satellite), and
+    the box it covers (reference px)."""
+    _, thermal = scene_images(STGL, data)
+    x0 = int(STGL.offset_px + (STGL.gt_shift_px or (0.0, 0.0))[0])
+    y0 = int(STGL.offset_px + (STGL.gt_shift_px or (0.0, 0.0))[1])
+    h, w = thermal.shape[:2]
+    canvas = np.zeros_like(ref.pixels)
+    canvas[y0:y0 + h, x0:x0 + w] = thermal[..., None] if thermal.ndim == 2 else thermal[..., :3]
+    return dataclasses.replace(ref, name=THERMAL, pixels=canvas), (x0, y0, x0 + w, y0 + h)
 
 
 def gap_reference(ref: RefImage, plan: FlightPlan, frames: Sequence[SimFrame], work: Path,
@@ -427,11 +460,17 @@ class PreparedFlight:
     gap: frozenset[int]
 
 
-def prepare(plan: FlightPlan, ref: RefImage, work: Path, limit: int | None) -> PreparedFlight:
-    """Render the flight (checked to lie on its reference) and its reference file."""
-    frames = fly(ref, plan)
-    if not fits(ref, frames):
-        raise ValueError(f"flight {plan.name} leaves its reference {ref.name}")
+def prepare(plan: FlightPlan, ref: RefImage, work: Path, limit: int | None,
+            world: tuple[RefImage, tuple[float, float, float, float]] | None = None,
+            ) -> PreparedFlight:
+    """Render the flight (checked to lie on its reference, or on ``world``'s box when it is
+    rendered from that imagery) and its reference file."""
+    frames = fly(ref if world is None else world[0], plan)
+    on_it = (fits(ref, frames) if world is None
+             else all(inside(f.footprint_px, world[1]) for f in frames))
+    if not on_it:
+        raise ValueError(f"flight {plan.name} leaves its "
+                         f"{'reference' if world is None else 'imagery'}")
     tif, gap = gap_reference(ref, plan, frames, work)
     if limit is not None:
         frames = frames[:limit]
@@ -481,7 +520,9 @@ def run(data: Path, methods: Sequence[str], flights: Sequence[str], work: Path,
         plan = FLIGHTS[name]
         if plan.reference not in refs:
             refs[plan.reference] = reference_for(plan.reference, data, work)
-        prepared.append(prepare(plan, refs[plan.reference], work, limit))
+        ref = refs[plan.reference]
+        world = None if plan.imagery is None else thermal_world(ref, data)
+        prepared.append(prepare(plan, ref, work, limit, world))
     rows: list[FrameRow] = []
     with tempfile.TemporaryDirectory(prefix="irfix-flights-") as tmp:
         for method in methods:
@@ -531,8 +572,8 @@ def markdown(summary: Sequence[RunSummary]) -> str:
 def goals_markdown(summary: Sequence[RunSummary]) -> str:
     """The issue's goals per (method, flight), from the tracking run (speed: cold / tracking,
     and cold / live):
-    smoothed max ≤ 3 m (≤ 10 m inside a gap), NEES in its band, ≥ 2× faster, no frame over
-    its budget."""
+    smoothed max ≤ 3 m (≤ 10 m inside a gap; none for thermal flights, whose fixes are
+    metres off), NEES in its band, ≥ 2× faster, no frame over its budget."""
     runs = {(s.method, s.flight, s.mode): s for s in summary}
     lines = ["| method | flight | smoothed max (goal) | NEES in band | speed-up cold/tracking, "
              "mean ms per frame (goal 2×) | cold/live | no frame over budget |",
@@ -552,9 +593,13 @@ def goals_markdown(summary: Sequence[RunSummary]) -> str:
         live_x = (None if cold is None or live is None or not cold.ms_mean or not live.ms_mean
                   else cold.ms_mean / live.ms_mean)
         budget = "n/a" if s.over_budget is None else _mark(s.over_budget == 0)
+        track_goal = (f"(≤ {goal:g}{' in gap' if gap else ''}) "
+                      f"{_mark(err is not None and err.max <= goal)}")
+        plan = FLIGHTS.get(flight)
+        if plan is not None and plan.imagery is not None:  # the goal: fixes of about 1 m
+            track_goal = "(no goal: thermal fixes are metres off)"
         lines.append(
-            f"| {method} | {flight} | {_num(None if err is None else err.max)} m "
-            f"(≤ {goal:g}{' in gap' if gap else ''}) {_mark(err is not None and err.max <= goal)}"
+            f"| {method} | {flight} | {_num(None if err is None else err.max)} m {track_goal}"
             f" | {_mark(nees_ok)} | {_num(speedup, '.2f')}× "
             f"{_mark(speedup is not None and speedup >= GOAL_SPEEDUP)} | "
             f"{'—' if live_x is None else f'{live_x:.2f}×'} | {budget} |")

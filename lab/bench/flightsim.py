@@ -57,7 +57,9 @@ class Camera:
 @dataclass(frozen=True)
 class FlightPlan:
     """A flight over ``reference``: start (metres east/north of the reference's centre), course,
-    speed, legs, frame interval; ``gap`` = (first frame, count) inside a nodata hole."""
+    speed, legs, frame interval; ``gap`` = (first frame, count) inside a nodata hole;
+    ``imagery``: what the frames are rendered from when not the reference itself (another
+    modality on the reference's grid, e.g. a thermal map)."""
 
     name: str
     reference: str
@@ -70,6 +72,7 @@ class FlightPlan:
     gap: tuple[int, int] | None = None
     no_telemetry_share: float = 0.2
     seed: int = 0
+    imagery: str | None = None
 
     @property
     def duration_s(self) -> float:
