@@ -108,10 +108,12 @@ class SequenceFrame:
 
 def frame_inliers(fix: dict[str, Any]) -> int | None:
     """The keypoint inliers of ``fix`` over its whole frame: a fix from the middle of a
-    tracked frame (``diagnostics.tracked.window``) counts at its share of the frame."""
-    if not fix.get("inliers"):
+    tracked frame (``diagnostics.tracked.window``) counts at its share of the frame; None for
+    a dense placement (its ``inliers`` count agreeing subwindows)."""
+    diagnostics = fix.get("diagnostics") or {}
+    if not fix.get("inliers") or "dense" in diagnostics:
         return None
-    window = ((fix.get("diagnostics") or {}).get("tracked") or {}).get("window") or {}
+    window = (diagnostics.get("tracked") or {}).get("window") or {}
     share = float(window["share"]) if window.get("used") and window.get("share") else 1.0
     return round(int(fix["inliers"]) / share)
 

@@ -381,3 +381,4 @@ def test_a_windowed_fix_counts_its_inliers_over_the_whole_frame() -> None:
     assert frame_inliers({"inliers": 120, "diagnostics": window}) == 240
     window["tracked"]["window"]["used"] = False  # the whole frame was matched after it
     assert frame_inliers({"inliers": 300, "diagnostics": window}) == 300
+    assert frame_inliers({"inliers": 7, "diagnostics": {"dense": {}}}) is None
