@@ -156,7 +156,9 @@ def limit_blas_threads() -> None:
     After each matrix product (descriptor matching, the smoother's solves) OpenBLAS keeps its
     worker threads spinning for a while; on a small machine they take the cores onnxruntime
     (or OpenCV) runs on next, and an extraction takes up to twice as long. The products
-    here are small, so one BLAS thread costs nothing (docs/BENCHMARKS.md, "Speed").
+    here are small: the largest (a frame's 2,048 descriptors against 10⁴ reference ones)
+    took 65 ms on one thread against 71 ms on two for LLFE's, 62 against 42 ms for SIFT's
+    (docs/BENCHMARKS.md, "Speed", runs on a machine that drifts by ±30 %).
     """
     threadpool_limits(1, user_api="blas")
 
