@@ -1038,7 +1038,7 @@ def tracked_window(frame: PreparedFrame, inliers: int | None,
     inlier density (``inliers`` over a whole frame) a window of this area holds twice the
     ``early_accept_inliers``, and it is at least ``TRACK_WINDOW_MIN_SHARE`` of the frame.
     None without a count, or when the window would be (nearly) the whole frame."""
-    if not inliers or inliers <= 0:
+    if inliers is None or inliers <= 0:
         return None
     share = max(2.0 * config.early_accept_inliers / inliers, TRACK_WINDOW_MIN_SHARE)
     if share >= 0.9:

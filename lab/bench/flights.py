@@ -256,8 +256,8 @@ def thermal_world(ref: RefImage, data: Path,
     README's alignment (frames are rendered from it; the service indexes the satellite), and
     the box it covers (reference px)."""
     _, thermal = scene_images(STGL, data)
-    x0 = int(STGL.offset_px + (STGL.gt_shift_px or (0.0, 0.0))[0])
-    y0 = int(STGL.offset_px + (STGL.gt_shift_px or (0.0, 0.0))[1])
+    shift_x, shift_y = STGL.gt_shift_px or (0.0, 0.0)
+    x0, y0 = int(STGL.offset_px + shift_x), int(STGL.offset_px + shift_y)
     h, w = thermal.shape[:2]
     canvas = np.zeros_like(ref.pixels)
     canvas[y0:y0 + h, x0:x0 + w] = thermal[..., None] if thermal.ndim == 2 else thermal[..., :3]
@@ -515,13 +515,18 @@ def run(data: Path, methods: Sequence[str], flights: Sequence[str], work: Path,
         ) -> list[FrameRow]:
     """Every method over every flight (frames rendered once, shared by the methods)."""
     refs: dict[str, RefImage] = {}
+    worlds: dict[str, tuple[RefImage, tuple[float, float, float, float]]] = {}
     prepared = []
     for name in flights:
         plan = FLIGHTS[name]
         if plan.reference not in refs:
             refs[plan.reference] = reference_for(plan.reference, data, work)
         ref = refs[plan.reference]
-        world = None if plan.imagery is None else thermal_world(ref, data)
+        if plan.imagery is not None and plan.imagery not in worlds:
+            if plan.imagery != THERMAL:
+                raise ValueError(f"flight {plan.name}: unknown imagery {plan.imagery!r}")
+            worlds[plan.imagery] = thermal_world(ref, data)
+        world = None if plan.imagery is None else worlds[plan.imagery]
         prepared.append(prepare(plan, ref, work, limit, world))
     rows: list[FrameRow] = []
     with tempfile.TemporaryDirectory(prefix="irfix-flights-") as tmp:
